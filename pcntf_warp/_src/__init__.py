@@ -1,0 +1,1 @@
+"""Internal implementation package. Public entry points live in the thin modules of :mod:`pcntf_warp`."""

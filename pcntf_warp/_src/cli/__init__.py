@@ -1,0 +1,50 @@
+"""The ``pcntf`` command line: one sub-command module per area, each with ``register(subparsers)``.
+
+Sub-command modules keep their heavy imports inside their ``run`` functions so that ``pcntf --help`` is quick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from ..errors import PcntfError
+
+#: Modules under ``pcntf_warp._src.cli`` that contribute sub-commands, in ``--help`` order.
+COMMAND_MODULES = ("demo", "scene", "eikonal", "train", "evaluate", "bench")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pcntf",
+        description="pcntf-warp: differentiable simulation, energy-structured world models and physics-conditioned "
+        "neural time fields for robot navigation.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"{__name__}.{name}").register(sub)
+    return parser
+
+
+def emit(result: dict, as_json: bool, human_lines=None) -> None:
+    """Print ``result`` as JSON (``--json``) or as human-readable lines (``human_lines(result)`` or key: value)."""
+    if as_json:
+        from ..io import _json_default
+
+        print(json.dumps(result, indent=2, default=_json_default))
+        return
+    lines = human_lines(result) if human_lines else [f"{k}: {v}" for k, v in result.items()]
+    for line in lines:
+        print(line)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except PcntfError as exc:
+        print(f"pcntf {args.command}: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,68 @@
+"""Atomic file output: nothing is ever left half-written.
+
+Every writer in the project goes through :func:`atomic_path` (write to a temporary file in the same folder,
+then rename over the destination), so an interrupted run leaves either the old file or no file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def atomic_path(dest: str | os.PathLike, suffix: str | None = None):
+    """Yield a temporary path next to ``dest``; on success rename it to ``dest``, on error delete it.
+
+    ``suffix`` defaults to the destination's suffix so that writers which pick a format from the extension
+    (USD, PNG, NumPy) keep working.
+    """
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=suffix if suffix is not None else dest.suffix, dir=dest.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, dest)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(dest: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as indented JSON to ``dest`` atomically."""
+    with atomic_path(dest) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def save_npy(dest: str | os.PathLike, array) -> None:
+    """Save a NumPy array to ``dest`` atomically."""
+    import numpy as np
+
+    with atomic_path(dest, suffix=".npy") as tmp:
+        np.save(tmp, np.asarray(array))
+
+
+def save_figure(fig, dest: str | os.PathLike, dpi: int = 120) -> None:
+    """Save a matplotlib figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_path(dest, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -1,0 +1,86 @@
+"""Warp runtime: initialisation, device names and CPU thread sharding.
+
+A Warp launch on ``"cpu"`` runs its threads one after another on a single core but releases the GIL, so a
+batch is split into contiguous shards launched from a small thread pool, one shard per core. On CUDA a single
+launch already uses the whole device and no sharding happens.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
+
+from .errors import ArgumentError
+
+
+@lru_cache(maxsize=1)
+def init_warp():
+    """Import and initialise Warp once, quietly; return the module."""
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    return wp
+
+
+def resolve_device(device) -> str:
+    """Normalise a device argument (``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a ``torch.device``) to a Warp device
+    name, raising :class:`ArgumentError` if the device does not exist on this machine."""
+    wp = init_warp()
+    name = str(device) if device is not None else "cpu"
+    if name == "cuda":
+        name = "cuda:0"
+    if not (name == "cpu" or name.startswith("cuda:")):
+        raise ArgumentError(f"device must be 'cpu' or 'cuda:N', got {device!r}")
+    if name.startswith("cuda") and name not in {str(d) for d in wp.get_devices()}:
+        raise ArgumentError(f"device {name!r} is not available here (Warp sees {[str(d) for d in wp.get_devices()]})")
+    return name
+
+
+def default_threads() -> int:
+    """Threads to shard CPU launches over: ``PCNTF_THREADS`` if set, else the number of usable cores."""
+    env = os.environ.get("PCNTF_THREADS")
+    if env:
+        n = int(env)
+        if n < 1:
+            raise ArgumentError(f"PCNTF_THREADS must be >= 1, got {env!r}")
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def shard_ranges(n: int, shards: int) -> list[tuple[int, int]]:
+    """Split ``range(n)`` into at most ``shards`` contiguous ``(start, count)`` pieces of near-equal size."""
+    shards = max(1, min(shards, n))
+    base, extra = divmod(n, shards)
+    out, start = [], 0
+    for i in range(shards):
+        count = base + (1 if i < extra else 0)
+        out.append((start, count))
+        start += count
+    return out
+
+
+@lru_cache(maxsize=8)
+def _pool(threads: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=threads, thread_name_prefix="pcntf-warp")
+
+
+def run_sharded(fn, n: int, device: str, threads: int | None = None) -> None:
+    """Call ``fn(start, count)`` over shards of ``range(n)``: in parallel threads on CPU, once on CUDA.
+
+    The kernels ``fn`` launches must already be loaded (``wp.load_module``) before this is called, since module
+    loading is not thread-safe.
+    """
+    threads = default_threads() if threads is None else threads
+    if not device.startswith("cpu") or threads <= 1 or n < 2:
+        fn(0, n)
+        return
+    parts = shard_ranges(n, threads)
+    futures = [_pool(len(parts)).submit(fn, s, c) for s, c in parts[1:]]
+    fn(*parts[0])
+    for f in futures:
+        f.result()

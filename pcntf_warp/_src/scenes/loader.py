@@ -1,0 +1,393 @@
+"""Load a USD scene through Newton and rasterise it for the kernels.
+
+``load_scene`` checks the pcntf convention with pxr (robot prim, materials, episodes), imports the stage with
+``newton.ModelBuilder.add_usd`` into a ``newton.Model`` (static shapes, friction from the physics materials, and
+pcntf's per-shape custom attributes), then rasterises the shapes' footprints with the Warp kernels of
+``kernels.raster`` into a :class:`~.grid.SceneGrid`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SceneError, require_finite_nonnegative
+from . import schema
+from .authoring import Episode
+from .grid import FREE, OBSTACLE, UNKNOWN, Material, SceneGrid
+from .robot import ROBOT_ATTRIBUTES, RobotSpec
+
+FOOTPRINT_BOX, FOOTPRINT_DISC = 0, 1
+
+
+@dataclass(frozen=True)
+class Footprints:
+    """2-D footprints of a set of shapes, in the layout the raster kernels take (see ``kernels.raster``).
+
+    Terrain footprints also carry their ground coefficients and material index; others hold zeros and -1.
+    """
+
+    kind: np.ndarray  # int32 [n]: 0 box, 1 disc
+    center: np.ndarray  # float32 [n, 2] [m]
+    yaw: np.ndarray  # float32 [n] [rad]
+    half: np.ndarray  # float32 [n, 2]: box half extents, or (radius, 0) [m]
+    height: np.ndarray  # float32 [n]: top above the ground [m]
+    color: np.ndarray  # float32 [n, 3]: display colour
+    friction: np.ndarray  # float32 [n] [-]
+    rolling_resistance: np.ndarray  # float32 [n] [-]
+    material: np.ndarray  # int32 [n]: index into the scene's materials, -1 if none
+    labels: tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds ``(lo[2], hi[2])`` [m] of all footprints."""
+        c, s = np.abs(np.cos(self.yaw)), np.abs(np.sin(self.yaw))
+        disc = self.kind == FOOTPRINT_DISC
+        ex = np.where(disc, self.half[:, 0], c * self.half[:, 0] + s * self.half[:, 1])
+        ey = np.where(disc, self.half[:, 0], s * self.half[:, 0] + c * self.half[:, 1])
+        ext = np.stack([ex, ey], axis=1)
+        return (self.center - ext).min(axis=0), (self.center + ext).max(axis=0)
+
+    @staticmethod
+    def stack(rows: list[dict]) -> "Footprints":
+        """Footprints from a list of per-shape dicts with the field names as keys."""
+        def col(name, dtype, default, width=None):
+            values = [r.get(name, default) for r in rows]
+            shape = (len(rows),) if width is None else (len(rows), width)
+            return np.array(values, dtype=dtype).reshape(shape)
+
+        return Footprints(
+            kind=col("kind", np.int32, 0), center=col("center", np.float32, (0, 0), 2), yaw=col("yaw", np.float32, 0),
+            half=col("half", np.float32, (0, 0), 2), height=col("height", np.float32, 0),
+            color=col("color", np.float32, (0.5, 0.5, 0.5), 3), friction=col("friction", np.float32, 0),
+            rolling_resistance=col("rolling_resistance", np.float32, 0), material=col("material", np.int32, -1),
+            labels=tuple(r.get("label", "") for r in rows),
+        )
+
+
+@dataclass
+class Scene:
+    """A loaded scene: the Newton model, its raster, the robot and the episodes."""
+
+    path: str | None
+    grid: SceneGrid
+    robot: RobotSpec
+    robot_pose: tuple[float, float, float]
+    episodes: tuple[Episode, ...]
+    model: object  # newton.Model
+    obstacles: Footprints
+    terrain: Footprints
+    suite: str = "custom"
+    seed: int = 0
+    description: str = ""
+    cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def materials(self) -> tuple[Material, ...]:
+        return self.grid.materials
+
+    def robot_for(self, episode: Episode) -> RobotSpec:
+        """The robot with the episode's payload, if it sets one."""
+        return self.robot if episode.payload_mass is None else self.robot.with_(payload_mass=episode.payload_mass)
+
+
+def load_scene(source, resolution: float | None = None, device: str = "cpu") -> Scene:
+    """Load a scene from a USD file (or an open ``Usd.Stage``) and rasterise it at ``resolution`` [m] (default:
+    the scene's ``pcntf:resolution``). Raises :class:`SceneError` naming the file, prim and attribute on bad input.
+    """
+    from pxr import Usd
+
+    from ..runtime import init_warp, resolve_device
+
+    init_warp()
+    device = resolve_device(device)
+    if isinstance(source, Usd.Stage):
+        stage, path = source, (source.GetRootLayer().realPath or None)
+    else:
+        path = str(source)
+        if not Path(path).is_file():
+            raise SceneError("file does not exist", path=path)
+        try:
+            stage = Usd.Stage.Open(path)
+        except Exception as exc:  # pxr raises Tf.ErrorException
+            raise SceneError(f"not a readable USD file ({' '.join(str(exc).split())})", path=path) from None
+        if stage is None:
+            raise SceneError("not a readable USD file", path=path)
+
+    world = stage.GetPrimAtPath(schema.WORLD)
+    if not world.IsValid():
+        raise SceneError("the scene has no /World prim", path=path, prim=schema.WORLD)
+    if resolution is None:
+        resolution = _read_float(world, schema.ATTR_RESOLUTION, path, default=schema.DEFAULT_RESOLUTION, positive=True)
+    resolution = require_finite_nonnegative(resolution, "resolution", path=path, positive=True)
+
+    materials = _read_materials(stage, path)
+    robot, robot_pose = _read_robot(stage, path)
+    model = _newton_model(stage, materials, path)
+    obstacles, terrain, unknown = _footprints(stage, model, path)
+    if len(terrain) == 0:
+        raise SceneError(f"the scene has no terrain patches under {schema.TERRAIN}", path=path, prim=schema.TERRAIN)
+    grid = rasterize(obstacles, terrain, unknown, tuple(materials.values()), resolution, device)
+    _check_pose(grid, robot, robot_pose[:2], path, schema.ROBOT, "xformOp:translate", "robot start")
+    episodes = _read_episodes(stage, path, grid, robot)
+
+    def world_attr(name, cast, default):
+        attr = world.GetAttribute(name)
+        return cast(attr.Get()) if attr and attr.HasAuthoredValue() else default
+
+    return Scene(
+        path=path, grid=grid, robot=robot, robot_pose=robot_pose, episodes=episodes, model=model,
+        obstacles=obstacles, terrain=terrain, suite=world_attr(schema.ATTR_SUITE, str, "custom"),
+        seed=world_attr(schema.ATTR_SEED, int, 0), description=world_attr(schema.ATTR_DESCRIPTION, str, ""),
+    )
+
+
+def rasterize(obstacles: Footprints, terrain: Footprints, unknown: Footprints, materials: tuple[Material, ...],
+              resolution: float, device: str = "cpu") -> SceneGrid:
+    """Rasterise footprints into a :class:`SceneGrid` whose extent covers all of them.
+
+    A cell is an obstacle when an obstacle footprint comes within half a cell of its centre (so walls thinner than
+    a cell still block), unknown when no terrain patch covers its centre or an unknown region does, else free.
+    Terrain patches paint in order: the last patch covering a cell centre gives its ground coefficients.
+    """
+    import warp as wp
+
+    from kernels import raster
+
+    groups = [g for g in (obstacles, terrain, unknown) if len(g)]
+    lo = np.min([g.bounds()[0] for g in groups], axis=0)
+    hi = np.max([g.bounds()[1] for g in groups], axis=0)
+    origin = np.floor(lo / resolution + 1e-6) * resolution
+    nx, ny = (int(v) for v in np.maximum(1, np.ceil((hi - origin) / resolution - 1e-6)))
+    o = wp.vec2(float(origin[0]), float(origin[1]))
+    far = float(np.hypot(nx, ny) * resolution + 1.0)
+
+    def arrays(fp: Footprints):
+        return [wp.array(fp.kind, dtype=int, device=device), wp.array(fp.center, dtype=wp.vec2, device=device),
+                wp.array(fp.yaw, dtype=float, device=device), wp.array(fp.half, dtype=wp.vec2, device=device)]
+
+    def sdf_of(fp: Footprints) -> np.ndarray:
+        out = wp.empty((ny, nx), dtype=float, device=device)
+        wp.launch(raster.union_sdf, dim=(ny, nx), device=device, inputs=[o, float(resolution), *arrays(fp), far, out])
+        return out.numpy()
+
+    sdf = sdf_of(obstacles) if len(obstacles) else np.full((ny, nx), far, np.float32)
+    label, mu, crr = (wp.empty((ny, nx), dtype=t, device=device) for t in (int, float, float))
+    wp.launch(raster.paint_layers, dim=(ny, nx), device=device, inputs=[
+        o, float(resolution), *arrays(terrain), wp.array(terrain.material, dtype=int, device=device),
+        wp.array(terrain.friction, dtype=float, device=device),
+        wp.array(terrain.rolling_resistance, dtype=float, device=device), label, mu, crr])
+    label = label.numpy()
+    occupancy = np.full((ny, nx), FREE, np.int8)
+    occupancy[label < 0] = UNKNOWN
+    if len(unknown):
+        occupancy[sdf_of(unknown) <= 0.0] = UNKNOWN
+    occupancy[sdf < 0.5 * resolution] = OBSTACLE
+    return SceneGrid(
+        origin=(float(origin[0]), float(origin[1])), resolution=float(resolution), occupancy=occupancy,
+        sdf=sdf.astype(np.float32), friction=mu.numpy(), rolling_resistance=crr.numpy(),
+        material=label.astype(np.int16), materials=materials,
+    )
+
+
+# --- reading the stage -------------------------------------------------------------------------------------------
+
+
+def _read_float(prim, name: str, path, default=None, positive=False) -> float:
+    attr = prim.GetAttribute(name)
+    if not attr or not attr.HasAuthoredValue():
+        if default is not None:
+            return default
+        raise SceneError("required attribute is missing", path=path, prim=str(prim.GetPath()), attribute=name)
+    return require_finite_nonnegative(attr.Get(), name, path=path, prim=str(prim.GetPath()), attribute=name,
+                                      positive=positive)
+
+
+def _read_vector(prim, name: str, path, length: int) -> tuple[float, ...]:
+    attr = prim.GetAttribute(name)
+    if not attr or not attr.HasAuthoredValue():
+        raise SceneError("required attribute is missing", path=path, prim=str(prim.GetPath()), attribute=name)
+    value = attr.Get()
+    try:
+        values = tuple(float(v) for v in value)
+    except TypeError:
+        values = ()
+    if len(values) != length or not all(math.isfinite(v) for v in values):
+        raise SceneError(f"expected {length} finite numbers, got {value!r}", path=path, prim=str(prim.GetPath()),
+                         attribute=name)
+    return values
+
+
+def _read_materials(stage, path) -> dict[str, Material]:
+    from pxr import UsdPhysics
+
+    root = stage.GetPrimAtPath(schema.MATERIALS)
+    materials: dict[str, Material] = {}
+    if not root.IsValid():
+        raise SceneError("the scene has no materials", path=path, prim=schema.MATERIALS)
+    for prim in root.GetChildren():
+        if not prim.HasAPI(UsdPhysics.MaterialAPI):
+            continue
+        where = dict(path=path, prim=str(prim.GetPath()))
+        friction = _read_float(prim, "physics:dynamicFriction", path)
+        crr = _read_float(prim, schema.ATTR_ROLLING_RESISTANCE, path)
+        color_attr = prim.GetAttribute(schema.ATTR_DISPLAY_COLOR)
+        color = tuple(float(c) for c in color_attr.Get()) if color_attr and color_attr.HasAuthoredValue() else (0.5,) * 3
+        if len(color) != 3 or not all(0.0 <= c <= 1.0 for c in color):
+            raise SceneError(f"expected an RGB colour in [0, 1], got {color}", attribute=schema.ATTR_DISPLAY_COLOR,
+                             **where)
+        materials[str(prim.GetPath())] = Material(prim.GetName(), friction, crr, color)
+    if not materials:
+        raise SceneError("no prim with PhysicsMaterialAPI found", path=path, prim=schema.MATERIALS)
+    return materials
+
+
+def _read_robot(stage, path) -> tuple[RobotSpec, tuple[float, float, float]]:
+    from pxr import UsdGeom
+
+    prim = stage.GetPrimAtPath(schema.ROBOT)
+    if not prim.IsValid():
+        raise SceneError("the scene has no robot prim", path=path, prim=schema.ROBOT)
+    values = {}
+    for field_name, attr_name in ROBOT_ATTRIBUTES.items():
+        values[field_name] = _read_float(prim, attr_name, path, positive=field_name in RobotSpec.POSITIVE)
+    xf = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(0.0)
+    t = xf.ExtractTranslation()
+    yaw = math.atan2(xf[0][1], xf[0][0])
+    return RobotSpec(**values), (float(t[0]), float(t[1]), float(yaw))
+
+
+def _read_episodes(stage, path, grid: SceneGrid, robot: RobotSpec) -> tuple[Episode, ...]:
+    root = stage.GetPrimAtPath(schema.EPISODES)
+    if not root.IsValid():
+        return ()
+    episodes = []
+    for prim in root.GetChildren():
+        start = _read_vector(prim, schema.ATTR_START, path, 3)
+        goal = _read_vector(prim, schema.ATTR_GOAL, path, 2)
+        payload = None
+        if prim.HasAttribute(schema.ATTR_PAYLOAD):
+            payload = _read_float(prim, schema.ATTR_PAYLOAD, path)
+        ep_robot = robot if payload is None else robot.with_(payload_mass=payload)
+        _check_pose(grid, ep_robot, start[:2], path, str(prim.GetPath()), schema.ATTR_START, "episode start")
+        _check_pose(grid, ep_robot, goal, path, str(prim.GetPath()), schema.ATTR_GOAL, "episode goal")
+        episodes.append(Episode(prim.GetName(), start, goal, payload))
+    return tuple(episodes)
+
+
+def _check_pose(grid: SceneGrid, robot: RobotSpec, xy, path, prim: str, attribute: str, what: str) -> None:
+    """A start or goal must lie on known free ground with the robot's footprint clear of obstacles."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if not grid.contains(xy):
+        raise SceneError(f"{what} {tuple(xy)} lies outside the scene", path=path, prim=prim, attribute=attribute)
+    ix, iy = grid.cell_of(xy)
+    if grid.occupancy[iy, ix] == UNKNOWN:
+        raise SceneError(f"{what} {tuple(xy)} lies in unknown space", path=path, prim=prim, attribute=attribute)
+    clearance = float(grid.sample("sdf", xy))
+    if clearance < robot.footprint_radius:
+        inside = "inside an obstacle" if clearance < 0 else "too close to an obstacle"
+        raise SceneError(f"{what} {tuple(xy)} is {inside} (clearance {clearance:.3f} m < footprint radius "
+                         f"{robot.footprint_radius:.3f} m)", path=path, prim=prim, attribute=attribute)
+
+
+# --- Newton import -------------------------------------------------------------------------------------------------
+
+
+def _newton_model(stage, materials: dict[str, Material], path):
+    """Import the stage's static shapes with Newton; pcntf's ground data rides along as custom attributes."""
+    import newton
+    import warp as wp
+
+    index_of = {p: i for i, p in enumerate(materials)}
+
+    def bound_material(prim):
+        from pxr import UsdShade
+
+        mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial("physics")
+        return str(mat.GetPath()) if mat else None
+
+    def material_index(_value, ctx):
+        prim = ctx["prim"]
+        if not schema.is_under(str(prim.GetPath()), schema.TERRAIN):
+            return None
+        mat = bound_material(prim)
+        if mat not in index_of:
+            raise SceneError(f"terrain patch must be bound (purpose 'physics') to a material under {schema.MATERIALS}, "
+                             f"found {mat!r}", path=path, prim=str(prim.GetPath()), attribute="material:binding:physics")
+        return index_of[mat]
+
+    def rolling_resistance(_value, ctx):
+        idx = material_index(None, ctx)
+        return None if idx is None else float(list(materials.values())[idx].rolling_resistance)
+
+    def display_color(_value, ctx):
+        from pxr import UsdGeom
+
+        gprim = UsdGeom.Gprim(ctx["prim"])
+        value = gprim.GetDisplayColorAttr().Get() if gprim else None
+        return wp.vec3(*value[0]) if value else None
+
+    spec = newton.ModelBuilder.CustomAttribute
+    shape = newton.Model.AttributeFrequency.SHAPE
+    builder = newton.ModelBuilder()
+    for name, dtype, default, fn in (("material", wp.int32, -1, material_index),
+                                     ("rolling_resistance", wp.float32, 0.0, rolling_resistance),
+                                     ("color", wp.vec3, wp.vec3(0.5, 0.5, 0.5), display_color)):
+        builder.add_custom_attribute(spec(name=name, dtype=dtype, frequency=shape, namespace="pcntf", default=default,
+                                          usd_attribute_name="*", usd_value_transformer=fn))
+    try:
+        builder.add_usd(stage, ignore_paths=[f"^{schema.ROBOT}(/.*)?$", f"^{schema.EPISODES}(/.*)?$"])
+    except SceneError:
+        raise
+    except Exception as exc:
+        raise SceneError(f"Newton could not import the stage: {' '.join(str(exc).split())}", path=path) from None
+    return builder.finalize(device="cpu")
+
+
+def _footprints(stage, model, path) -> tuple[Footprints, Footprints, Footprints]:
+    """Split the model's shapes into obstacle, terrain (in painting order) and unknown footprints."""
+    import newton
+
+    order = {str(p.GetPath()): i for i, p in enumerate(stage.Traverse())}
+    types = model.shape_type.numpy()
+    xforms = model.shape_transform.numpy()
+    scales = model.shape_scale.numpy()
+    flags = model.shape_flags.numpy()
+    mu = model.shape_material_mu.numpy()
+    crr = model.pcntf.rolling_resistance.numpy()
+    mat = model.pcntf.material.numpy()
+    color = model.pcntf.color.numpy()
+    groups = {"obstacle": [], "terrain": [], "unknown": []}
+    for i, label in enumerate(model.shape_label):
+        if schema.is_under(label, schema.TERRAIN):
+            role = "terrain"
+        elif schema.is_under(label, schema.UNKNOWN):
+            role = "unknown"
+        elif flags[i] & int(newton.ShapeFlags.COLLIDE_SHAPES):
+            role = "obstacle"
+        else:
+            continue  # visual-only geometry outside the convention
+        p, q = xforms[i, :3], xforms[i, 3:]
+        if abs(q[0]) > 1e-4 or abs(q[1]) > 1e-4:
+            raise SceneError("shapes must only be rotated about Z (their footprint is rasterised)", path=path,
+                             prim=label, attribute="xformOp:rotateXYZ")
+        yaw = 2.0 * math.atan2(q[2], q[3])
+        t = int(types[i])
+        if t == int(newton.GeoType.BOX):
+            kind, half, top = FOOTPRINT_BOX, (scales[i, 0], scales[i, 1]), p[2] + scales[i, 2]
+        elif t in (int(newton.GeoType.CYLINDER), int(newton.GeoType.CAPSULE), int(newton.GeoType.SPHERE)):
+            half_height = scales[i, 0] if t == int(newton.GeoType.SPHERE) else scales[i, 1]
+            kind, half, top = FOOTPRINT_DISC, (scales[i, 0], 0.0), p[2] + half_height
+        else:
+            raise SceneError(f"collider type {newton.GeoType(t).name} is not supported (use Cube or Cylinder)",
+                             path=path, prim=label)
+        groups[role].append(dict(kind=kind, center=(p[0], p[1]), yaw=yaw, half=half, height=max(top, 0.0),
+                                 color=tuple(color[i]), friction=mu[i], rolling_resistance=crr[i],
+                                 material=mat[i], label=label))
+    groups["terrain"].sort(key=lambda r: order.get(r["label"], 0))
+    return tuple(Footprints.stack(groups[k]) for k in ("obstacle", "terrain", "unknown"))

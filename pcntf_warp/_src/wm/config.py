@@ -1,0 +1,165 @@
+"""Configuration dataclasses of the world models and their training, with quick and default presets.
+
+:class:`ELWMConfig` describes the architecture shared by ELWM and the Generic WM (the Generic WM reuses the
+encoder, control encoder and decoders and replaces only the transition), :class:`TrainConfig` the objective and
+the optimiser. Both are plain dataclasses so that checkpoints can store them with :func:`dataclasses.asdict`
+and rebuild them with :func:`config_from_dict`.
+
+Presets: ``quick`` trains in seconds (tests, smoke runs); ``default`` trains on 2 CPU cores in at most 20
+minutes (``TrainConfig.max_minutes`` is a hard wall-clock guard on top of the step count).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from ..errors import ArgumentError
+
+
+@dataclass
+class ELWMConfig:
+    """Architecture of the world models (ELWM and Generic WM).
+
+    Latent layout: ``M`` has ``slow_dim`` entries; ``Q`` and ``P`` (Generic WM: ``V``) have ``n = 2 * q_points``
+    entries each, ``Q`` being read as ``q_points`` points in a latent plane so that a global translation is a
+    2-D shift of all points; ``Z = [Q, P]`` has ``d_z = 2 n`` entries.
+    """
+
+    history: int = 8  # L, history steps the encoder sees
+    horizon: int = 8  # K, future steps predicted (K * dt = 0.8 s)
+    dt: float = 0.1  # control period [s]; the latent time unit is the second
+    image_hw: tuple[int, int] = (24, 32)
+    proprio_dim: int = 7
+    meta_dim: int = 8
+    action_dim: int = 2
+    # latent sizes
+    slow_dim: int = 8  # M
+    q_points: int = 4  # Q = q_points planar points, n = 2 * q_points
+    control_dim: int = 4  # u = E_u(a, o, mu_r)
+    # encoder
+    conv_channels: tuple[int, ...] = (16, 32, 32)
+    frame_features: int = 32  # per-frame image feature size
+    proprio_features: int = 32  # per-frame proprio feature size
+    encoder_hidden: int = 128
+    # port-Hamiltonian structure (all smooth tanh MLPs with two hidden layers)
+    structure_hidden: int = 64
+    control_hidden: int = 32
+    inertia_eps: float = 1e-2  # G = L L^T + eps I
+    inertia_depends_on_q: bool = True  # G(M, mu_r, c) with c = rho(Q): non-separable H, as in the paper
+    dissipation_rank: int = 0  # columns of A in R = A A^T; 0 means n (full rank possible)
+    # discrete-gradient integrator
+    quad_nodes: int = 3  # Gauss-Legendre nodes of the average-vector-field integral
+    substeps: int = 1  # integrator steps per control step
+    fp_max_iters: int = 30  # fixed-point iterations without gradient, at most
+    fp_rtol: float = 1e-6  # stop when |dz|_inf <= fp_rtol * (1 + |z|_inf)
+    fp_grad_iters: int = 1  # final iterations with gradient (truncated Neumann series of the implicit gradient)
+    fp_precondition: bool = True  # quasi-Newton step with the kinetic/dissipative part of the Jacobian
+    # decoders
+    decoder_hidden: int = 64
+    # Generic WM transition width; 0 = chosen so that the parameter count matches ELWM's
+    generic_hidden: int = 0
+
+    @property
+    def n(self) -> int:
+        """Size of Q (and of P)."""
+        return 2 * self.q_points
+
+    @property
+    def d_z(self) -> int:
+        return 2 * self.n
+
+    def validate(self) -> "ELWMConfig":
+        if self.history < 1 or self.horizon < 1:
+            raise ArgumentError(f"history and horizon must be >= 1, got {self.history}, {self.horizon}")
+        if self.dt <= 0 or self.substeps < 1:
+            raise ArgumentError(f"dt must be > 0 and substeps >= 1, got {self.dt}, {self.substeps}")
+        if self.quad_nodes < 1 or self.fp_grad_iters < 0 or self.fp_max_iters < 0:
+            raise ArgumentError("quad_nodes >= 1, fp_grad_iters >= 0 and fp_max_iters >= 0 are required")
+        if self.fp_grad_iters + self.fp_max_iters < 1:
+            raise ArgumentError("the fixed-point solve needs at least one iteration")
+        if self.q_points < 1:
+            raise ArgumentError(f"q_points must be >= 1, got {self.q_points}")
+        return self
+
+
+@dataclass
+class TrainConfig:
+    """Objective and optimisation.
+
+    Loss = prediction + ``lambda_sig`` * SIGReg + ``lambda_dec`` * decoder loss
+    (+ ``lambda_energy`` * target energy residual + ``lambda_momentum`` * target momentum residual, both 0 by
+    default: putting them in the loss is the paper's ablation).
+    """
+
+    steps: int = 2500
+    batch_size: int = 48
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    horizon_gamma: float = 1.0  # w_k proportional to gamma^(k-1), normalised to mean 1
+    lambda_sig: float = 0.05
+    sig_slices: int = 256
+    lambda_dec: float = 1.0
+    decoder_to_encoder: bool = True  # decoder-loss gradients reach the rollout and the encoder
+    stop_grad_targets: bool = False  # LeWorldModel style: no stop-gradient on the same-encoder targets
+    lambda_energy: float = 0.0
+    lambda_momentum: float = 0.0
+    eval_every: int = 100
+    val_windows: int = 256  # validation windows evaluated at each evaluation (a fixed subset)
+    select_max_energy_residual: float = 1e-5  # checkpoints above this rollout residual are not selected
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0  # torch intra-op threads; 0 = leave torch's default
+    max_minutes: float = 20.0  # wall-clock guard; training stops (and keeps its best checkpoint) past it
+    progress: bool = True  # tqdm progress bar
+
+    def validate(self) -> "TrainConfig":
+        if self.steps < 1 or self.batch_size < 2:
+            raise ArgumentError(f"steps >= 1 and batch_size >= 2 are required, got {self.steps}, {self.batch_size}")
+        if self.lr <= 0 or self.eval_every < 1 or self.val_windows < 2:
+            raise ArgumentError("lr > 0, eval_every >= 1 and val_windows >= 2 are required")
+        return self
+
+
+def quick_config() -> tuple[ELWMConfig, TrainConfig]:
+    """A configuration that trains in seconds on CPU (tests and smoke runs)."""
+    model = ELWMConfig(
+        conv_channels=(8, 16, 16),
+        frame_features=16,
+        proprio_features=16,
+        encoder_hidden=64,
+        structure_hidden=32,
+        control_hidden=16,
+        decoder_hidden=32,
+        fp_max_iters=20,
+    )
+    train = TrainConfig(
+        steps=60, batch_size=16, warmup_steps=5, eval_every=20, val_windows=64, sig_slices=64, max_minutes=5.0,
+        progress=False,
+    )
+    return model, train
+
+
+def default_config() -> tuple[ELWMConfig, TrainConfig]:
+    """The configuration that trains on 2 CPU cores in at most 20 minutes."""
+    return ELWMConfig(), TrainConfig()
+
+
+def preset(quick: bool) -> tuple[ELWMConfig, TrainConfig]:
+    return quick_config() if quick else default_config()
+
+
+def config_from_dict(cls, data: dict):
+    """Rebuild a config dataclass from :func:`dataclasses.asdict` output, ignoring unknown keys (older or newer
+    checkpoints) and restoring tuples that JSON or pickling turned into lists."""
+    known = {f.name: f for f in fields(cls)}
+    kwargs = {}
+    for k, v in data.items():
+        if k in known:
+            kwargs[k] = tuple(v) if isinstance(v, list) else v
+    return cls(**kwargs)
+
+
+def config_dict(cfg) -> dict:
+    return asdict(cfg)

@@ -1,0 +1,130 @@
+"""Training objective of the world models (paper Eq. 7) plus the supervised decoder loss.
+
+    L = (1/K) sum_k (w_k / d_z) |Zhat_{t+k} - Z+_{t+k}|^2  +  lambda_sig * SIGReg  +  lambda_dec * L_dec
+        [+ lambda_energy * eps_energy + lambda_momentum * eps_momentum]   (ablation, 0 by default)
+
+- ``Z+_{t+k}`` are same-encoder encodings of the histories at ``t + k``; no stop-gradient by default
+  (LeWorldModel), SIGReg prevents the collapse.
+- SIGReg is applied to ``s = [M, Z]`` of the current latents, of the targets and of the rolled-out latents
+  (with the current ``M``), one statistic per time index (samples = the windows of the batch), averaged.
+- ``L_dec``, the decoder loss, is not in the paper (which is silent on how its decoders are fitted). It is the
+  mean of four standardised mean-square errors: twist at ``t .. t+K``, relative pose at ``t+1 .. t+K``
+  (per-horizon standard deviations), body-frame step increments and step progress. With
+  ``TrainConfig.decoder_to_encoder`` (default) its gradients reach the rollout and the encoder, so that the
+  latent is shaped to carry the observable motion the planner consumes; without it the decoders are probes on
+  latents trained by prediction and SIGReg alone.
+- ``eps_energy = mean (H(Z+_{k+1}) - H(Z+_k) - W_k)^2`` and ``eps_momentum`` (its translation-momentum analogue)
+  are the discrete balance residuals of the target trajectory (:meth:`ELWM.balance_residuals`): logged,
+  and in the loss only for the ablation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .decoders import Motion, motion_targets
+from .sigreg import sigreg
+
+
+def horizon_weights(horizon: int, gamma: float, device="cpu") -> torch.Tensor:
+    """``w_k ~ gamma^(k-1)``, ``k = 1 .. K``, normalised to mean 1: ``[K]``."""
+    w = gamma ** torch.arange(horizon, dtype=torch.float32, device=device)
+    return w / w.mean()
+
+
+def prediction_loss(z_hat: torch.Tensor, z_target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """``(1/K) sum_k w_k / d_z |z_hat_k - z_target_k|^2`` averaged over windows; ``z [N, K, d_z]``."""
+    per_step = (z_hat - z_target).square().mean(-1).mean(0)  # [K]
+    return (weights * per_step).mean()
+
+
+def latent_mse(z_hat: torch.Tensor, z_target: torch.Tensor) -> torch.Tensor:
+    """Per window and step ``|z_hat - z_target|^2 / d_z``: ``[N, K]``."""
+    return (z_hat - z_target).square().mean(-1)
+
+
+def decoder_loss(pred: Motion, target: Motion, norm) -> tuple[torch.Tensor, dict]:
+    """Mean of the standardised MSEs of twist, relative pose, increments and progress (see module docstring)."""
+    k = pred.pose.shape[1]
+    parts = {
+        "twist": ((pred.twist - target.twist) / norm.twist_std).square().mean(),
+        "pose": ((pred.pose - target.pose) / norm.pose_std[:k]).square().mean(),
+        "increments": ((pred.increments - target.increments) / norm.inc_std).square().mean(),
+        "progress": ((pred.progress - target.progress) / norm.progress_scale).square().mean(),
+    }
+    return sum(parts.values()) / len(parts), parts
+
+
+def rollout_energy_stats(energy) -> dict:
+    """Summary of an ELWM rollout's :class:`~.models.EnergyLog` (floats).
+
+    ``energy_residual`` is, per window, ``max_k |H1 - H0 - (work - dissipated)|`` over ``max_k max(|H0|, |H1|)``,
+    averaged over windows (``energy_residual_max``: the worst window); ``dissipation_nonneg_fraction`` is the
+    fraction of steps with ``gbar^T R gbar >= 0``; ``momentum_residual`` the mean absolute translation-momentum
+    residual over the mean translation-momentum magnitude (plus one, as momenta may vanish).
+    """
+    res = energy.residual.abs()  # [N, K] float64
+    scale = torch.maximum(energy.H0.abs(), energy.H1.abs()).double().amax(1).clamp_min(1e-30)
+    per_window = res.amax(1) / scale
+    mom_scale = 1.0 + energy.momentum.double().abs().mean()
+    return {
+        "energy_residual": per_window.mean().item(),
+        "energy_residual_max": per_window.max().item(),
+        "energy_residual_abs_max": res.max().item(),
+        "dissipation_nonneg_fraction": (energy.dissipated >= 0).double().mean().item(),
+        "momentum_residual": (energy.momentum_residual.abs().mean() / mom_scale).item(),
+        "fp_converged_fraction": energy.converged.double().mean().item(),
+        "fp_iterations": sum(energy.iterations) / max(1, len(energy.iterations)),
+    }
+
+
+@dataclass
+class ObjectiveOutput:
+    loss: torch.Tensor
+    logs: dict  # floats
+    encoding: object
+    rollout: object
+    motion: Motion
+
+
+def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,
+                 with_residuals: bool = False) -> ObjectiveOutput:
+    """The training loss of ``model`` on ``batch`` and its logged terms.
+
+    ``generator`` draws the SIGReg directions; ``with_residuals`` also computes the target balance residuals
+    (always computed when their weights are non-zero; ELWM only).
+    """
+    K = model.cfg.horizon
+    enc = model.encode_windows(batch)
+    roll = model.rollout(enc.current, model.future_actions(batch))
+    target_z = enc.target_z.detach() if tcfg.stop_grad_targets else enc.target_z
+    w = horizon_weights(K, tcfg.horizon_gamma, batch.actions.device)
+    pred = prediction_loss(roll.z, target_z, w)
+
+    cur = enc.current
+    s_cur = torch.cat([cur.M, cur.z], -1).unsqueeze(0)  # [1, N, D]
+    s_tgt = torch.cat([enc.target_M, enc.target_z], -1).transpose(0, 1)  # [K, N, D]
+    s_roll = torch.cat([cur.M.unsqueeze(1).expand(-1, K, -1), roll.z], -1).transpose(0, 1)
+    sig = sigreg(torch.cat([s_cur, s_tgt, s_roll], 0), slices=tcfg.sig_slices, generator=generator)
+
+    motion = model.decode(cur, roll, detach=not tcfg.decoder_to_encoder)
+    dec, dec_parts = decoder_loss(motion, motion_targets(batch, K), model.norm)
+
+    loss = pred + tcfg.lambda_sig * sig + tcfg.lambda_dec * dec
+    logs = {"pred": pred.item(), "sigreg": sig.item(), "decoder": dec.item()}
+    logs.update({f"dec_{k}": v.item() for k, v in dec_parts.items()})
+
+    wants_res = tcfg.lambda_energy > 0 or tcfg.lambda_momentum > 0
+    if model.kind == "elwm" and (with_residuals or wants_res):
+        z_seq = torch.cat([cur.z.unsqueeze(1), target_z], 1)
+        e_res, m_res, H = model.balance_residuals(z_seq, roll.u, cur.ctx)
+        eps_e, eps_m = e_res.square().mean(), m_res.square().mean()
+        loss = loss + tcfg.lambda_energy * eps_e + tcfg.lambda_momentum * eps_m
+        logs["target_energy_residual"] = (eps_e.sqrt() / H.abs().mean().clamp_min(1e-12)).item()
+        logs["target_momentum_residual"] = eps_m.sqrt().item()
+    if roll.energy is not None:
+        logs.update(rollout_energy_stats(roll.energy))
+    logs["loss"] = loss.item()
+    return ObjectiveOutput(loss=loss, logs=logs, encoding=enc, rollout=roll, motion=motion)

@@ -1,0 +1,198 @@
+"""The port-Hamiltonian structure of ELWM: inertia, stored energy, dissipation, control port, control encoder.
+
+Notation (paper, Sec. "Energy-Structured Latent World Model"): ``Z = [Q, P]`` with ``Q, P`` of size ``n``,
+context ``ctx = [M, mu_r]`` (slow latent and normalised robot meta-information, constant over a rollout).
+
+- Inertia ``G(M, mu_r, c) = L L^T + eps I`` with ``L`` lower-triangular from an MLP, positive diagonal through a
+  softplus; ``c = rho(Q)`` so that ``G`` depends on the configuration and ``H`` is non-separable, as the paper
+  states (switch off with ``inertia_depends_on_q``).
+- Stored energy ``H = 1/2 P^T G^{-1} P + U(rho(Q), M, mu_r)`` with ``U = softplus(MLP) >= 0``: bounded below,
+  so that the energy residual can be measured relative to ``|H|``.
+- ``rho(Q)`` centres the ``q_points`` latent planar points on their centroid: it sees only relative quantities,
+  so ``H``, ``R`` and ``B`` are invariant to a global 2-D translation of ``Q`` and the two conjugate momenta
+  (the sums of the x and y components of ``P`` over the points) are conserved when unforced and undissipated.
+- ``J = [[0, I], [-I, 0]]``; dissipation ``R = [[0, 0], [0, A A^T]]`` and port ``B = [[0], [B_P]]`` act on ``P``
+  only, so that ``dQ/dt = dH/dP = G^{-1} P = V``: the Hamiltonian flow of ``Q`` is the encoder's latent velocity
+  (the paper's remark after Eq. 5). ``A A^T`` is PSD for any ``A``; squaring entries elementwise would not be.
+
+All networks are smooth (tanh) MLPs: the discrete-gradient integrator needs a smooth ``H``. The gradient of
+``H`` is computed in closed form through the MLPs (:meth:`TanhMLP.input_vjp`) rather than with
+``torch.autograd.grad(create_graph=True)``: same numbers, a fraction of the graph, and training differentiates
+through it with ordinary autograd.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+_SOFTPLUS_ONE = math.log(math.e - 1.0)  # softplus(_SOFTPLUS_ONE) = 1: L starts near the identity
+
+
+def centered(q: torch.Tensor, points: int) -> torch.Tensor:
+    """``rho(Q)``: the ``points`` planar points of ``q[..., 2 * points]`` minus their centroid, flattened.
+
+    Centring is an orthogonal projector, hence its own vector-Jacobian product: :func:`centered` also maps a
+    gradient with respect to ``rho`` to the gradient with respect to ``q``.
+    """
+    qp = q.unflatten(-1, (points, 2))
+    return (qp - qp.mean(-2, keepdim=True)).flatten(-2)
+
+
+def translation_momentum(p: torch.Tensor, points: int) -> torch.Tensor:
+    """Momenta conjugate to the global translations of Q: ``[..., 2]`` (sum of the x and y components of P)."""
+    return p.unflatten(-1, (points, 2)).sum(-2)
+
+
+class TanhMLP(nn.Module):
+    """``Linear -> tanh -> ... -> Linear`` with a closed-form input vector-Jacobian product.
+
+    Args:
+        sizes: layer widths, input first, output last.
+    """
+
+    def __init__(self, sizes):
+        super().__init__()
+        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward_cached(x)[0]
+
+    def forward_cached(self, x: torch.Tensor):
+        """Output and the hidden activations that :meth:`input_vjp` needs."""
+        acts = []
+        h = x
+        for lin in self.linears[:-1]:
+            h = torch.tanh(lin(h))
+            acts.append(h)
+        return self.linears[-1](h), acts
+
+    def input_vjp(self, acts, grad_out: torch.Tensor) -> torch.Tensor:
+        """``grad_out^T d(output)/d(input)`` given the activations of :meth:`forward_cached`."""
+        g = grad_out @ self.linears[-1].weight
+        for lin, a in zip(reversed(self.linears[:-1]), reversed(acts)):
+            g = (g * (1.0 - a * a)) @ lin.weight
+        return g
+
+
+class EnergyEval(NamedTuple):
+    """``H`` and its gradient at a batch of states, plus the Cholesky factor of ``G`` there."""
+
+    H: torch.Tensor  # [B]
+    dq: torch.Tensor  # [B, n], dH/dQ (sums to zero over the points: translation invariance)
+    dp: torch.Tensor  # [B, n], dH/dP = G^{-1} P = V
+    chol: torch.Tensor  # [B, n, n], Cholesky factor of G
+
+
+class PortHamiltonian(nn.Module):
+    """Learned ``G``, ``U``, ``R`` and ``B`` of the port-Hamiltonian transition (see the module docstring)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        n, c, hid = cfg.n, cfg.slow_dim + cfg.meta_dim, cfg.structure_hidden
+        self.n, self.points, self.control_dim = n, cfg.q_points, cfg.control_dim
+        self.rank = cfg.dissipation_rank or n
+        self.eps = float(cfg.inertia_eps)
+        self.depends_on_q = bool(cfg.inertia_depends_on_q)
+        self.inertia_net = TanhMLP([(n if self.depends_on_q else 0) + c, hid, hid, n * (n + 1) // 2])
+        self.potential_net = TanhMLP([n + c, hid, hid, 1])
+        self.dissipation_net = TanhMLP([2 * n + c, hid, hid, n * self.rank])
+        self.port_net = TanhMLP([2 * n + c, hid, hid, n * self.control_dim])
+        ti, tj = torch.tril_indices(n, n)
+        self.register_buffer("_ti", ti, persistent=False)
+        self.register_buffer("_tj", tj, persistent=False)
+        self.register_buffer("_diag", ti == tj, persistent=False)
+
+    # -- inertia ---------------------------------------------------------------------------------------------
+    def _inertia_input(self, rho, ctx):
+        return torch.cat([rho, ctx], -1) if self.depends_on_q else ctx
+
+    def _factor(self, raw: torch.Tensor) -> torch.Tensor:
+        """Lower-triangular ``L [B, n, n]`` from the ``n(n+1)/2`` raw outputs; diagonal ``softplus(raw + s)``."""
+        vals = torch.where(self._diag, F.softplus(raw + _SOFTPLUS_ONE), raw)
+        L = raw.new_zeros(*raw.shape[:-1], self.n, self.n)
+        L[..., self._ti, self._tj] = vals
+        return L
+
+    def inertia(self, q: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        """``G = L L^T + eps I``: ``[B, n, n]``, symmetric positive definite."""
+        L = self._factor(self.inertia_net(self._inertia_input(centered(q, self.points), ctx)))
+        return L @ L.mT + self.eps * torch.eye(self.n, dtype=q.dtype, device=q.device)
+
+    def momentum(self, q: torch.Tensor, v: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        """``P = G V`` (Eq. 2)."""
+        return (self.inertia(q, ctx) @ v.unsqueeze(-1)).squeeze(-1)
+
+    # -- stored energy ---------------------------------------------------------------------------------------
+    def energy(self, q: torch.Tensor, p: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        """``H(Q, P; M, mu_r)`` [B] (Eq. 3)."""
+        return self._energy(q, p, ctx, with_grad=False).H
+
+    def potential(self, q: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        """``U(rho(Q), M, mu_r) >= 0`` [B]."""
+        raw = self.potential_net(torch.cat([centered(q, self.points), ctx], -1))
+        return F.softplus(raw)[..., 0]
+
+    def energy_and_grad(self, q: torch.Tensor, p: torch.Tensor, ctx: torch.Tensor) -> EnergyEval:
+        """``H`` and its exact gradient, in closed form (differentiable by autograd)."""
+        return self._energy(q, p, ctx, with_grad=True)
+
+    def _energy(self, q, p, ctx, with_grad: bool) -> EnergyEval:
+        rho = centered(q, self.points)
+        # kinetic 1/2 p^T G^{-1} p
+        raw_l, acts_l = self.inertia_net.forward_cached(self._inertia_input(rho, ctx))
+        L = self._factor(raw_l)
+        chol = torch.linalg.cholesky(L @ L.mT + self.eps * torch.eye(self.n, dtype=q.dtype, device=q.device))
+        v = torch.cholesky_solve(p.unsqueeze(-1), chol).squeeze(-1)
+        kinetic = 0.5 * (p * v).sum(-1)
+        # potential
+        x_u = torch.cat([rho, ctx], -1)
+        raw_u, acts_u = self.potential_net.forward_cached(x_u)
+        H = kinetic + F.softplus(raw_u)[..., 0]
+        if not with_grad:
+            return EnergyEval(H, None, v, chol)
+        g_rho = self.potential_net.input_vjp(acts_u, torch.sigmoid(raw_u))[..., : self.n]
+        if self.depends_on_q:
+            # dK/dL_ij = -v_i (L^T v)_j on the lower triangle (from dG = dL L^T + L dL^T)
+            w = (L * v.unsqueeze(-1)).sum(-2)
+            d_l = -(v.unsqueeze(-1) * w.unsqueeze(-2))[..., self._ti, self._tj]
+            d_raw = torch.where(self._diag, d_l * torch.sigmoid(raw_l + _SOFTPLUS_ONE), d_l)
+            g_rho = g_rho + self.inertia_net.input_vjp(acts_l, d_raw)[..., : self.n]
+        return EnergyEval(H, centered(g_rho, self.points), v, chol)
+
+    # -- dissipation and control port ----------------------------------------------------------------------
+    def dissipation_port(self, q: torch.Tensor, p: torch.Tensor, ctx: torch.Tensor):
+        """``A [B, n, r]`` with ``R_P = A A^T`` and the port ``B_P [B, n, m]`` at the state ``(q, p)``."""
+        x = torch.cat([centered(q, self.points), p, ctx], -1)
+        A = self.dissipation_net(x).unflatten(-1, (self.n, self.rank))
+        Bp = self.port_net(x).unflatten(-1, (self.n, self.control_dim))
+        return A, Bp
+
+    def dissipation(self, q, p, ctx) -> torch.Tensor:
+        """The full ``R(Z) [B, 2n, 2n]`` (zero outside the P block); for inspection and tests."""
+        A, _ = self.dissipation_port(q, p, ctx)
+        R = q.new_zeros(q.shape[0], 2 * self.n, 2 * self.n)
+        R[:, self.n :, self.n :] = A @ A.mT
+        return R
+
+
+class ControlEncoder(nn.Module):
+    """``u = E_u(a, o, mu_r)``: latent control input from the command, the latest observation and the meta-info.
+
+    ``o`` is the proprioceptive vector at the current time ``t`` (future observations are not available when
+    planning), held over the rollout. All inputs are normalised by the caller.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.net = TanhMLP([cfg.action_dim + cfg.proprio_dim + cfg.meta_dim, cfg.control_hidden, cfg.control_dim])
+
+    def forward(self, actions: torch.Tensor, obs: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
+        """actions ``[N, K, a]``, obs ``[N, o]``, meta ``[N, mu]`` -> ``u [N, K, m]``."""
+        k = actions.shape[1]
+        ctx = torch.cat([obs, meta], -1).unsqueeze(1).expand(-1, k, -1)
+        return self.net(torch.cat([actions, ctx], -1))
