@@ -155,14 +155,15 @@ def rasterize(obstacles: Footprints, terrain: Footprints, unknown: Footprints, m
     a cell still block), unknown when no terrain patch covers its centre or an unknown region does, else free.
     Terrain patches paint in order: the last patch covering a cell centre gives its ground coefficients.
     """
-    import warp as wp
-
     from kernels import raster
 
+    from ..runtime import init_warp
+
+    wp = init_warp()
     groups = [g for g in (obstacles, terrain, unknown) if len(g)]
     lo = np.min([g.bounds()[0] for g in groups], axis=0)
     hi = np.max([g.bounds()[1] for g in groups], axis=0)
-    origin = np.floor(lo / resolution + 1e-6) * resolution
+    origin = np.round(lo, 6)  # the grid starts at the scenes' lower-left corner (a map's origin, for imports)
     nx, ny = (int(v) for v in np.maximum(1, np.ceil((hi - origin) / resolution - 1e-6)))
     o = wp.vec2(float(origin[0]), float(origin[1]))
     far = float(np.hypot(nx, ny) * resolution + 1.0)
@@ -187,7 +188,8 @@ def rasterize(obstacles: Footprints, terrain: Footprints, unknown: Footprints, m
     occupancy[label < 0] = UNKNOWN
     if len(unknown):
         occupancy[sdf_of(unknown) <= 0.0] = UNKNOWN
-    occupancy[sdf < 0.5 * resolution] = OBSTACLE
+    # a footprint merely touching the cell's edge (to float round-off) does not occupy it
+    occupancy[sdf < (0.5 - 1e-3) * resolution] = OBSTACLE
     return SceneGrid(
         origin=(float(origin[0]), float(origin[1])), resolution=float(resolution), occupancy=occupancy,
         sdf=sdf.astype(np.float32), friction=mu.numpy(), rolling_resistance=crr.numpy(),

@@ -32,7 +32,6 @@ class RobotSpec:
             torque-speed curve of a DC motor: available torque ``max_wheel_torque * (1 - |r w| / no_load)``).
         motor_time_constant: time constant of the wheel-speed servo for the unloaded robot on good ground [s];
             the servo gain is set from it, so a payload makes the response slower.
-        wheel_inertia: rotational inertia of each drive wheel with its reflected motor and gearbox [kg m^2].
         actuation_delay: dead time between a command and its effect on the wheel targets [s].
     """
 
@@ -48,12 +47,11 @@ class RobotSpec:
     max_wheel_torque: float = 3.0
     motor_no_load_speed: float = 1.5
     motor_time_constant: float = 0.15
-    wheel_inertia: float = 0.01
     actuation_delay: float = 0.05
 
     #: Fields that must be strictly positive (the rest must be >= 0).
     POSITIVE = ("mass", "wheel_base", "wheel_radius", "footprint_radius", "max_speed", "max_yaw_rate", "max_accel",
-                "max_wheel_torque", "motor_no_load_speed", "motor_time_constant", "wheel_inertia")
+                "max_wheel_torque", "motor_no_load_speed", "motor_time_constant")
 
     def __post_init__(self):
         for f in fields(self):
@@ -71,14 +69,14 @@ class RobotSpec:
 
     @property
     def servo_gain(self) -> float:
-        """Wheel-speed servo gain [N m s/rad] giving ``motor_time_constant`` for the unloaded robot."""
-        return (self.wheel_inertia + 0.5 * self.mass * self.wheel_radius**2) / self.motor_time_constant
+        """Wheel-speed servo gain [N m s/rad] giving ``motor_time_constant`` for the unloaded robot (the wheels are
+        massless, so each servo drives half the body mass through its wheel)."""
+        return 0.5 * self.mass * self.wheel_radius**2 / self.motor_time_constant
 
     @property
     def traction_limited_accel(self) -> float:
         """Largest forward acceleration the two motors can give the loaded robot on perfect ground [m/s^2]."""
-        effective_mass = self.total_mass + 2.0 * self.wheel_inertia / self.wheel_radius**2
-        return min(self.max_accel, 2.0 * self.max_wheel_torque / (self.wheel_radius * effective_mass))
+        return min(self.max_accel, 2.0 * self.max_wheel_torque / (self.wheel_radius * self.total_mass))
 
     def with_(self, **changes) -> "RobotSpec":
         """Copy with some fields changed (validated)."""

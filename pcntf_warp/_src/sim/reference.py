@@ -13,6 +13,8 @@ import numpy as np
 from .rollout import PARAM_FIELDS, STATE_DIM, SimConfig
 
 _P = {name: i for i, name in enumerate(PARAM_FIELDS)}
+NEWTON_ITERATIONS = 8
+MIN_FRICTION_FORCE = 1e-3
 
 
 class _Ops:
@@ -31,14 +33,11 @@ class _Ops:
     def stack(self, xs, axis):
         return self.xp.stack(xs, dim=axis) if self.torch else np.stack(xs, axis=axis)
 
-    def floor_int(self, x):
-        return self.xp.floor(x).long() if self.torch else np.floor(x).astype(np.int64)
+    def index(self, x):
+        return x.long() if self.torch else x.astype(np.int64)
 
-    def minimum(self, a, b):
-        return self.xp.minimum(a, b)
-
-    def maximum(self, a, b):
-        return self.xp.maximum(a, b)
+    def zeros_like(self, x):
+        return self.xp.zeros_like(x)
 
 
 def smooth_clamp(o: _Ops, x, limit, sharpness):
@@ -50,14 +49,69 @@ def smooth_clamp(o: _Ops, x, limit, sharpness):
     return o.xp.sign(x) * y
 
 
-def smooth_clamp_slope(o: _Ops, x, limit, sharpness):
+def smooth_clamp_grad(o: _Ops, x, limit, sharpness):
     d = limit / sharpness
     a = abs(x)
-    return o.where(a >= limit + d, 0.0 * a, o.where(a > limit - d, 1.0 - (a - (limit - d)) / (2.0 * d), 1.0 + 0.0 * a))
+    e = a - (limit - d)
+    band = (a > limit - d) & (a < limit + d)
+    sat = a >= limit + d
+    dx = o.where(sat, 0.0 * a, o.where(band, 1.0 - e / (2.0 * d), 1.0 + 0.0 * a))
+    dlim = o.where(sat, 1.0 + 0.0 * a, o.where(band, o.xp.sign(x) * (e * (1.0 - 1.0 / sharpness) / (2.0 * d)
+                                                                       + e * e / (4.0 * d * limit)), 0.0 * a))
+    return dx, dlim
 
 
 def smooth_positive(o: _Ops, z, d):
-    return o.where(z <= -d, 0.0 * z, o.where(z < d, (z + d) * (z + d) / (4.0 * d), z))
+    y = o.where(z <= -d, 0.0 * z, o.where(z < d, (z + d) * (z + d) / (4.0 * d), z))
+    slope = o.where(z <= -d, 0.0 * z, o.where(z < d, (z + d) / (2.0 * d), 1.0 + 0.0 * z))
+    return y, slope
+
+
+def motor_torque(o: _Ops, w, w_ref, r, gain, stall, no_load, sharpness):
+    raw = gain * (w_ref - w)
+    driving = raw * w > 0
+    y, slope = smooth_positive(o, 1.0 - abs(r * w) / no_load, 1.0 / sharpness)
+    limit = o.where(driving, stall * (y + 1e-3), stall + 0.0 * w)
+    dlimit_dw = o.where(driving, -stall * slope * r * o.xp.sign(w) / no_load, 0.0 * w)
+    dx, dlim = smooth_clamp_grad(o, raw, limit, sharpness)
+    return smooth_clamp(o, raw, limit, sharpness), -gain * dx + dlim * dlimit_dw
+
+
+def rolling_torque(o: _Ops, w, r, c, v_roll):
+    u = r * w
+    rho = o.xp.sqrt(u * u + v_roll * v_roll)
+    return -c * r * u / rho, -c * r * r * v_roll * v_roll / rho**3
+
+
+def wheel_balance(o: _Ops, u_x, u_y, w_ref, w_guess, r, gain, stall, no_load, c_roll, fmax, v_slip, v_roll, sharp):
+    """Quasi-static wheel (see ``kernels.rollout.wheel_balance``): ``(f_x, f_y, w, tau_roll, k_x, k_y)``."""
+    xp = o.xp
+    big_f = o.where(fmax > MIN_FRICTION_FORCE, fmax, MIN_FRICTION_FORCE + 0.0 * fmax)
+    big_s = xp.sqrt(u_y * u_y + v_slip * v_slip)
+    s0 = r * w_guess - u_x
+    f = big_f * s0 / xp.sqrt(s0 * s0 + big_s * big_s)
+    lo, hi = -big_f, big_f
+    for _ in range(NEWTON_ITERATIONS):
+        den = xp.sqrt(big_f * big_f - f * f)
+        w = (u_x + big_s * f / den) / r
+        tm, dtm = motor_torque(o, w, w_ref, r, gain, stall, no_load, sharp)
+        tr, dtr = rolling_torque(o, w, r, c_roll, v_roll)
+        chi = r * f - tm - tr
+        dchi = r - (dtm + dtr) * big_s * big_f * big_f / (den**3 * r)
+        hi = o.where(chi > 0, f, hi)
+        lo = o.where(chi > 0, lo, f)
+        step = f - chi / dchi
+        f = o.where((step < lo) | (step > hi), 0.5 * (lo + hi), step)
+    den = xp.sqrt(big_f * big_f - f * f)
+    s_x = big_s * f / den
+    w = (u_x + s_x) / r
+    _, dtm = motor_torque(o, w, w_ref, r, gain, stall, no_load, sharp)
+    tr, dtr = rolling_torque(o, w, r, c_roll, v_roll)
+    g = -(dtm + dtr)
+    rho = xp.sqrt(s_x * s_x + big_s * big_s)
+    k_x = g / (r * r + g * big_s * big_f * big_f / den**3)
+    k_y = big_f * (rho * rho - u_y * u_y) / rho**3
+    return f, -big_f * u_y / rho, w, tr, k_x, k_y
 
 
 def ground_sample(o: _Ops, grid_fields, origin, res, p_x, p_y):
@@ -65,10 +119,10 @@ def ground_sample(o: _Ops, grid_fields, origin, res, p_x, p_y):
     ny, nx = grid_fields.shape[:2]
     fx = o.clip((p_x - origin[0]) / res - 0.5, 0.0, float(nx - 1))
     fy = o.clip((p_y - origin[1]) / res - 0.5, 0.0, float(ny - 1))
-    x0 = o.minimum(o.floor_int(fx), max(nx - 2, 0) + 0 * o.floor_int(fx))
-    y0 = o.minimum(o.floor_int(fy), max(ny - 2, 0) + 0 * o.floor_int(fy))
-    x1 = o.minimum(x0 + 1, nx - 1 + 0 * x0)
-    y1 = o.minimum(y0 + 1, ny - 1 + 0 * y0)
+    x0 = o.index(o.clip(o.xp.floor(fx), 0, max(nx - 2, 0)))
+    y0 = o.index(o.clip(o.xp.floor(fy), 0, max(ny - 2, 0)))
+    x1 = o.index(o.clip(x0 + 1, 0, nx - 1))
+    y1 = o.index(o.clip(y0 + 1, 0, ny - 1))
     tx, ty = (fx - x0)[:, None], (fy - y0)[:, None]
     f00, f10, f01, f11 = grid_fields[y0, x0], grid_fields[y0, x1], grid_fields[y1, x0], grid_fields[y1, x1]
     value = (f00 * (1 - tx) + f10 * tx) * (1 - ty) + (f01 * (1 - tx) + f11 * tx) * ty
@@ -88,88 +142,56 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
     o = _Ops(xp)
     col = {name: params[:, i] for name, i in _P.items()}
     m, inertia, base, r = col["mass"], col["yaw_inertia"], col["wheel_base"], col["wheel_radius"]
-    j_w, gain, stall, no_load = col["wheel_inertia"], col["servo_gain"], col["max_wheel_torque"], col["motor_no_load_speed"]
-    sharp, dt, steps = config.clamp_sharpness, config.dt, commands.shape[1]
-    h = config.h
+    gain, stall, no_load = col["servo_gain"], col["max_wheel_torque"], col["motor_no_load_speed"]
+    sharp, dt, steps, h = config.clamp_sharpness, config.dt, commands.shape[1], config.h
     max_dref = col["max_accel"] * h / r
     normal = 0.5 * m * config.gravity
-    v_slip, v_roll = config.slip_velocity, config.rolling_velocity
-    half_b = 0.5 * base
+    hb = 0.5 * base
+    rows = xp.arange(commands.shape[0])
 
     state = [state0[:, k] for k in range(STATE_DIM)]
     states, energies, contacts = [o.stack(state, 1)], [], []
     for j in range(steps * config.substeps):
         x, y, psi, vx, vy, om, wl, wr, ref_l, ref_r = state
         ci = xp.floor((j * h - col["actuation_delay"]) / dt + 1e-4)
-        ci_idx = o.clip(ci, 0, steps - 1)
-        ci_idx = ci_idx.long() if o.torch else ci_idx.astype(np.int64)
-        rows = xp.arange(commands.shape[0])
-        active = (ci >= 0)[:, None]
-        cmd = o.where(active, commands[rows, ci_idx], prev_command)
+        cmd = o.where((ci >= 0)[:, None], commands[rows, o.index(o.clip(ci, 0, steps - 1))], prev_command)
         v_c = smooth_clamp(o, cmd[:, 0], col["max_speed"], sharp)
         w_c = smooth_clamp(o, cmd[:, 1], col["max_yaw_rate"], sharp)
-        ref_l1 = ref_l + smooth_clamp(o, (v_c - half_b * w_c) / r - ref_l, max_dref, sharp)
-        ref_r1 = ref_r + smooth_clamp(o, (v_c + half_b * w_c) / r - ref_r, max_dref, sharp)
+        ref_l1 = ref_l + smooth_clamp(o, (v_c - hb * w_c) / r - ref_l, max_dref, sharp)
+        ref_r1 = ref_r + smooth_clamp(o, (v_c + hb * w_c) / r - ref_r, max_dref, sharp)
 
         g, _, _ = ground_sample(o, grid_fields, origin, res, x, y)
-        fmax = o.maximum(g[:, 1], 0.0 * g[:, 1]) * col["friction_scale"] * normal
-        c_roll = o.maximum(g[:, 2], 0.0 * g[:, 2]) * col["rolling_scale"] * normal
+        fmax = xp.maximum(g[:, 1], 0.0 * g[:, 1]) * col["friction_scale"] * normal
+        c_roll = xp.maximum(g[:, 2], 0.0 * g[:, 2]) * col["rolling_scale"] * normal
         c, s = xp.cos(psi), xp.sin(psi)
-        u_long, u_lat = c * vx + s * vy, -s * vx + c * vy
+        q = [c * vx + s * vy, -s * vx + c * vy, om]
+        wheels = []
+        for sign, w_prev, ref in ((-1.0, wl, ref_l1), (1.0, wr, ref_r1)):
+            arm = sign * hb  # rolling speed of this wheel: u_long + arm * omega
+            fx, fy, w, tr, kx, ky = wheel_balance(o, q[0] + arm * q[2], q[1], ref, w_prev, r, gain, stall, no_load,
+                                                  c_roll, fmax, config.slip_velocity, config.rolling_velocity, sharp)
+            wheels.append(dict(arm=arm, fx=fx, fy=fy, w=w, tr=tr, kx=kx, ky=ky))
+        # (M + h sum A^T diag(k) A) dq = h sum A^T f, in closed form
+        k00 = m + h * sum(wd["kx"] for wd in wheels)
+        k11 = m + h * sum(wd["ky"] for wd in wheels)
+        k02 = h * sum(wd["arm"] * wd["kx"] for wd in wheels)
+        k22 = inertia + h * sum(wd["arm"] ** 2 * wd["kx"] for wd in wheels)
+        rhs0 = h * sum(wd["fx"] for wd in wheels)
+        rhs1 = h * sum(wd["fy"] for wd in wheels)
+        rhs2 = h * sum(wd["arm"] * wd["fx"] for wd in wheels)
+        det = k00 * k22 - k02 * k02
+        dq = [(k22 * rhs0 - k02 * rhs2) / det, rhs1 / k11, (k00 * rhs2 - k02 * rhs0) / det]
 
-        def wheel(w_i, ref_i, sign):
-            # sign = -1 for the left wheel (+b/2), +1 for the right wheel (-b/2): u_wheel = u_long + sign b/2 omega
-            sx, sy = r * w_i - (u_long + sign * half_b * om), -u_lat
-            rho = xp.sqrt(sx * sx + sy * sy + v_slip * v_slip)
-            fx, fy = fmax * sx / rho, fmax * sy / rho
-            k = fmax / rho
-            dxx, dxy, dyy = k * (1 - sx * sx / rho**2), -k * sx * sy / rho**2, k * (1 - sy * sy / rho**2)
-            raw = gain * (ref_i - w_i)
-            limit = o.where(raw * w_i > 0, stall * (smooth_positive(o, 1.0 - abs(r * w_i) / no_load, 1.0 / sharp) + 1e-3),
-                            stall + 0.0 * raw)
-            tm, dtm = smooth_clamp(o, raw, limit, sharp), -gain * smooth_clamp_slope(o, raw, limit, sharp)
-            u = r * w_i
-            rr = xp.sqrt(u * u + v_roll * v_roll)
-            tr, dtr = -c_roll * r * u / rr, -c_roll * r * r * v_roll * v_roll / rr**3
-            return dict(sign=sign, fx=fx, fy=fy, dxx=dxx, dxy=dxy, dyy=dyy, tm=tm, dtm=dtm, tr=tr, dtr=dtr,
-                        gen=tm + tr - r * fx)
-
-        wheels = [wheel(wl, ref_l1, -1.0), wheel(wr, ref_r1, 1.0)]
-        # body generalised force, stiffness K_bb = M + h sum A^T D A, coupling c_i = -h r A^T D e_x
-        gb = [sum(wd["fx"] for wd in wheels), sum(wd["fy"] for wd in wheels),
-              sum(wd["sign"] * half_b * wd["fx"] for wd in wheels)]
-        kbb = [[m + 0.0 * m, 0.0 * m, 0.0 * m], [0.0 * m, m + 0.0 * m, 0.0 * m], [0.0 * m, 0.0 * m, inertia + 0.0 * m]]
-        cs, a_diag = [], []
-        for wd in wheels:
-            a0 = [1.0 + 0.0 * m, 0.0 * m, wd["sign"] * half_b]  # row x of A (row y is (0, 1, 0))
-            dmat = [[wd["dxx"], wd["dxy"]], [wd["dxy"], wd["dyy"]]]
-            arows = [a0, [0.0 * m, 1.0 + 0.0 * m, 0.0 * m]]
-            for p in range(3):
-                for q in range(3):
-                    kbb[p][q] = kbb[p][q] + h * sum(arows[i][p] * dmat[i][k] * arows[k][q]
-                                                    for i in range(2) for k in range(2))
-            cs.append([-h * r * (arows[0][p] * dmat[0][0] + arows[1][p] * dmat[1][0]) for p in range(3)])
-            a_diag.append(j_w + h * (r * r * wd["dxx"] - wd["dtm"] - wd["dtr"]))
-        schur = [[kbb[p][q] - sum(cs[i][p] * cs[i][q] / a_diag[i] for i in range(2)) for q in range(3)]
-                 for p in range(3)]
-        rhs = [gb[p] * h - sum(cs[i][p] * h * wheels[i]["gen"] / a_diag[i] for i in range(2)) for p in range(3)]
-        dq = _solve3(schur, rhs)
-        dws = [(h * wheels[i]["gen"] - sum(cs[i][p] * dq[p] for p in range(3))) / a_diag[i] for i in range(2)]
-
-        q0 = [u_long, u_lat, om]
         work = slip = rolling = 0.0
-        for wd, w_i, dw in zip(wheels, (wl, wr), dws):
-            du_x = dq[0] + wd["sign"] * half_b * dq[2]
-            ds_x, ds_y = r * dw - du_x, -dq[1]
-            fux = wd["fx"] + wd["dxx"] * ds_x + wd["dxy"] * ds_y
-            fuy = wd["fy"] + wd["dxy"] * ds_x + wd["dyy"] * ds_y
-            wm = w_i + 0.5 * dw
-            um_x = (q0[0] + 0.5 * dq[0]) + wd["sign"] * half_b * (q0[2] + 0.5 * dq[2])
-            um_y = q0[1] + 0.5 * dq[1]
-            work = work + h * (wd["tm"] + wd["dtm"] * dw) * wm
-            slip = slip + h * (fux * (r * wm - um_x) + fuy * (-um_y))
-            rolling = rolling - h * (wd["tr"] + wd["dtr"] * dw) * wm
-        q1 = [q0[p] + dq[p] for p in range(3)]
+        for wd in wheels:
+            fux = wd["fx"] - wd["kx"] * (dq[0] + wd["arm"] * dq[2])
+            fuy = wd["fy"] - wd["ky"] * dq[1]
+            umx = q[0] + 0.5 * dq[0] + wd["arm"] * (q[2] + 0.5 * dq[2])
+            umy = q[1] + 0.5 * dq[1]
+            rolling = rolling - h * wd["tr"] * wd["w"]
+            work = work + h * (r * fux - wd["tr"]) * wd["w"]
+            slip = slip + h * (fux * (r * wd["w"] - umx) - fuy * umy)
+        q1 = [q[p] + dq[p] for p in range(3)]
         vx1, vy1, om1 = c * q1[0] - s * q1[1], s * q1[0] + c * q1[1], q1[2]
         x1, y1, psi1 = x + h * vx1, y + h * vy1, psi + h * om1
 
@@ -186,22 +208,8 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
         vy1 = o.where(inward, vy1 - vn * ny_, vy1)
         lost = o.where(inward, 0.5 * m * vn * vn, 0.0 * vn)
 
-        state = [x1, y1, psi1, vx1, vy1, om1, wl + dws[0], wr + dws[1], ref_l1, ref_r1]
+        state = [x1, y1, psi1, vx1, vy1, om1, wheels[0]["w"], wheels[1]["w"], ref_l1, ref_r1]
         states.append(o.stack(state, 1))
         energies.append(o.stack([work, slip, rolling, lost], 1))
         contacts.append(hit * 1.0)
     return o.stack(states, 1), o.stack(energies, 1), o.stack(contacts, 1)
-
-
-def _solve3(a, b):
-    """Solve the batched 3x3 system ``a x = b`` (nested lists of arrays) by the adjugate."""
-    c00 = a[1][1] * a[2][2] - a[1][2] * a[2][1]
-    c01 = a[1][2] * a[2][0] - a[1][0] * a[2][2]
-    c02 = a[1][0] * a[2][1] - a[1][1] * a[2][0]
-    det = a[0][0] * c00 + a[0][1] * c01 + a[0][2] * c02
-    inv = [
-        [c00, a[0][2] * a[2][1] - a[0][1] * a[2][2], a[0][1] * a[1][2] - a[0][2] * a[1][1]],
-        [c01, a[0][0] * a[2][2] - a[0][2] * a[2][0], a[0][2] * a[1][0] - a[0][0] * a[1][2]],
-        [c02, a[0][1] * a[2][0] - a[0][0] * a[2][1], a[0][0] * a[1][1] - a[0][1] * a[1][0]],
-    ]
-    return [sum(inv[p][q] * b[q] for q in range(3)) / det for p in range(3)]

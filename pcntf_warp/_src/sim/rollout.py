@@ -25,8 +25,7 @@ from ..scenes.robot import GRAVITY, RobotSpec
 
 STATE_FIELDS = ("x", "y", "psi", "vx", "vy", "omega", "w_left", "w_right", "ref_left", "ref_right")
 PARAM_FIELDS = ("mass", "yaw_inertia", "wheel_base", "wheel_radius", "footprint_radius", "max_speed", "max_yaw_rate",
-                "max_accel", "max_wheel_torque", "motor_no_load_speed", "servo_gain", "wheel_inertia",
-                "actuation_delay", "friction_scale", "rolling_scale")
+                "max_accel", "max_wheel_torque", "motor_no_load_speed", "servo_gain", "actuation_delay", "friction_scale", "rolling_scale")
 #: Parameter columns that may be zero; all others must be strictly positive.
 NONNEGATIVE_PARAMS = ("actuation_delay", "friction_scale", "rolling_scale")
 ENERGY_FIELDS = ("actuator_work", "slip_dissipation", "rolling_dissipation", "contact_dissipation")
@@ -114,7 +113,7 @@ def robot_params(robot: RobotSpec, payload_mass=None, friction_scale=1.0, rollin
     delay = robot.actuation_delay if actuation_delay is None else actuation_delay
     row = [mass, inertia, robot.wheel_base, robot.wheel_radius, robot.footprint_radius, robot.max_speed,
            robot.max_yaw_rate, robot.max_accel, robot.max_wheel_torque, robot.motor_no_load_speed, robot.servo_gain,
-           robot.wheel_inertia, delay, friction_scale, rolling_scale]
+           delay, friction_scale, rolling_scale]
     if xp is np:
         return np.array([float(v) for v in row], dtype=np.float32)
     ref = next((v for v in row if hasattr(v, "dtype")), None)
@@ -177,11 +176,10 @@ class Rollout:
         return (c > 0) * 1.0
 
     def kinetic_energy(self):
-        """``[B, T*S+1]`` kinetic energy [J] of body and wheels after every substep."""
+        """``[B, T*S+1]`` kinetic energy [J] of the body after every substep (the wheels are massless)."""
         s, p = self.substates, self.params
-        mass, inertia, j_w = (p[:, PARAM_FIELDS.index(n)][:, None] for n in ("mass", "yaw_inertia", "wheel_inertia"))
-        return 0.5 * (mass * (s[..., 3] ** 2 + s[..., 4] ** 2) + inertia * s[..., 5] ** 2
-                      + j_w * (s[..., 6] ** 2 + s[..., 7] ** 2))
+        mass, inertia = (p[:, PARAM_FIELDS.index(n)][:, None] for n in ("mass", "yaw_inertia"))
+        return 0.5 * (mass * (s[..., 3] ** 2 + s[..., 4] ** 2) + inertia * s[..., 5] ** 2)
 
     def energy_residual(self):
         """``[B, T*S]`` kinetic-energy change minus (work - dissipation) per substep [J]: zero to round-off."""
@@ -244,37 +242,136 @@ def _max_step_check(config: SimConfig, params: np.ndarray) -> None:
                             f"radius {params[:, 4].min():.3f} m; raise SimConfig.substeps")
 
 
+class RolloutEngine:
+    """Preallocated buffers and launches for repeated rollouts of one batch shape (a planner's inner loop).
+
+    ``set_inputs`` copies inputs into the device buffers, ``forward`` launches the rollout kernel, ``backward``
+    the adjoint kernel with the given output gradients; results are read from ``states``, ``energy`` and
+    ``contact`` (NumPy views on CPU, so copy them if they must outlive the next call). With ``capture=True`` on a
+    single thread, the launches are recorded once in a Warp graph and replayed, which removes the per-launch
+    Python overhead.
+    """
+
+    def __init__(self, worlds: WorldStack, batch: int, steps: int, config: SimConfig = SimConfig(),
+                 threads: int | None = None, requires_grad: bool = False, capture: bool = False):
+        wp = init_warp()
+        from kernels import rollout as k
+
+        if batch < 1 or steps < 1:
+            raise ArgumentError(f"RolloutEngine needs batch >= 1 and steps >= 1, got {batch}, {steps}")
+        self.worlds, self.batch, self.steps, self.config, self.threads = worlds, batch, steps, config, threads
+        dev = worlds.device
+        n = steps * config.substeps
+        self._in = dict(world=wp.zeros(batch, dtype=int, device=dev),
+                        params=wp.zeros((batch, PARAM_DIM), dtype=float, device=dev),
+                        commands=wp.zeros((batch, steps), dtype=wp.vec2, device=dev),
+                        prev_command=wp.zeros(batch, dtype=wp.vec2, device=dev),
+                        state0=wp.zeros((batch, STATE_DIM), dtype=float, device=dev))
+        self._out = (wp.zeros((batch, n + 1, STATE_DIM), dtype=float, device=dev),
+                     wp.zeros((batch, n, 4), dtype=float, device=dev), wp.zeros((batch, n), dtype=float, device=dev))
+        self._adj = None
+        if requires_grad:
+            self._adj_in = {name: wp.zeros_like(a) for name, a in self._in.items() if name != "world"}
+            self._adj_out = tuple(wp.zeros_like(a) for a in self._out)
+            self._adj = [k.SimSettings(), None, None, None, None, None, None, None, self._adj_in["params"],
+                         self._adj_in["commands"], self._adj_in["prev_command"], self._adj_in["state0"], 0,
+                         *self._adj_out]
+        wp.load_module(k, device=dev)
+        self._graphs = {}
+        self._capture = capture and (threads == 1 or not dev.startswith("cpu"))
+
+    def set_inputs(self, world=None, params=None, commands=None, prev_command=None, state0=None) -> None:
+        """Copy the given inputs (NumPy, broadcast to the batch) into the device buffers; others keep their value."""
+        shapes = {"world": (self.batch,), "params": (self.batch, PARAM_DIM), "commands": (self.batch, self.steps, 2),
+                  "prev_command": (self.batch, 2), "state0": (self.batch, STATE_DIM)}
+        given = dict(world=world, params=params, commands=commands, prev_command=prev_command, state0=state0)
+        for name, value in given.items():
+            if value is None:
+                continue
+            arr = np.asarray(value, dtype=np.int32 if name == "world" else np.float32)
+            try:
+                arr = np.broadcast_to(arr, shapes[name])
+            except ValueError:
+                raise ArgumentError(f"{name} must broadcast to shape {list(shapes[name])}, got {list(arr.shape)}") from None
+            self._in[name].assign(np.ascontiguousarray(arr).reshape(self._in[name].shape + (() if name in (
+                "world", "params", "state0") else (2,))))
+        _check_inputs(self.worlds, self._in["world"].numpy(), self._in["params"].numpy(),
+                      self._in["commands"].numpy(), self._in["prev_command"].numpy(), self._in["state0"].numpy())
+        _max_step_check(self.config, self._in["params"].numpy())
+
+    @property
+    def inputs(self) -> dict:
+        """Writable NumPy views of the CPU input buffers, for hot loops that refill commands without validation."""
+        if not self.worlds.device.startswith("cpu"):
+            raise ArgumentError("RolloutEngine.inputs views exist on CPU only; use set_inputs on CUDA")
+        return {name: a.numpy() for name, a in self._in.items()}
+
+    def _args(self):
+        i = self._in
+        return i["world"], i["params"], i["commands"], i["prev_command"], i["state0"]
+
+    def _run(self, kind: str) -> None:
+        wp = init_warp()
+        adj = None if kind == "forward" else self._adj
+        if not self._capture:
+            _launch(self.worlds, self.config, *self._args(), out=self._out, adj=adj, threads=self.threads)
+            return
+        graph = self._graphs.get(kind)
+        if graph is None:
+            with wp.ScopedCapture(device=self.worlds.device) as cap:
+                _launch(self.worlds, self.config, *self._args(), out=self._out, adj=adj, threads=1)
+            graph = self._graphs[kind] = cap.graph
+        wp.capture_launch(graph)
+
+    def forward(self) -> None:
+        """Run the rollouts on the current inputs."""
+        self._run("forward")
+
+    def backward(self, grad_states=None, grad_energy=None):
+        """Back-propagate output gradients (``[B, T*S+1, 10]`` and ``[B, T*S, 4]``, zeros if ``None``) through the
+        last forward; return ``(d params, d commands, d prev_command, d state0)`` as NumPy arrays."""
+        if self._adj is None:
+            raise ArgumentError("this RolloutEngine was built with requires_grad=False")
+        for a in self._adj_in.values():
+            a.zero_()
+        for a, g in zip(self._adj_out[:2], (grad_states, grad_energy)):
+            if g is None:
+                a.zero_()
+            else:
+                a.assign(np.ascontiguousarray(g, dtype=np.float32))
+        self._run("backward")
+        return tuple(self._adj_in[n].numpy().reshape(self._adj_in[n].shape + (() if n in ("params", "state0") else (
+            2,))) for n in ("params", "commands", "prev_command", "state0"))
+
+    @property
+    def result(self) -> Rollout:
+        """The last forward's outputs as a :class:`Rollout` of NumPy views."""
+        return Rollout(self._out[0].numpy(), self._out[1].numpy(), self._out[2].numpy(), self.config.substeps,
+                       self._in["params"].numpy())
+
+
 def simulate(worlds: WorldStack, world, params, commands, prev_command=None, state0=None,
              config: SimConfig = SimConfig(), threads: int | None = None) -> Rollout:
     """Forward rollouts (NumPy in, NumPy out).
 
     Args:
         worlds: the scene grids.
-        world: ``[B]`` world index of each rollout.
+        world: ``[B]`` world index of each rollout (or one index for all).
         params: ``[B, P]`` parameter rows (:func:`robot_params`), or ``[P]`` broadcast to all.
         commands: ``[B, T, 2]`` commands (v [m/s], omega [rad/s]) per control step.
         prev_command: ``[B, 2]`` command in force before t = 0 (zeros by default).
-        state0: ``[B, 8]`` initial states (:func:`initial_state`), or ``[8]`` broadcast to all.
+        state0: ``[B, 10]`` initial states (:func:`initial_state`), or ``[10]`` broadcast to all.
     """
-    wp = init_warp()
-    commands = np.ascontiguousarray(commands, dtype=np.float32)
-    b, steps = commands.shape[0], commands.shape[1] if commands.ndim == 3 else 0
-    world = np.broadcast_to(np.asarray(world, dtype=np.int32), (b,)).copy()
-    params = np.ascontiguousarray(np.broadcast_to(np.asarray(params, np.float32), (b, PARAM_DIM)))
-    prev_command = np.zeros((b, 2), np.float32) if prev_command is None else np.asarray(prev_command, np.float32)
-    state0 = np.zeros((b, STATE_DIM), np.float32) if state0 is None else np.asarray(state0, np.float32)
-    state0 = np.ascontiguousarray(np.broadcast_to(state0, (b, STATE_DIM)))
-    _check_inputs(worlds, world, params, commands, prev_command, state0)
-    _max_step_check(config, params)
-    dev = worlds.device
-    n = steps * config.substeps
-    out = (wp.empty((b, n + 1, STATE_DIM), dtype=float, device=dev), wp.empty((b, n, 4), dtype=float, device=dev),
-           wp.empty((b, n), dtype=float, device=dev))
-    args = (wp.array(world, dtype=int, device=dev), wp.array(params, dtype=float, device=dev),
-            wp.array(commands, dtype=wp.vec2, device=dev), wp.array(prev_command, dtype=wp.vec2, device=dev),
-            wp.array(state0, dtype=float, device=dev))
-    _launch(worlds, config, *args, out=out, threads=threads)
-    return Rollout(out[0].numpy(), out[1].numpy(), out[2].numpy(), config.substeps, params)
+    commands = np.asarray(commands, dtype=np.float32)
+    if commands.ndim != 3 or commands.shape[2] != 2 or commands.shape[1] < 1 or commands.shape[0] < 1:
+        raise ArgumentError(f"commands must have shape [B, T, 2] with B, T >= 1, got {list(commands.shape)}")
+    engine = RolloutEngine(worlds, commands.shape[0], commands.shape[1], config, threads)
+    engine.set_inputs(world=world, params=params, commands=commands,
+                      prev_command=np.zeros(2, np.float32) if prev_command is None else prev_command,
+                      state0=np.zeros(STATE_DIM, np.float32) if state0 is None else state0)
+    engine.forward()
+    r = engine.result
+    return Rollout(r.substates.copy(), r.energy.copy(), r.contact.copy(), r.substeps, r.params.copy())
 
 
 class RolloutFunction:

@@ -1,0 +1,36 @@
+"""``pcntf bench``: benchmarks that print JSON and compare against reference implementations in the same run."""
+
+from __future__ import annotations
+
+import importlib
+
+BENCHMARKS = {
+    "rollout": "differentiable rollouts: Warp vs NumPy (forward) and torch autograd (forward+backward)",
+    "eikonal": "grid Eikonal solver vs scikit-fmm",
+}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="run a benchmark (JSON)", description="Benchmarks; ratios against reference "
+                       "implementations measured in the same run (absolute times depend on the machine).")
+    bs = p.add_subparsers(dest="bench_command", metavar="BENCHMARK", required=True)
+    for name, text in BENCHMARKS.items():
+        b = bs.add_parser(name, help=text, description=text)
+        b.add_argument("--json", action="store_true", help="print only the JSON report (default prints it too)")
+        b.add_argument("--out", default=None, help="also write the JSON report to this file")
+        module = importlib.import_module(f"..bench.{name}", __package__)
+        if hasattr(module, "add_arguments"):
+            module.add_arguments(b)
+        b.set_defaults(func=run, bench_module=module)
+
+
+def run(args) -> int:
+    import json
+
+    from ..io import _json_default, write_json
+
+    report = args.bench_module.run_benchmark(args)
+    if args.out:
+        write_json(args.out, report)
+    print(json.dumps(report, indent=2, default=_json_default))
+    return 0
