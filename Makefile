@@ -3,7 +3,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench clean scenes
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
@@ -25,3 +25,10 @@ bench: $(STAMP)
 
 clean:
 	rm -rf out .pytest_cache
+
+# Regenerate the committed example scenes in scenes/ (deterministic by seed).
+scenes: $(STAMP)
+	.venv/bin/pcntf scene generate --suite rooms --seed 0 --out scenes/rooms_0.usda
+	.venv/bin/pcntf scene generate --suite heldout --seed 0 --out scenes/heldout_0.usda
+	.venv/bin/pcntf scene generate --suite terrain --seed 0 --out scenes/terrain_0.usda
+	.venv/bin/pcntf scene import-rosmap ../shared/maps/lse_arena.yaml --episodes 4 --out scenes/lse_arena.usda

@@ -13,7 +13,7 @@ os.environ.setdefault("PCNTF_THREADS", "2")
 def pytest_configure(config):
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
 
 
 @pytest.fixture(scope="session")

@@ -19,7 +19,7 @@ def init_warp():
     """Import and initialise Warp once, quietly; return the module."""
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     return wp
 

@@ -13,7 +13,7 @@ import sys
 from ..errors import PcntfError
 
 #: Modules under ``pcntf_warp._src.cli`` that contribute sub-commands, in ``--help`` order.
-COMMAND_MODULES = ("demo", "scene", "eikonal", "train", "evaluate", "bench")
+COMMAND_MODULES = ("demo", "scene", "eikonal", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,6 +26,14 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         importlib.import_module(f"{__name__}.{name}").register(sub)
     return parser
+
+
+def _quiet_warp() -> None:
+    """Silence Warp's start-up and module-load messages before anything (Newton included) initialises it, so that
+    ``--json`` output is pure JSON."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
 
 
 def emit(result: dict, as_json: bool, human_lines=None) -> None:
@@ -41,6 +49,7 @@ def emit(result: dict, as_json: bool, human_lines=None) -> None:
 
 
 def main(argv=None) -> int:
+    _quiet_warp()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

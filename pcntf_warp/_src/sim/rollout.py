@@ -429,14 +429,15 @@ def _make_autograd_function():
 
 
 def _warp_views(wp, inputs, world, outputs):
-    """Zero-copy Warp views of torch tensors in the kernel's dtypes."""
+    """Zero-copy Warp views of torch tensors in the kernel's dtypes (gradients are handled by hand, so the views
+    carry none)."""
+    def view(t, dtype):
+        return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
     params, commands, prev_command, state0 = inputs
-    views = [wp.from_torch(params, dtype=wp.float32), wp.from_torch(commands, dtype=wp.vec2),
-             wp.from_torch(prev_command, dtype=wp.vec2), wp.from_torch(state0, dtype=wp.float32)]
-    w = None if world is None else world
-    outs = (wp.from_torch(outputs[0], dtype=wp.float32), wp.from_torch(outputs[1], dtype=wp.float32),
-            wp.from_torch(outputs[2], dtype=wp.float32))
-    return {"inputs": [w, *views], "outputs": outs} if world is not None else {"inputs": views, "outputs": outs}
+    views = [view(params, wp.float32), view(commands, wp.vec2), view(prev_command, wp.vec2), view(state0, wp.float32)]
+    outs = tuple(view(o, wp.float32) for o in outputs)
+    return {"inputs": [world, *views], "outputs": outs} if world is not None else {"inputs": views, "outputs": outs}
 
 
 def rollout_torch(worlds: WorldStack, world, params, commands, prev_command=None, state0=None,

@@ -1,0 +1,88 @@
+"""The ``pcntf`` command line: scenes, demo, and --help on every command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pcntf_warp.cli import build_parser, main
+
+REAL_MAP = Path(__file__).resolve().parents[2] / "shared" / "maps" / "lse_arena.yaml"
+
+
+def run_json(capsys, *argv):
+    assert main([*argv, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_help_everywhere(capsys):
+    parser = build_parser()
+    commands = [[]]
+    actions = [a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction"]
+    for name, sub in actions[0].choices.items():
+        commands.append([name])
+        for a in sub._actions:
+            if a.__class__.__name__ == "_SubParsersAction":
+                commands.extend([name, child] for child in a.choices)
+    for argv in commands:
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, "--help"])
+        assert exit_info.value.code == 0
+        assert "usage: pcntf" in capsys.readouterr().out
+
+
+def test_scene_generate_info_render(tmp_path, capsys):
+    out = tmp_path / "rooms.usda"
+    info = run_json(capsys, "scene", "generate", "--suite", "rooms", "--seed", "2", "--episodes", "3", "--out",
+                    str(out))
+    assert out.exists() and len(info["episodes"]) == 3
+    info2 = run_json(capsys, "scene", "info", str(out))
+    assert info2["obstacle_count"] == info["obstacle_count"] > 4
+    assert 0 < info2["free_fraction"] < 1 and info2["robot"]["mass"] == 20.0
+    assert {"origin", "resolution", "shape", "axis_order"} <= set(info2["grid"])
+    assert main(["scene", "info", str(out)]) == 0
+    assert "free" in capsys.readouterr().out
+    png = tmp_path / "rooms.png"
+    assert main(["scene", "render", str(out), "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.skipif(not REAL_MAP.exists(), reason="the shared real map is not present")
+def test_scene_import_rosmap(tmp_path, capsys):
+    out = tmp_path / "arena.usda"
+    info = run_json(capsys, "scene", "import-rosmap", str(REAL_MAP), "--out", str(out), "--episodes", "2")
+    assert info["size_m"] == pytest.approx([4.0, 3.0]) and info["resolution_m"] == pytest.approx(0.05)
+    assert len(info["episodes"]) == 2
+
+
+def test_bad_input_is_a_clear_error_not_a_traceback(tmp_path, capsys):
+    assert main(["scene", "info", str(tmp_path / "missing.usda")]) == 2
+    err = capsys.readouterr().err
+    assert "pcntf scene: error:" in err and "missing.usda" in err and "does not exist" in err
+    bad_yaml = tmp_path / "m.yaml"
+    bad_yaml.write_text("resolution: 0.05\norigin: [0, 0, 0]\noccupied_thresh: 0.65\nfree_thresh: 0.2\n")
+    assert main(["scene", "import-rosmap", str(bad_yaml), "--out", str(tmp_path / "x.usda")]) == 2
+    assert "required key 'image'" in capsys.readouterr().err
+    assert not (tmp_path / "x.usda").exists()
+
+
+def test_demo_writes_png_usd_and_json(tmp_path, capsys):
+    from pxr import Usd
+
+    summary = run_json(capsys, "demo", "--out", str(tmp_path), "--steps", "12")
+    assert summary["rollouts"] == 18
+    assert summary["max_energy_residual"] < 1e-5
+    assert summary["min_clearance_m"] > 0.25 - 2e-3
+    travelled = {(r["episode"], r["payload_mass"], r["friction_scale"]): r["distance_travelled"]
+                 for r in summary["results"]}
+    assert len(set(round(v, 3) for v in travelled.values())) > 6  # physics changes the outcome
+    for key in ("png", "usd", "json"):
+        assert Path(summary["outputs"][key]).exists()
+    stage = Usd.Stage.Open(summary["outputs"]["usd"])
+    assert stage.GetPrimAtPath("/World/Obstacles").IsValid()  # the scene comes in through the sublayer
+    robots = [p for p in stage.GetPrimAtPath("/World/Rollouts").GetChildren() if p.GetName().startswith("ep_")
+              and not p.GetName().endswith("_path")]
+    assert len(robots) == 18
+    assert robots[0].GetAttribute("xformOp:translate").GetNumTimeSamples() == 13
