@@ -186,7 +186,8 @@ def wheel_balance(u: wp.vec2, w_ref: float, w_guess: float, r: float, gain: floa
     """Quasi-static wheel at contact velocity ``u`` [m/s]: solve ``r f_x = tau_motor(w) + tau_roll(w)`` for the
     tyre force ``f`` [N], where the slip ``r w - u_x`` follows from ``f_x`` by inverting the friction circle.
 
-    Returns ``(f, w, tau_roll, k)`` with ``k`` the force stiffness [N s/m] along and across the rolling direction.
+    Returns ``(f, w, tau_roll, k, dw_du)`` with ``k`` the force stiffness [N s/m] along and across the rolling
+    direction and ``dw_du`` [rad/m] how the balanced wheel speed follows the contact's rolling speed.
     The balance is monotone in ``f_x`` on ``(-F, F)``, so a bisection bracket keeps the Newton iterations safe.
     Once converged the iterations are Newton steps, whose derivative is that of the root (implicit function
     theorem), so gradients through the solve are right. From the warm start (the last substep's wheel speed) the
@@ -225,7 +226,7 @@ def wheel_balance(u: wp.vec2, w_ref: float, w_guess: float, r: float, gain: floa
     f_y = -big_f * u[1] / rho
     k_x = g / (r * r + g * ds_df)
     k_y = big_f * (rho * rho - u[1] * u[1]) / (rho * rho * rho)
-    return wp.vec2(f, f_y), w, tr, wp.vec2(k_x, k_y)
+    return wp.vec2(f, f_y), w, tr, wp.vec2(k_x, k_y), r / (r * r + g * ds_df)
 
 
 @wp.kernel
@@ -314,24 +315,32 @@ def rollout(
         c = wp.cos(psi)
         s = wp.sin(psi)
         q = wp.vec3(c * vx + s * vy, -s * vx + c * vy, om)  # (u_long, u_lat, omega)
-        f_l, wl1, tr_l, k_l = wheel_balance(contact_velocity(q, hb_l), ref_l1, wl, r, gain, stall, no_load, c_roll,
-                                            fmax, settings.slip_velocity, settings.rolling_velocity, sharp)
-        f_r, wr1, tr_r, k_r = wheel_balance(contact_velocity(q, hb_r), ref_r1, wr, r, gain, stall, no_load, c_roll,
-                                            fmax, settings.slip_velocity, settings.rolling_velocity, sharp)
+        f_l, w_l, tr_l, k_l, dw_l = wheel_balance(contact_velocity(q, hb_l), ref_l1, wl, r, gain, stall, no_load,
+                                                  c_roll, fmax, settings.slip_velocity, settings.rolling_velocity,
+                                                  sharp)
+        f_r, w_r, tr_r, k_r, dw_r = wheel_balance(contact_velocity(q, hb_r), ref_r1, wr, r, gain, stall, no_load,
+                                                  c_roll, fmax, settings.slip_velocity, settings.rolling_velocity,
+                                                  sharp)
 
         # 5. linearly implicit body step
         lhs = mass_b + (body_stiffness(k_l, hb_l) + body_stiffness(k_r, hb_r)) * h
         dq = wp.inverse(lhs) * ((body_force(f_l, hb_l) + body_force(f_r, hb_r)) * h)
         q1 = q + dq
 
-        # energy flows of the forces actually applied during the substep
+        # wheel speeds follow the contact speeds through the step (linearised balance)
+        wl1 = w_l + dw_l * contact_velocity(dq, hb_l)[0]
+        wr1 = w_r + dw_r * contact_velocity(dq, hb_r)[0]
+        wml = 0.5 * (w_l + wl1)
+        wmr = 0.5 * (w_r + wr1)
+
+        # energy flows of the forces actually applied during the substep, at mid-step speeds
         fu_l = f_l - wp.cw_mul(k_l, contact_velocity(dq, hb_l))
         fu_r = f_r - wp.cw_mul(k_r, contact_velocity(dq, hb_r))
         qm = q + 0.5 * dq
-        rolling = -h * (tr_l * wl1 + tr_r * wr1)
-        work = h * ((r * fu_l[0] - tr_l) * wl1 + (r * fu_r[0] - tr_r) * wr1)
-        slip = h * (wp.dot(fu_l, ex * (r * wl1) - contact_velocity(qm, hb_l))
-                    + wp.dot(fu_r, ex * (r * wr1) - contact_velocity(qm, hb_r)))
+        rolling = -h * (tr_l * wml + tr_r * wmr)
+        work = h * ((r * fu_l[0] - tr_l) * wml + (r * fu_r[0] - tr_r) * wmr)
+        slip = h * (wp.dot(fu_l, ex * (r * wml) - contact_velocity(qm, hb_l))
+                    + wp.dot(fu_r, ex * (r * wmr) - contact_velocity(qm, hb_r)))
 
         # pose (symplectic Euler)
         vx1 = c * q1[0] - s * q1[1]

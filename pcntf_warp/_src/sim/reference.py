@@ -84,7 +84,7 @@ def rolling_torque(o: _Ops, w, r, c, v_roll):
 
 
 def wheel_balance(o: _Ops, u_x, u_y, w_ref, w_guess, r, gain, stall, no_load, c_roll, fmax, v_slip, v_roll, sharp):
-    """Quasi-static wheel (see ``kernels.rollout.wheel_balance``): ``(f_x, f_y, w, tau_roll, k_x, k_y)``."""
+    """Quasi-static wheel (see ``kernels.rollout.wheel_balance``): ``(f_x, f_y, w, tau_roll, k_x, k_y, dw_du)``."""
     xp = o.xp
     big_f = o.where(fmax > MIN_FRICTION_FORCE, fmax, MIN_FRICTION_FORCE + 0.0 * fmax)
     big_s = xp.sqrt(u_y * u_y + v_slip * v_slip)
@@ -109,9 +109,10 @@ def wheel_balance(o: _Ops, u_x, u_y, w_ref, w_guess, r, gain, stall, no_load, c_
     tr, dtr = rolling_torque(o, w, r, c_roll, v_roll)
     g = -(dtm + dtr)
     rho = xp.sqrt(s_x * s_x + big_s * big_s)
-    k_x = g / (r * r + g * big_s * big_f * big_f / den**3)
+    ds_df = big_s * big_f * big_f / den**3
+    k_x = g / (r * r + g * ds_df)
     k_y = big_f * (rho * rho - u_y * u_y) / rho**3
-    return f, -big_f * u_y / rho, w, tr, k_x, k_y
+    return f, -big_f * u_y / rho, w, tr, k_x, k_y, r / (r * r + g * ds_df)
 
 
 def ground_sample(o: _Ops, grid_fields, origin, res, p_x, p_y):
@@ -168,9 +169,10 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
         wheels = []
         for sign, w_prev, ref in ((-1.0, wl, ref_l1), (1.0, wr, ref_r1)):
             arm = sign * hb  # rolling speed of this wheel: u_long + arm * omega
-            fx, fy, w, tr, kx, ky = wheel_balance(o, q[0] + arm * q[2], q[1], ref, w_prev, r, gain, stall, no_load,
-                                                  c_roll, fmax, config.slip_velocity, config.rolling_velocity, sharp)
-            wheels.append(dict(arm=arm, fx=fx, fy=fy, w=w, tr=tr, kx=kx, ky=ky))
+            fx, fy, w, tr, kx, ky, dw = wheel_balance(o, q[0] + arm * q[2], q[1], ref, w_prev, r, gain, stall,
+                                                      no_load, c_roll, fmax, config.slip_velocity,
+                                                      config.rolling_velocity, sharp)
+            wheels.append(dict(arm=arm, fx=fx, fy=fy, w=w, tr=tr, kx=kx, ky=ky, dw=dw))
         # (M + h sum A^T diag(k) A) dq = h sum A^T f, in closed form
         k00 = m + h * sum(wd["kx"] for wd in wheels)
         k11 = m + h * sum(wd["ky"] for wd in wheels)
@@ -184,13 +186,16 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
 
         work = slip = rolling = 0.0
         for wd in wheels:
-            fux = wd["fx"] - wd["kx"] * (dq[0] + wd["arm"] * dq[2])
+            du_x = dq[0] + wd["arm"] * dq[2]
+            wd["w1"] = wd["w"] + wd["dw"] * du_x  # the balanced wheel speed follows the contact speed
+            wm = 0.5 * (wd["w"] + wd["w1"])
+            fux = wd["fx"] - wd["kx"] * du_x
             fuy = wd["fy"] - wd["ky"] * dq[1]
             umx = q[0] + 0.5 * dq[0] + wd["arm"] * (q[2] + 0.5 * dq[2])
             umy = q[1] + 0.5 * dq[1]
-            rolling = rolling - h * wd["tr"] * wd["w"]
-            work = work + h * (r * fux - wd["tr"]) * wd["w"]
-            slip = slip + h * (fux * (r * wd["w"] - umx) - fuy * umy)
+            rolling = rolling - h * wd["tr"] * wm
+            work = work + h * (r * fux - wd["tr"]) * wm
+            slip = slip + h * (fux * (r * wm - umx) - fuy * umy)
         q1 = [q[p] + dq[p] for p in range(3)]
         vx1, vy1, om1 = c * q1[0] - s * q1[1], s * q1[0] + c * q1[1], q1[2]
         x1, y1, psi1 = x + h * vx1, y + h * vy1, psi + h * om1
@@ -208,7 +213,7 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
         vy1 = o.where(inward, vy1 - vn * ny_, vy1)
         lost = o.where(inward, 0.5 * m * vn * vn, 0.0 * vn)
 
-        state = [x1, y1, psi1, vx1, vy1, om1, wheels[0]["w"], wheels[1]["w"], ref_l1, ref_r1]
+        state = [x1, y1, psi1, vx1, vy1, om1, wheels[0]["w1"], wheels[1]["w1"], ref_l1, ref_r1]
         states.append(o.stack(state, 1))
         energies.append(o.stack([work, slip, rolling, lost], 1))
         contacts.append(hit * 1.0)

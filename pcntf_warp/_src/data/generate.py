@@ -1,0 +1,279 @@
+"""Interaction datasets for world-model training, simulated across scenes, surfaces, payloads and actuation.
+
+Each *episode* is one robot driving for ``steps`` control steps through a scene under one physical regime, with a
+reactive exploration policy (smoothly varying commands that turn away from walls it is about to hit). The episode
+records what the robot senses (RGB-D frames, IMU, odometry, its own commands, its meta-information) and what
+really happened (pose, twist, path length, energy flows, contacts).
+
+Splits (whole episodes, so no window ever straddles two splits):
+
+- ``train`` / ``val``: training scenes (rooms and terrain suites) under training regimes;
+- ``heldout_regime``: the training scenes under held-out physical regimes (robot configurations and ground
+  modifiers never used in training): unseen physics, seen geometry;
+- ``heldout_scene``: held-out geometry (the ``heldout`` suite's corridors, loops and halls) under training regimes.
+
+A regime is a robot configuration (payload, actuation delay, motor time constant) and a ground modifier (scales of
+friction and rolling resistance applied to the scene's materials). The on-disk format is in :mod:`.store`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..errors import ArgumentError
+
+SPLITS = ("train", "val", "heldout_regime", "heldout_scene")
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What to simulate. Sizes are numbers of episodes; each episode has ``steps`` control steps of 0.1 s."""
+
+    seed: int = 0
+    steps: int = 48
+    train_rooms: int = 6  # rooms-suite scenes used for training (seeds 0..n-1)
+    train_terrain: int = 4  # terrain-suite scenes used for training
+    heldout_scenes: int = 6  # heldout-suite scenes
+    episodes_train: int = 1200
+    episodes_val: int = 150
+    episodes_heldout_regime: int = 200
+    episodes_heldout_scene: int = 200
+    payloads: tuple[float, ...] = (0.0, 8.0, 16.0, 24.0, 32.0)  # [kg]
+    delays: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15)  # [s]
+    motor_time_constants: tuple[float, ...] = (0.1, 0.18, 0.26)  # [s]
+    ground_modifiers: tuple[tuple[float, float], ...] = (  # (friction scale, rolling-resistance scale)
+        (1.0, 1.0), (0.7, 1.0), (1.2, 0.8), (0.5, 1.3), (0.85, 1.6), (0.35, 0.9))
+    heldout_config_fraction: float = 0.2
+    heldout_ground_modifiers: tuple[int, ...] = (4, 5)  # indices into ground_modifiers
+    camera_width: int = 32
+    camera_height: int = 24
+
+    @staticmethod
+    def quick() -> "DatasetConfig":
+        """A tiny dataset for tests and smoke runs (seconds to generate)."""
+        return DatasetConfig(steps=24, train_rooms=2, train_terrain=1, heldout_scenes=2, episodes_train=48,
+                             episodes_val=12, episodes_heldout_regime=16, episodes_heldout_scene=16)
+
+    def __post_init__(self):
+        if self.steps < 4:
+            raise ArgumentError(f"DatasetConfig.steps must be >= 4, got {self.steps}")
+        for name in ("episodes_train", "episodes_val", "episodes_heldout_regime", "episodes_heldout_scene"):
+            if getattr(self, name) < 1:
+                raise ArgumentError(f"DatasetConfig.{name} must be >= 1")
+        if not set(self.heldout_ground_modifiers) < set(range(len(self.ground_modifiers))):
+            raise ArgumentError("heldout_ground_modifiers must index a proper subset of ground_modifiers")
+
+    @property
+    def configs(self) -> list[tuple[float, float, float]]:
+        """All robot configurations ``(payload, delay, motor time constant)``; the config id is the index."""
+        return [(p, d, t) for p in self.payloads for d in self.delays for t in self.motor_time_constants]
+
+    def heldout_configs(self) -> set[int]:
+        """Config ids reserved for the held-out regime split (a seeded random subset)."""
+        rng = np.random.default_rng([self.seed, 17])
+        n = len(self.configs)
+        k = max(1, int(round(self.heldout_config_fraction * n)))
+        return set(int(i) for i in rng.choice(n, size=k, replace=False))
+
+
+@dataclass
+class EpisodePlan:
+    """What one episode simulates."""
+
+    split: str
+    scene_id: int
+    config_id: int
+    surface_id: int
+    start: tuple[float, float, float]
+    seed: int
+
+
+@dataclass
+class Episodes:
+    """Recorded episodes of one split (arrays indexed ``[E, T, ...]``; see :mod:`.store` for the fields)."""
+
+    arrays: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.arrays.get("config_id", ()))
+
+
+def scene_specs(config: DatasetConfig) -> list[tuple[str, int]]:
+    """``(suite, seed)`` of every scene of the dataset; the scene id is the index."""
+    return ([("rooms", s) for s in range(config.train_rooms)] + [("terrain", s) for s in range(config.train_terrain)]
+            + [("heldout", s) for s in range(config.heldout_scenes)])
+
+
+def plan_episodes(config: DatasetConfig, scenes) -> list[EpisodePlan]:
+    """Assign every episode its split, scene, regime and start pose, reproducibly from ``config.seed``."""
+    from ..scenes.suites import reachable_components
+
+    rng = np.random.default_rng([config.seed, 1])
+    specs = scene_specs(config)
+    train_scenes = [i for i, (suite, _) in enumerate(specs) if suite != "heldout"]
+    heldout_scenes = [i for i, (suite, _) in enumerate(specs) if suite == "heldout"]
+    held_configs = config.heldout_configs()
+    train_configs = [i for i in range(len(config.configs)) if i not in held_configs]
+    held_grounds = list(config.heldout_ground_modifiers)
+    train_grounds = [i for i in range(len(config.ground_modifiers)) if i not in held_grounds]
+    free_points = {}
+    for i, scene in enumerate(scenes):
+        g = scene.grid
+        labels = reachable_components(g, scene.robot.footprint_radius + 0.25)
+        xs, ys = g.cell_centers()
+        iy, ix = np.nonzero(labels >= 0)
+        free_points[i] = np.stack([xs[ix], ys[iy]], axis=1)
+
+    plans = []
+    for split, count in (("train", config.episodes_train), ("val", config.episodes_val),
+                         ("heldout_regime", config.episodes_heldout_regime),
+                         ("heldout_scene", config.episodes_heldout_scene)):
+        for _ in range(count):
+            scene_pool = heldout_scenes if split == "heldout_scene" else train_scenes
+            if split == "heldout_regime":
+                # unseen physics: a held-out robot configuration, a held-out ground, or both
+                kind = int(rng.integers(3))
+                config_id = int(rng.choice(sorted(held_configs))) if kind != 1 else int(rng.choice(train_configs))
+                surface_id = int(rng.choice(held_grounds)) if kind != 0 else int(rng.choice(train_grounds))
+            else:
+                config_id, surface_id = int(rng.choice(train_configs)), int(rng.choice(train_grounds))
+            scene_id = int(rng.choice(scene_pool))
+            pts = free_points[scene_id]
+            x, y = pts[int(rng.integers(len(pts)))]
+            plans.append(EpisodePlan(split, scene_id, config_id, surface_id,
+                                     (float(x), float(y), float(rng.uniform(-math.pi, math.pi))),
+                                     int(rng.integers(2**31))))
+    return plans
+
+
+def exploration_commands(rng, grid, robot, states, prev, config_dt: float) -> np.ndarray:
+    """Next command ``[B, 2]`` of the exploration policy from current ``states [B, 10]`` and ``prev [B, 2]``.
+
+    Commands vary smoothly (Ornstein-Uhlenbeck around a cruising speed) and turn away from obstacles: the policy
+    probes the signed distance 0.5 m ahead, left-ahead and right-ahead and steers towards the clearer side when the
+    way ahead closes in. It sometimes brakes hard or reverses, so the data shows the whole envelope.
+    """
+    b = len(states)
+    x, y, psi = states[:, 0], states[:, 1], states[:, 2]
+
+    def probe(angle, dist=0.5):
+        return grid.sample("sdf", np.stack([x + dist * np.cos(psi + angle), y + dist * np.sin(psi + angle)], 1))
+
+    ahead, left, right = probe(0.0), probe(0.6), probe(-0.6)
+    theta = 1.0 - math.exp(-config_dt / 0.6)  # OU relaxation over ~0.6 s
+    cruise = 0.6 * robot.max_speed
+    v = prev[:, 0] + theta * (cruise - prev[:, 0]) + 0.12 * robot.max_speed * rng.standard_normal(b)
+    w = prev[:, 1] * (1 - theta) + 0.45 * robot.max_yaw_rate * rng.standard_normal(b) * math.sqrt(theta)
+    blocked = ahead < robot.footprint_radius + 0.2
+    turn = np.where(left > right, 1.0, -1.0) * 0.8 * robot.max_yaw_rate
+    v = np.where(blocked, np.minimum(v, 0.15 * robot.max_speed), v)
+    w = np.where(blocked, turn, w)
+    brake = rng.random(b) < 0.02
+    v = np.where(brake, -0.3 * robot.max_speed * rng.random(b), v)
+    v = np.clip(v, -0.4 * robot.max_speed, robot.max_speed)
+    w = np.clip(w, -robot.max_yaw_rate, robot.max_yaw_rate)
+    return np.stack([v, w], axis=1).astype(np.float32)
+
+
+def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, progress=None) -> Episodes:
+    """Drive every planned episode closed-loop (one control step at a time, all episodes batched) and record it."""
+    from ..sim.rollout import Rollout, RolloutEngine, SimConfig, WorldStack, initial_state
+    from ..sim.sensors import CameraConfig, ImuConfig, SceneRenderer, imu_odometry
+    from ..wm.batch import META_FIELDS
+
+    sim = SimConfig()
+    n, steps = len(plans), config.steps
+    worlds = WorldStack([s.grid for s in scenes])
+    params = np.stack([_params(p, scenes[p.scene_id].robot, config) for p in plans])
+    robots = [_robot(p, scenes[p.scene_id].robot, config) for p in plans]
+    engine = RolloutEngine(worlds, n, 1, sim)
+    state = np.stack([initial_state(*p.start) for p in plans])
+    prev = np.zeros((n, 2), np.float32)
+    by_scene = {}
+    for i, p in enumerate(plans):
+        by_scene.setdefault(p.scene_id, []).append(i)
+    # one policy generator per scene group keeps the policy vectorised and reproducible
+    policy_rng = {sid: np.random.default_rng([config.seed, 3, sid]) for sid in by_scene}
+
+    sub_states = [state[:, None]]
+    energy, contact, actions = [], [], []
+    for t in range(steps):
+        cmd = np.zeros((n, 2), np.float32)
+        for sid, idx in by_scene.items():
+            idx = np.asarray(idx)
+            cmd[idx] = exploration_commands(policy_rng[sid], scenes[sid].grid, robots[idx[0]], state[idx], prev[idx],
+                                            sim.dt)
+        engine.set_inputs(world=[p.scene_id for p in plans], params=params, commands=cmd[:, None], prev_command=prev,
+                          state0=state)
+        engine.forward()
+        r = engine.result
+        sub_states.append(r.substates[:, 1:].copy())
+        energy.append(r.energy.copy())
+        contact.append(r.contact.copy())
+        actions.append(cmd)
+        state = r.substates[:, -1].copy()
+        prev = cmd
+        if progress is not None:
+            progress.update(n)
+    roll = Rollout(np.concatenate(sub_states, axis=1), np.concatenate(energy, axis=1),
+                   np.concatenate(contact, axis=1), sim.substeps, params)
+    seed = int(np.random.default_rng([config.seed, 2]).integers(2**31))
+    imu = imu_odometry(roll, ImuConfig(), seed=seed, dt=sim.dt)  # [E, T+1, 5]
+    states = roll.states  # [E, T+1, 10]
+
+    camera = CameraConfig(width=config.camera_width, height=config.camera_height)
+    renderer = SceneRenderer(scenes)
+    poses = states[:, :steps, :3]  # the frame seen at each step, before its command acts
+    frames = renderer.render(poses.reshape(-1, 3), world=np.repeat([p.scene_id for p in plans], steps),
+                             camera=camera, seed=seed + 1).reshape(n, steps, 4, camera.height, camera.width)
+
+    acts = np.stack(actions, axis=1)  # [E, T, 2]: command issued at each step
+    prev_cmd = np.concatenate([np.zeros((n, 1, 2), np.float32), acts[:, :-1]], axis=1)
+    psi = states[:, :steps, 2]
+    v_body = np.cos(psi) * states[:, :steps, 3] + np.sin(psi) * states[:, :steps, 4]
+    step_len = np.linalg.norm(np.diff(roll.substates[..., :2], axis=1), axis=2)
+    progress_m = np.concatenate([np.zeros((n, 1)), roll.per_step(step_len)[:, :-1]], axis=1)
+    meta = np.stack([[robots[i].total_mass, robots[i].payload_mass, robots[i].wheel_base,
+                      robots[i].wheel_radius, robots[i].footprint_radius, robots[i].max_speed,
+                      robots[i].max_yaw_rate, robots[i].max_accel] for i in range(n)])
+    assert meta.shape[1] == len(META_FIELDS)
+    arrays = {
+        "rgb": np.clip(np.round(frames[:, :, :3] * 255), 0, 255).astype(np.uint8),
+        "depth": frames[:, :, 3].astype(np.float16),
+        "proprio": np.concatenate([imu[:, :steps], prev_cmd], axis=2).astype(np.float32),
+        "actions": acts.astype(np.float32),
+        "meta": meta.astype(np.float32),
+        "pose": states[:, :steps, :3].astype(np.float32),
+        "twist": np.stack([v_body, states[:, :steps, 5]], axis=2).astype(np.float32),
+        "progress": progress_m.astype(np.float32),
+        "energy": roll.step_energy[:, :steps].astype(np.float32),
+        "contact": roll.step_contact[:, :steps].astype(np.uint8),
+        "scene_id": np.array([p.scene_id for p in plans], np.int64),
+        "surface_id": np.array([p.surface_id for p in plans], np.int64),
+        "config_id": np.array([p.config_id for p in plans], np.int64),
+        "episode_seed": np.array([p.seed for p in plans], np.int64),
+    }
+    return Episodes(arrays)
+
+
+def _robot(plan: EpisodePlan, base, config: DatasetConfig):
+    payload, delay, tau = config.configs[plan.config_id]
+    return base.with_(payload_mass=payload, actuation_delay=delay, motor_time_constant=tau)
+
+
+def _params(plan: EpisodePlan, base, config: DatasetConfig) -> np.ndarray:
+    from ..sim.rollout import robot_params
+
+    mu, crr = config.ground_modifiers[plan.surface_id]
+    return robot_params(_robot(plan, base, config), friction_scale=mu, rolling_scale=crr)
+
+
+def config_json(config: DatasetConfig) -> dict:
+    d = asdict(config)
+    d["configs"] = config.configs
+    d["heldout_configs"] = sorted(config.heldout_configs())
+    d["scenes"] = [f"{suite}:{seed}" for suite, seed in scene_specs(config)]
+    return d

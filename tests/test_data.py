@@ -1,0 +1,94 @@
+"""World-model datasets: generation, on-disk format, windows and split leakage."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pcntf_warp._src.data import DatasetConfig, generate_dataset, load_manifest, load_split
+from pcntf_warp._src.data.store import load_episodes
+from pcntf_warp._src.errors import ArgumentError
+
+TINY = DatasetConfig(steps=20, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=8, episodes_val=4,
+                     episodes_heldout_regime=6, episodes_heldout_scene=4)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dataset")
+    generate_dataset(root, TINY, progress=False)
+    return root
+
+
+def test_manifest_and_arrays(dataset):
+    m = load_manifest(dataset)
+    assert m["episodes"] == {"train": 8, "val": 4, "heldout_regime": 6, "heldout_scene": 4}
+    assert m["config"]["scenes"] == ["rooms:0", "terrain:0", "heldout:0"]
+    a = load_episodes(dataset, "train")
+    assert a["rgb"].shape == (8, 20, 3, 24, 32) and a["rgb"].dtype == np.uint8
+    assert a["depth"].shape == (8, 20, 24, 32) and a["proprio"].shape == (8, 20, 7)
+    assert np.all(np.isfinite(a["proprio"])) and np.all(a["depth"] >= 0)
+    # the recorded previous command is the action of the step before
+    np.testing.assert_array_equal(a["proprio"][:, 1:, 5:], a["actions"][:, :-1])
+    # progress is the path length between consecutive poses (straight segments: at least the chord)
+    chord = np.linalg.norm(np.diff(a["pose"][:, :, :2], axis=1), axis=2)
+    assert np.all(a["progress"][:, 1:] >= chord - 1e-4)
+    # the robots move and the energy flows are dissipative
+    assert np.abs(a["twist"][..., 0]).mean() > 0.05
+    assert a["energy"][..., 1:].min() > -1e-4
+
+
+def test_splits_do_not_leak(dataset):
+    m = load_manifest(dataset)
+    held_cfg = set(m["config"]["heldout_configs"])
+    held_ground = set(m["config"]["heldout_ground_modifiers"])
+    scenes = m["config"]["scenes"]
+    arrays = {s: load_episodes(dataset, s) for s in ("train", "val", "heldout_regime", "heldout_scene")}
+    for split in ("train", "val", "heldout_scene"):
+        a = arrays[split]
+        assert not set(a["config_id"]) & held_cfg, f"{split} uses a held-out robot configuration"
+        assert not set(a["surface_id"]) & held_ground, f"{split} uses a held-out ground modifier"
+    hr = arrays["heldout_regime"]
+    assert all(c in held_cfg or g in held_ground for c, g in zip(hr["config_id"], hr["surface_id"]))
+    train_scenes = set(arrays["train"]["scene_id"]) | set(arrays["val"]["scene_id"])
+    assert all(scenes[i].startswith("heldout") for i in arrays["heldout_scene"]["scene_id"])
+    assert not train_scenes & set(arrays["heldout_scene"]["scene_id"])
+    seeds = [set(a["episode_seed"]) for a in arrays.values()]
+    assert sum(len(s) for s in seeds) == len(set().union(*seeds)), "an episode appears in two splits"
+
+
+def test_windows_stay_inside_episodes(dataset):
+    ds = load_split(dataset, "val", history=6, horizon=8, stride=3)
+    steps = 20
+    assert len(ds) == 4 * len(range(0, steps - 14 + 1, 3))
+    assert np.all(ds.index[:, 1] + 14 <= steps)
+    b = ds.batch([0, len(ds) - 1])
+    assert b.rgbd.shape == (2, 14, 4, 24, 32) and b.history == 6 and b.horizon == 8
+    assert float(b.rgbd[:, :, :3].max()) <= 1.0
+    e, s = ds.index[-1]
+    np.testing.assert_allclose(b.pose[1].numpy(), ds.arrays["pose"][e, s:s + 14])
+    with pytest.raises(ArgumentError, match="do not fit"):
+        load_split(dataset, "val", history=10, horizon=11)
+
+
+def test_generation_is_deterministic(tmp_path):
+    tiny = DatasetConfig(steps=6, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=2,
+                         episodes_val=1, episodes_heldout_regime=1, episodes_heldout_scene=1)
+    generate_dataset(tmp_path / "a", tiny, progress=False)
+    generate_dataset(tmp_path / "b", tiny, progress=False)
+    for split in ("train", "heldout_scene"):
+        a, b = load_episodes(tmp_path / "a", split), load_episodes(tmp_path / "b", split)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_not_a_dataset(tmp_path):
+    with pytest.raises(ArgumentError, match="no manifest.json"):
+        load_split(tmp_path, "train")
+    (tmp_path / "manifest.json").write_text(json.dumps({"format_version": 99}))
+    with pytest.raises(ArgumentError, match="regenerate"):
+        load_split(tmp_path, "train")
+    with pytest.raises(ArgumentError, match="unknown split"):
+        load_episodes(tmp_path, "test")
