@@ -13,7 +13,7 @@ import numpy as np
 from .rollout import PARAM_FIELDS, STATE_DIM, SimConfig
 
 _P = {name: i for i, name in enumerate(PARAM_FIELDS)}
-NEWTON_ITERATIONS = 8
+NEWTON_ITERATIONS = 6
 MIN_FRICTION_FORCE = 1e-3
 
 
@@ -91,25 +91,29 @@ def wheel_balance(o: _Ops, u_x, u_y, w_ref, w_guess, r, gain, stall, no_load, c_
     s0 = r * w_guess - u_x
     f = big_f * s0 / xp.sqrt(s0 * s0 + big_s * big_s)
     lo, hi = -big_f, big_f
+    tol = 1e-6 * r * big_f
+    done = xp.zeros_like(f) > 1
+    tr = g = 0.0 * f
     for _ in range(NEWTON_ITERATIONS):
         den = xp.sqrt(big_f * big_f - f * f)
         w = (u_x + big_s * f / den) / r
         tm, dtm = motor_torque(o, w, w_ref, r, gain, stall, no_load, sharp)
-        tr, dtr = rolling_torque(o, w, r, c_roll, v_roll)
-        chi = r * f - tm - tr
-        dchi = r - (dtm + dtr) * big_s * big_f * big_f / (den**3 * r)
-        hi = o.where(chi > 0, f, hi)
-        lo = o.where(chi > 0, lo, f)
+        tr_i, dtr = rolling_torque(o, w, r, c_roll, v_roll)
+        g_i = -(dtm + dtr)
+        chi = r * f - tm - tr_i
+        dchi = r + g_i * big_s * big_f * big_f / (den**3 * r)
+        hi = o.where(done | (chi <= 0), hi, f)
+        lo = o.where(done | (chi > 0), lo, f)
         step = f - chi / dchi
-        f = o.where((step < lo) | (step > hi), 0.5 * (lo + hi), step)
+        step = o.where((step < lo) | (step > hi), 0.5 * (lo + hi), step)
+        tr, g = o.where(done, tr, tr_i), o.where(done, g, g_i)
+        f = o.where(done, f, step)
+        done = done | (abs(chi) < tol)
     den = xp.sqrt(big_f * big_f - f * f)
     s_x = big_s * f / den
     w = (u_x + s_x) / r
-    _, dtm = motor_torque(o, w, w_ref, r, gain, stall, no_load, sharp)
-    tr, dtr = rolling_torque(o, w, r, c_roll, v_roll)
-    g = -(dtm + dtr)
-    rho = xp.sqrt(s_x * s_x + big_s * big_s)
     ds_df = big_s * big_f * big_f / den**3
+    rho = big_s * big_f / den
     k_x = g / (r * r + g * ds_df)
     k_y = big_f * (rho * rho - u_y * u_y) / rho**3
     return f, -big_f * u_y / rho, w, tr, k_x, k_y, r / (r * r + g * ds_df)
