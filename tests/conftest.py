@@ -65,3 +65,12 @@ def open_grid():
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+def available_devices() -> list[str]:
+    """Warp devices to run device-generic tests on: the CPU, and the first GPU where one exists."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])

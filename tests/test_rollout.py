@@ -250,3 +250,17 @@ def test_too_long_substep_is_rejected(flat_scene):
     with pytest.raises(ArgumentError, match="substep too long"):
         simulate(WorldStack(flat_scene.grid), 0, robot_params(flat_scene.robot.with_(max_speed=4.0)),
                  np.zeros((1, 3, 2)), config=SimConfig(substeps=1))
+
+
+@pytest.mark.parametrize("device", __import__("conftest").available_devices())
+def test_same_rollout_on_every_device(flat_scene, device, rng):
+    cmd = rng.uniform([-0.2, -1.5], [1.0, 1.5], (16, 12, 2)).astype(np.float32)
+    x0 = initial_state(1.5, 1.2, 0.3)
+    ref = simulate(WorldStack(flat_scene.grid), 0, robot_params(flat_scene.robot), cmd, state0=x0)
+    got = simulate(WorldStack(flat_scene.grid, device=device), 0, robot_params(flat_scene.robot), cmd, state0=x0)
+    np.testing.assert_allclose(got.substates, ref.substates, atol=1e-4)
+
+
+def test_unknown_device_is_rejected(flat_scene):
+    with pytest.raises(ArgumentError, match="not available"):
+        WorldStack(flat_scene.grid, device="cuda:7")

@@ -455,6 +455,9 @@ def rollout_torch(worlds: WorldStack, world, params, commands, prev_command=None
         state0 = torch.zeros((b, STATE_DIM), device=dev)
     params = params.expand(b, PARAM_DIM) if params.ndim == 1 else params
     state0 = state0.expand(b, STATE_DIM) if state0.ndim == 1 else state0
+    if str(dev) != worlds.device and not (str(dev) == "cuda" and worlds.device == "cuda:0"):
+        raise ArgumentError(f"the tensors are on {dev} but the worlds on {worlds.device}; build the WorldStack with "
+                            f"device={str(dev)!r}")
     world_np = np.broadcast_to(np.asarray(world.cpu() if hasattr(world, "cpu") else world, np.int32), (b,)).copy()
     _check_inputs(worlds, world_np, params, commands, prev_command, state0)
     _max_step_check(config, params.detach().cpu().numpy())
