@@ -19,6 +19,11 @@ b = T[upwind]``; second order uses the one-sided three-point difference ``alpha 
 b = (4 T[upwind] - T[upwind 2]) / 3`` where the second upwind cell is known and not larger (as in second-order
 fast marching), and falls back to first order otherwise.
 
+One addition: cells near a convex obstacle corner (a grid vertex with one blocked cell of four; the fans are
+built on the host, :mod:`pcntf_warp._src.eikonal.corners`) may also take the straight path from the corner,
+``T(corner) + distance * cost``, with ``T(corner)`` from the corner's three free cells. That is where
+shortest paths bend, and where the five-point stencil alone loses most of a cell per corner.
+
 The module is compiled once (one Warp module), without Warp's automatic adjoints: the solver's gradient is
 the hand-written :func:`adjoint_sweep` below.
 """
@@ -32,13 +37,17 @@ wp.set_module_options({"enable_backward": False})
 #: Ghost cells on each side of a padded grid (the second-order stencil reaches two cells).
 PAD = 2
 
-#: Bytes of a tile's row in the ``wake`` array of :func:`sweep_tiles` (8, so a row reads as one uint64).
-WAKE_BYTES = wp.constant(8)
-WAKE_SELF = wp.constant(0)
-WAKE_FROM_XMIN = wp.constant(1)
-WAKE_FROM_XMAX = wp.constant(2)
-WAKE_FROM_YMIN = wp.constant(3)
-WAKE_FROM_YMAX = wp.constant(4)
+#: Slots per tile in the ``wake [slot, tile]`` array of :func:`sweep_tiles`: slot 0 is set by the tile itself,
+#: slot ``1 + d`` by the neighbouring tile in direction ``d`` (see ``DIR_DX``).
+WAKE_SLOTS = wp.constant(9)
+#: The eight neighbour directions ``d``: -x, +x, -y, +y, (-x,-y), (+x,-y), (-x,+y), (+x,+y).
+vec8i = wp.types.vector(length=8, dtype=wp.int32)
+DIR_DX = wp.constant(vec8i(-1, 1, 0, 0, -1, 1, -1, 1))
+DIR_DY = wp.constant(vec8i(0, 0, -1, 1, -1, -1, 1, 1))
+#: Index of the opposite direction.
+DIR_OPPOSITE = wp.constant(vec8i(1, 0, 3, 2, 7, 6, 5, 4))
+#: ``1 / sqrt(2)``: the rotated stencil at a corner has spacing ``h / sqrt(2)``.
+INV_SQRT2 = wp.constant(0.70710678118654752)
 
 
 @wp.func
@@ -117,12 +126,52 @@ def solve_local(ax: float, bx: float, ay: float, by: float, c: float):
 
 
 @wp.func
-def local_update(T: wp.array(dtype=wp.float32), k: int, stride: int, c: float, order: int):
-    """Godunov update of cell ``k`` from its current neighbours, for crossing time ``c`` [s]."""
+def corner_time(T: wp.array(dtype=wp.float32), cost: wp.array(dtype=wp.float32),
+                corners: wp.array2d(dtype=wp.int32), q: int):
+    """Arrival time [s] at the convex obstacle corner ``q`` (a grid vertex with one blocked cell of four).
+
+    ``corners[q]`` holds the padded indices of its two side cells and of the diagonal cell, which sit at
+    ``h / sqrt(2)`` from the corner along two orthogonal diagonals (the side cells on one, the diagonal cell
+    and the blocked cell on the other): the first-order Godunov update on that rotated stencil, exact for a
+    locally planar front. Returns ``(t, k_side, k_diag, use_side, use_diag, c_rot)`` for the adjoint.
+    """
+    k_side = corners[q, 0]
+    t_side = T[k_side]
+    k_other = corners[q, 1]
+    if T[k_other] < t_side:
+        k_side = k_other
+        t_side = T[k_other]
+    k_diag = corners[q, 2]
+    c_rot = wp.abs(cost[k_diag]) * INV_SQRT2
+    t, use_side, use_diag = solve_local(1.0, t_side, 1.0, T[k_diag], c_rot)
+    return t, k_side, k_diag, use_side, use_diag, c_rot
+
+
+@wp.func
+def local_update(T: wp.array(dtype=wp.float32), cost: wp.array(dtype=wp.float32), k: int, stride: int, c: float,
+                 order: int, fan: wp.array(dtype=wp.int32), fan_corner: wp.array(dtype=wp.int32),
+                 fan_dist: wp.array(dtype=wp.float32), corners: wp.array2d(dtype=wp.int32)):
+    """New value of cell ``k`` (crossing time ``c`` [s]) from its current neighbours.
+
+    The Godunov update, or, for a cell in the fan of a convex obstacle corner, the straight path from the
+    corner if that is earlier: ``T(corner) + distance * c``. Corners are where shortest paths bend; without
+    this the cells around a corner inherit an error of most of a cell, which every later corner adds to.
+    Returns ``(t, e)`` with ``e`` the winning fan entry, or -1 for the Godunov update.
+    """
     ax, bx, kx1, kx2, sx = upwind_axis(T, k, 1, order)
     ay, by, ky1, ky2, sy = upwind_axis(T, k, stride, order)
     t, use_x, use_y = solve_local(ax, bx, ay, by, c)
-    return t
+    best = int(-1)
+    f = fan[k]
+    if f >= 0:
+        start = f >> 4
+        for e in range(start, start + (f & 15)):
+            tc, k_side, k_diag, use_side, use_diag, c_rot = corner_time(T, cost, corners, fan_corner[e])
+            via = tc + fan_dist[e] * c
+            if via < t:
+                t = via
+                best = e
+    return t, best
 
 
 @wp.func
@@ -148,13 +197,32 @@ def sweep_flips(s: int, flip_x0: int, flip_y0: int, x_first: int):
     return flip_x0 ^ px, flip_y0 ^ py
 
 
+@wp.func
+def wake_neighbour(wake: wp.array2d(dtype=wp.float32), tx: int, ty: int, tiles_x: int, tiles_y: int, d: int,
+                   t: float):
+    """Wake the tile in direction ``d`` of tile ``(tx, ty)`` for a new value ``t`` [s] it may read."""
+    nbx = tx + DIR_DX[d]
+    nby = ty + DIR_DY[d]
+    if nbx >= 0 and nbx < tiles_x and nby >= 0 and nby < tiles_y:
+        # The neighbour sees this tile in the opposite direction; only this tile writes that slot.
+        slot = 1 + DIR_OPPOSITE[d]
+        nb = nby * tiles_x + nbx
+        wake[slot, nb] = wp.min(wake[slot, nb], t)
+
+
 @wp.kernel
 def sweep_tiles(
     T: wp.array(dtype=wp.float32),
     cost: wp.array(dtype=wp.float32),
+    fan: wp.array(dtype=wp.int32),
+    fan_corner: wp.array(dtype=wp.int32),
+    fan_dist: wp.array(dtype=wp.float32),
+    corners: wp.array2d(dtype=wp.int32),
+    corner_wake: wp.array(dtype=wp.uint8),
     tiles: wp.array(dtype=wp.int32),
     offset: int,
-    wake: wp.array2d(dtype=wp.uint8),
+    wake: wp.array2d(dtype=wp.float32),
+    sweeps: wp.array(dtype=wp.int32),
     nx: int,
     ny: int,
     stride: int,
@@ -171,14 +239,18 @@ def sweep_tiles(
     until one whole sweep changes no cell by more than ``tol * cost`` (the tile is then at the fixed point of
     the scheme given its neighbours), or ``max_sweeps`` sweeps were made (the tile wakes itself again).
 
-    ``wake[tile, :]`` says why a tile is pending: byte ``WAKE_SELF`` (set by the tile itself) or
-    ``WAKE_FROM_XMIN`` ... ``WAKE_FROM_YMAX`` (set by the neighbour on that side, when it lowered a cell
-    within the stencil's reach below the value of the cell across the shared side, i.e. when the
-    neighbour's new value can be upwind for this tile). One writer per byte keeps concurrent launches
-    race-free; the first sweep of a visit goes in the direction the information came from.
+    ``wake[:, tile]`` (``WAKE_SLOTS`` per tile, ``inf`` = no reason) says why and from when a tile is pending:
+    slot 0 is set by the tile itself, slot ``1 + d`` by its neighbour in direction ``d``, each holding the
+    earliest new value [s] that the writer produced for it. A tile wakes a neighbour when it lowered a cell
+    that the neighbour reads below the value of the neighbour's cell across the shared side (so the new value
+    can be upwind there), or a corner cell (``corner_wake`` holds, per cell, the directions of the tiles whose
+    cells read it through a corner fan). The scheduler uses the times to process tiles roughly in the order
+    the front reaches them. The first sweep of a visit goes in the direction the information came from.
 
-    Callers must only list tiles of one checkerboard colour per launch: such tiles share no stencil, so
-    concurrent launches are race-free and the result does not depend on the thread count.
+    Callers must list tiles of one colour of a 2 x 2 colouring per launch: such tiles are two tiles apart and
+    share no stencil (tiles are larger than the corner fans), and every wake slot has a single writer, so
+    concurrent launches are race-free and the result does not depend on the thread count. ``sweeps[tile]``
+    counts the sweeps made (for the solver's statistics).
     """
     tid = wp.tid()
     t_id = tiles[offset + tid]
@@ -188,14 +260,24 @@ def sweep_tiles(
     y0 = ty * tile
     wx = wp.min(x0 + tile, nx) - x0
     wy = wp.min(y0 + tile, ny) - y0
-    band = order  # how far from a side a cell is still read by the neighbouring tile
+    band = order  # how far from a side a cell is still read by the neighbouring tile's stencil
 
-    from_xmin = int(wake[t_id, WAKE_FROM_XMIN])
-    from_xmax = int(wake[t_id, WAKE_FROM_XMAX])
-    from_ymin = int(wake[t_id, WAKE_FROM_YMIN])
-    from_ymax = int(wake[t_id, WAKE_FROM_YMAX])
-    for w in range(WAKE_BYTES):
-        wake[t_id, w] = wp.uint8(0)
+    from_xmin = int(0)
+    from_xmax = int(0)
+    from_ymin = int(0)
+    from_ymax = int(0)
+    for d in range(8):
+        if wake[1 + d, t_id] < wp.inf:
+            if DIR_DX[d] < 0:
+                from_xmin = 1
+            if DIR_DX[d] > 0:
+                from_xmax = 1
+            if DIR_DY[d] < 0:
+                from_ymin = 1
+            if DIR_DY[d] > 0:
+                from_ymax = 1
+    for w in range(WAKE_SLOTS):
+        wake[w, t_id] = wp.inf
     # Information from x-min travels towards +x (no flip), from x-max towards -x.
     flip_x0 = int(0)
     if from_xmax == 1 and from_xmin == 0:
@@ -207,14 +289,15 @@ def sweep_tiles(
     if (from_xmin + from_xmax) > 0 and (from_ymin + from_ymax) == 0:
         x_first = 1
 
-    wake_xmin = int(0)
-    wake_xmax = int(0)
-    wake_ymin = int(0)
-    wake_ymax = int(0)
     converged = int(0)
+    t_last = float(wp.inf)  # earliest value changed in the last sweep
+    inf = float(wp.inf)
+    done = int(0)
     for s in range(max_sweeps):
         flip_x, flip_y = sweep_flips(s, flip_x0, flip_y0, x_first)
         changed = int(0)
+        t_last = inf
+        done += 1
         # Anti-diagonal order: the cells of one diagonal do not depend on each other, so the CPU can overlap
         # their updates; the result is identical to a row-by-row sweep in the same direction.
         for dd in range(wx + wy - 1):
@@ -228,44 +311,47 @@ def sweep_tiles(
                 k = (y0 + j + PAD) * stride + x0 + PAD + i
                 c = cost[k]
                 if c > 0.0 and c < wp.inf:
-                    t = local_update(T, k, stride, c, order)
+                    t, e = local_update(T, cost, k, stride, c, order, fan, fan_corner, fan_dist, corners)
                     old = T[k]
                     if t != old:
                         T[k] = t
                         if wp.abs(old - t) > tol * c:
                             changed = 1
+                            t_last = wp.min(t_last, t)
                             # Wake a neighbour only if this value can be upwind for the cell across the side.
                             if i < band:
                                 if t < T[k - i - 1]:
-                                    wake_xmin = 1
+                                    wake_neighbour(wake, tx, ty, tiles_x, tiles_y, 0, t)
                             if i >= wx - band:
                                 if t < T[k + wx - i]:
-                                    wake_xmax = 1
+                                    wake_neighbour(wake, tx, ty, tiles_x, tiles_y, 1, t)
                             if j < band:
                                 if t < T[k - (j + 1) * stride]:
-                                    wake_ymin = 1
+                                    wake_neighbour(wake, tx, ty, tiles_x, tiles_y, 2, t)
                             if j >= wy - band:
                                 if t < T[k + (wy - j) * stride]:
-                                    wake_ymax = 1
+                                    wake_neighbour(wake, tx, ty, tiles_x, tiles_y, 3, t)
+                            cw = int(corner_wake[k])
+                            if cw != 0:
+                                for d in range(8):
+                                    if (cw >> d) & 1 != 0:
+                                        wake_neighbour(wake, tx, ty, tiles_x, tiles_y, d, t)
         if changed == 0:
             converged = 1
             break
+    sweeps[t_id] = sweeps[t_id] + done
     if converged == 0:
-        wake[t_id, WAKE_SELF] = wp.uint8(1)
-    if wake_xmin == 1 and tx > 0:
-        wake[t_id - 1, WAKE_FROM_XMAX] = wp.uint8(1)
-    if wake_xmax == 1 and tx < tiles_x - 1:
-        wake[t_id + 1, WAKE_FROM_XMIN] = wp.uint8(1)
-    if wake_ymin == 1 and ty > 0:
-        wake[t_id - tiles_x, WAKE_FROM_YMAX] = wp.uint8(1)
-    if wake_ymax == 1 and ty < tiles_y - 1:
-        wake[t_id + tiles_x, WAKE_FROM_YMIN] = wp.uint8(1)
+        wake[0, t_id] = t_last
 
 
 @wp.kernel
 def adjoint_sweep(
     T: wp.array(dtype=wp.float32),
     cost: wp.array(dtype=wp.float32),
+    fan: wp.array(dtype=wp.int32),
+    fan_corner: wp.array(dtype=wp.int32),
+    fan_dist: wp.array(dtype=wp.float32),
+    corners: wp.array2d(dtype=wp.int32),
     order_desc: wp.array(dtype=wp.int32),
     stride: int,
     h: float,
@@ -276,51 +362,73 @@ def adjoint_sweep(
     """Reverse-mode sweep of the converged upwind system, launched with ``dim = 1``.
 
     ``lam`` enters holding ``dJ/dT`` and leaves holding the adjoint ``lambda = (I - W^T)^-1 dJ/dT`` of the
-    linear system ``dT = W dT + (dT/dS)_local dS`` obtained by differentiating every cell's local equation.
-    Cells are visited in decreasing ``T`` (``order_desc`` holds padded flat indices): a cell only depends on
-    upwind cells with smaller ``T``, so its ``lambda`` is final when it is visited and is pushed to its upwind
-    cells. ``grad_speed[k]`` [s^2/m] receives ``lambda_k dT_k/dS_k``. Frozen source cells are skipped here
-    (their speed dependence is applied by the caller).
+    linear system ``dT = W dT + (dT/dS)_local dS`` obtained by differentiating every cell's local equation
+    (the Godunov update, or the corner-fan path that won in :func:`local_update`). Cells are visited in
+    decreasing ``T`` (``order_desc`` holds padded flat indices): a cell only depends on upwind cells with
+    smaller ``T``, so its ``lambda`` is final when it is visited and is pushed to its upwind cells.
+    ``grad_speed[k]`` [s^2/m] accumulates ``dJ/dS_k``. Frozen source cells are skipped here (the caller adds
+    their exact-initialisation terms).
     """
     for n in range(order_desc.shape[0]):
         k = order_desc[n]
         c = cost[k]
         lk = lam[k]
         if c > 0.0 and c < wp.inf and lk != 0.0:
-            ax, bx, kx1, kx2, sx = upwind_axis(T, k, 1, order)
-            ay, by, ky1, ky2, sy = upwind_axis(T, k, stride, order)
-            t, use_x, use_y = solve_local(ax, bx, ay, by, c)
             tk = T[k]
-            # F(t) = sum_k alpha_k^2 (t - b_k)^2 - c^2 = 0; dF/dt / 2 = sum_k alpha_k^2 (t - b_k).
-            gx = float(0.0)
-            gy = float(0.0)
-            if use_x == 1:
-                gx = ax * ax * (tk - bx)
-            if use_y == 1:
-                gy = ay * ay * (tk - by)
-            half_dfdt = gx + gy
-            if half_dfdt > 0.0:
-                s = h / c
-                # dF/dS / 2 = h^2 / S^3 = c^2 / S, so dt/dS = -(c^2 / S) / half_dfdt.
-                grad_speed[k] = grad_speed[k] + lk * wp.float64(-(c * c / s) / half_dfdt)
+            s = h / c
+            t, e = local_update(T, cost, k, stride, c, order, fan, fan_corner, fan_dist, corners)
+            if e >= 0:
+                # T_k = T_corner + d c_k: the corner time is a rotated first-order Godunov update.
+                tc, k_side, k_diag, use_side, use_diag, c_rot = corner_time(T, cost, corners, fan_corner[e])
+                d = fan_dist[e]
+                grad_speed[k] = grad_speed[k] + lk * wp.float64(-d * c / s)  # d c_k / d S_k = -c_k / S_k
+                g_side = float(0.0)
+                g_diag = float(0.0)
+                if use_side == 1:
+                    g_side = tc - T[k_side]
+                if use_diag == 1:
+                    g_diag = tc - T[k_diag]
+                den = g_side + g_diag
+                if den > 0.0:
+                    lam[k_side] = lam[k_side] + lk * wp.float64(g_side / den)
+                    lam[k_diag] = lam[k_diag] + lk * wp.float64(g_diag / den)
+                    # dtc/dc_rot = c_rot / den and dc_rot/dS_diag = -c_rot / S_diag.
+                    s_diag = h / wp.abs(cost[k_diag])
+                    grad_speed[k_diag] = grad_speed[k_diag] + lk * wp.float64(-(c_rot * c_rot / s_diag) / den)
+            else:
+                ax, bx, kx1, kx2, sx = upwind_axis(T, k, 1, order)
+                ay, by, ky1, ky2, sy = upwind_axis(T, k, stride, order)
+                t2, use_x, use_y = solve_local(ax, bx, ay, by, c)
+                # F(t) = sum_k alpha_k^2 (t - b_k)^2 - c^2 = 0; dF/dt / 2 = sum_k alpha_k^2 (t - b_k).
+                gx = float(0.0)
+                gy = float(0.0)
                 if use_x == 1:
-                    wx = lk * wp.float64(gx / half_dfdt)
-                    if sx == 1:
-                        lam[kx1] = lam[kx1] + wx * wp.float64(4.0 / 3.0)
-                        lam[kx2] = lam[kx2] - wx * wp.float64(1.0 / 3.0)
-                    else:
-                        lam[kx1] = lam[kx1] + wx
+                    gx = ax * ax * (tk - bx)
                 if use_y == 1:
-                    wy = lk * wp.float64(gy / half_dfdt)
-                    if sy == 1:
-                        lam[ky1] = lam[ky1] + wy * wp.float64(4.0 / 3.0)
-                        lam[ky2] = lam[ky2] - wy * wp.float64(1.0 / 3.0)
-                    else:
-                        lam[ky1] = lam[ky1] + wy
+                    gy = ay * ay * (tk - by)
+                half_dfdt = gx + gy
+                if half_dfdt > 0.0:
+                    # dF/dS / 2 = h^2 / S^3 = c^2 / S, so dt/dS = -(c^2 / S) / half_dfdt.
+                    grad_speed[k] = grad_speed[k] + lk * wp.float64(-(c * c / s) / half_dfdt)
+                    if use_x == 1:
+                        wx = lk * wp.float64(gx / half_dfdt)
+                        if sx == 1:
+                            lam[kx1] = lam[kx1] + wx * wp.float64(4.0 / 3.0)
+                            lam[kx2] = lam[kx2] - wx * wp.float64(1.0 / 3.0)
+                        else:
+                            lam[kx1] = lam[kx1] + wx
+                    if use_y == 1:
+                        wy = lk * wp.float64(gy / half_dfdt)
+                        if sy == 1:
+                            lam[ky1] = lam[ky1] + wy * wp.float64(4.0 / 3.0)
+                            lam[ky2] = lam[ky2] - wy * wp.float64(1.0 / 3.0)
+                        else:
+                            lam[ky1] = lam[ky1] + wy
 
 
 @wp.func
-def bilinear_corners(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2, h: float, nx: int, ny: int, stride: int):
+def bilinear_corners(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2, h: float, nx: int, ny: int,
+                     stride: int):
     """Bilinear stencil of world point ``p`` [m]: ``(k00, tx, ty, inside)``.
 
     ``k00`` is the padded flat index of the lower-left of the four surrounding cell centres and ``(tx, ty)``
@@ -350,43 +458,91 @@ def bilinear_corners(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2,
 
 
 @wp.func
-def sample_bilinear(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2, h: float, nx: int, ny: int, stride: int):
-    """``(T(p), grad T(p))`` of the bilinear interpolant over the *finite* corners, renormalised.
+def extrapolated(T: wp.array(dtype=wp.float32), k_near: int, k_far: int, weight: float, out: wp.array(dtype=wp.float64),
+                 splat: int):
+    """Linear extrapolation ``2 T[near] - T[far]`` one cell past ``near`` (``T[near]`` alone if ``far`` is not
+    reached); with ``splat``, adds ``weight`` times its derivative to ``out`` instead of reading it."""
+    t_near = T[k_near]
+    t_far = T[k_far]
+    if t_far < wp.inf:
+        if splat == 1:
+            wp.atomic_add(out, k_near, wp.float64(2.0 * weight))
+            wp.atomic_add(out, k_far, wp.float64(-weight))
+        return 2.0 * t_near - t_far
+    if splat == 1:
+        wp.atomic_add(out, k_near, wp.float64(weight))
+    return t_near
 
-    Corners with ``T = inf`` (obstacles, unknown, outside) get weight 0 and the remaining weights are
-    rescaled to sum to 1; the gradient [s/m] is the exact derivative of that interpolant. Returns
-    ``(inf, 0)`` where ``bilinear_corners`` says the point is not inside a reached cell.
+
+@wp.func
+def corner_value(T: wp.array(dtype=wp.float32), k00: int, c: int, stride: int, weight: float,
+                 out: wp.array(dtype=wp.float64), splat: int):
+    """Value of corner ``c`` (bit 0: +x, bit 1: +y) of the bilinear stencil at ``k00``.
+
+    A reached corner gives its own ``T``. An unreached one (obstacle, unknown, outside) is extrapolated from
+    the reached corners next to it, linearly along the row and/or the column (the mean of both where both
+    exist), else copied from the diagonal corner: so the interpolant keeps its slope up to a wall instead of
+    flattening, and ``-grad T`` does not run along walls. With ``splat``, adds ``weight`` times the
+    derivative of the value with respect to each cell to ``out`` instead.
     """
+    cx = c % 2
+    cy = c // 2
+    k = k00 + cy * stride + cx
+    if T[k] < wp.inf:
+        if splat == 1:
+            wp.atomic_add(out, k, wp.float64(weight))
+        return T[k]
+    sx = 1 - 2 * cx  # step from this corner to its row partner
+    sy = (1 - 2 * cy) * stride  # and to its column partner
+    row_ok = T[k + sx] < wp.inf
+    col_ok = T[k + sy] < wp.inf
+    value = float(0.0)
+    if row_ok and col_ok:
+        value = 0.5 * (extrapolated(T, k + sx, k + 2 * sx, 0.5 * weight, out, splat)
+                       + extrapolated(T, k + sy, k + 2 * sy, 0.5 * weight, out, splat))
+    elif row_ok:
+        value = extrapolated(T, k + sx, k + 2 * sx, weight, out, splat)
+    elif col_ok:
+        value = extrapolated(T, k + sy, k + 2 * sy, weight, out, splat)
+    else:
+        value = T[k + sx + sy]
+        if splat == 1:
+            wp.atomic_add(out, k + sx + sy, wp.float64(weight))
+    return value
+
+
+@wp.func
+def bilinear_weight(c: int, tx: float, ty: float):
+    """Bilinear weight of corner ``c`` at ``(tx, ty)`` and its derivative with respect to ``(tx, ty)``."""
+    wx = 1.0 - tx
+    dwx = -1.0
+    if c % 2 == 1:
+        wx = tx
+        dwx = 1.0
+    wy = 1.0 - ty
+    dwy = -1.0
+    if c // 2 == 1:
+        wy = ty
+        dwy = 1.0
+    return wx * wy, wp.vec2(dwx * wy, wx * dwy)
+
+
+@wp.func
+def sample_bilinear(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2, h: float, nx: int, ny: int,
+                    stride: int, sink: wp.array(dtype=wp.float64)):
+    """``(T(p), grad T(p))``: the bilinear interpolant of the stencil's corner values (:func:`corner_value`)
+    and its exact gradient [s/m]. ``(inf, 0)`` where ``bilinear_corners`` says the point is not inside a
+    reached cell. ``sink`` is any float64 array (:func:`corner_value` only writes to it when splatting)."""
     k00, tx, ty, inside = bilinear_corners(T, p, origin, h, nx, ny, stride)
     if inside == 0:
         return float(wp.inf), wp.vec2(0.0, 0.0)
-    num = float(0.0)
-    den = float(0.0)
-    dnum = wp.vec2(0.0, 0.0)
-    dden = wp.vec2(0.0, 0.0)
+    value = float(0.0)
+    grad = wp.vec2(0.0, 0.0)
     for c in range(4):
-        cx = c % 2
-        cy = c // 2
-        tv = T[k00 + cy * stride + cx]
-        if tv < wp.inf:
-            wx = 1.0 - tx
-            dwx = -1.0
-            if cx == 1:
-                wx = tx
-                dwx = 1.0
-            wy = 1.0 - ty
-            dwy = -1.0
-            if cy == 1:
-                wy = ty
-                dwy = 1.0
-            w = wx * wy
-            dw = wp.vec2(dwx * wy, wx * dwy) / h
-            num += w * tv
-            den += w
-            dnum += dw * tv
-            dden += dw
-    value = num / den
-    grad = (dnum - dden * value) / den
+        v = corner_value(T, k00, c, stride, 0.0, sink, 0)
+        w, dw = bilinear_weight(c, tx, ty)
+        value += w * v
+        grad += dw * (v / h)
     return value, grad
 
 
@@ -399,12 +555,13 @@ def sample_points(
     nx: int,
     ny: int,
     stride: int,
+    sink: wp.array(dtype=wp.float64),
     out_t: wp.array(dtype=wp.float32),
     out_grad: wp.array(dtype=wp.vec2),
 ):
     """Batched ``T`` [s] and ``grad T`` [s/m] at world points [m] (see :func:`sample_bilinear`)."""
     i = wp.tid()
-    value, grad = sample_bilinear(T, points[i], origin, h, nx, ny, stride)
+    value, grad = sample_bilinear(T, points[i], origin, h, nx, ny, stride, sink)
     out_t[i] = value
     out_grad[i] = grad
 
@@ -423,29 +580,11 @@ def splat_points(
 ):
     """Transpose of :func:`sample_points` for the values: ``out[k] += weights[i] * dT(points[i]) / dT[k]``."""
     i = wp.tid()
-    p = points[i]
-    k00, tx, ty, inside = bilinear_corners(T, p, origin, h, nx, ny, stride)
+    k00, tx, ty, inside = bilinear_corners(T, points[i], origin, h, nx, ny, stride)
     if inside == 1:
-        den = float(0.0)
         for c in range(4):
-            if T[k00 + (c // 2) * stride + c % 2] < wp.inf:
-                wx = 1.0 - tx
-                if c % 2 == 1:
-                    wx = tx
-                wy = 1.0 - ty
-                if c // 2 == 1:
-                    wy = ty
-                den += wx * wy
-        for c in range(4):
-            kc = k00 + (c // 2) * stride + c % 2
-            if T[kc] < wp.inf:
-                wx = 1.0 - tx
-                if c % 2 == 1:
-                    wx = tx
-                wy = 1.0 - ty
-                if c // 2 == 1:
-                    wy = ty
-                wp.atomic_add(out, kc, weights[i] * wp.float64(wx * wy / den))
+            w, dw = bilinear_weight(c, tx, ty)
+            corner_value(T, k00, c, stride, float(weights[i]) * w, out, 1)
 
 
 @wp.kernel
@@ -460,6 +599,7 @@ def trace_paths(
     stride: int,
     step: float,
     max_steps: int,
+    sink: wp.array(dtype=wp.float64),
     out_points: wp.array2d(dtype=wp.vec2),
     out_count: wp.array(dtype=wp.int32),
     out_reached: wp.array(dtype=wp.int32),
@@ -467,7 +607,8 @@ def trace_paths(
     """Follow ``-grad T`` from each start with steps of ``step`` [m] until within one step of a goal.
 
     ``out_points[i, :out_count[i]]`` is the path (start first, the reached goal last); ``out_reached[i]`` is
-    1 on success, 0 if the walk left the reached region, stalled on a zero gradient or ran out of steps.
+    1 on success, 0 if the walk started outside the reached region, stalled on a zero gradient, was cornered
+    against obstacles or ran out of steps. A step that would enter a blocked cell slides along the wall.
     """
     i = wp.tid()
     p = starts[i]
@@ -489,11 +630,28 @@ def trace_paths(
                 count += 1
             reached = 1
             break
-        value, grad = sample_bilinear(T, p, origin, h, nx, ny, stride)
+        value, grad = sample_bilinear(T, p, origin, h, nx, ny, stride, sink)
         gn = wp.length(grad)
         if value == wp.inf or gn == 0.0:
             break
-        p = p - grad * (step / gn)
+        d = grad * (-step / gn)
+        q = p + d
+        t_q, g_q = sample_bilinear(T, q, origin, h, nx, ny, stride, sink)
+        if t_q == wp.inf:
+            # The step would enter a blocked cell (shortest paths graze walls and corners): slide along the
+            # wall instead, keeping whichever axis component stays in reached cells and gets earlier.
+            qx = p + wp.vec2(d[0], 0.0)
+            qy = p + wp.vec2(0.0, d[1])
+            t_x, g_x = sample_bilinear(T, qx, origin, h, nx, ny, stride, sink)
+            t_y, g_y = sample_bilinear(T, qy, origin, h, nx, ny, stride, sink)
+            q = qx
+            t_q = t_x
+            if t_y < t_x:
+                q = qy
+                t_q = t_y
+            if t_q >= value:
+                break  # cornered: no move gets earlier
+        p = q
         out_points[i, count] = p
         count += 1
     out_count[i] = count

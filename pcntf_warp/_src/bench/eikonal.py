@@ -8,9 +8,9 @@ Two cases at each grid size, unit speed (``T`` is the geodesic distance [m]) on 
   domain (visibility graph over the rectangles' corners + Dijkstra, then the best visible corner per point),
   evaluated at a fixed random sample of free cells.
 
-Each solver runs once to warm up (Warp compiles its kernels on first use), then ``repeats`` times; the
-reported time is the median [ms] of the full call (for this solver: checks, set-up, solve, copy-back; for
-scikit-fmm: ``travel_time``). Errors are relative, ``|T - T_ref| / T_ref``, over free cells farther than
+Each solver runs once to warm up (Warp compiles its kernels on first use), then ``repeats`` times, the two
+solvers taking turns; the reported time is the median [ms] of the full call (for this solver: checks, set-up,
+solve; for scikit-fmm: ``travel_time``). Errors are relative, ``|T - T_ref| / T_ref``, over free cells farther than
 ``init_radius + 2`` cells from the goal. Both solvers get the same exact start: this solver's exact disc of
 ``init_radius`` cells, scikit-fmm the zero contour ``phi = |x - g| - r0`` with ``r0`` the same radius (its
 travel time plus ``r0`` is then the distance to the goal).
@@ -47,7 +47,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[512, 1024, 2048],
                         help="grid sizes n (n x n cells, multiples of 64; default: 512 1024 2048)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per solver and case (median reported)")
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads for the Warp solver (default: all cores)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="CPU threads for the Warp solver (default: all cores)")
     parser.add_argument("--orders", type=int, nargs="+", default=[1, 2], choices=[1, 2],
                         help="upwind orders to run, for both solvers (default: 1 2)")
     parser.add_argument("--samples", type=int, default=20000,
@@ -191,14 +192,18 @@ def _errors(case: Case, T: np.ndarray) -> dict:
             "max_rel_error": float(np.max(rel)), "error_cells": int(ok.sum())}
 
 
-def _median_ms(fn, repeats: int) -> tuple[float, object]:
-    result = fn()  # warm-up (and kernel compilation on the first call)
-    times = []
+def _interleaved_ms(fns: dict, repeats: int) -> tuple[dict, dict]:
+    """Median wall time [ms] of each ``fns[name]()`` over ``repeats`` runs after one warm-up run each (which
+    also compiles the Warp kernels), and each function's last result. The solvers take turns within every
+    repeat, so a machine whose load changes during the run slows them alike."""
+    results = {name: fn() for name, fn in fns.items()}
+    times: dict = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times), result
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            results[name] = fn()
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return {name: statistics.median(t) for name, t in times.items()}, results
 
 
 def _skfmm_inputs(case: Case, r0: float):
@@ -234,26 +239,29 @@ def run_benchmark(args) -> dict:
     for n in sizes:
         for name in ("open", "maze"):
             case = make_case(name, n, init_radius, samples)
+            h = case.grid.resolution
+            r0 = init_radius * h
+            phi, speed = _skfmm_inputs(case, r0)
             for order in orders:
                 config = EikonalConfig(order=order, threads=threads, init_radius=init_radius)
-                ms, sol = _median_ms(lambda: solve_eikonal(case.grid, case.goal, config=config, device=device), repeats)
+                fns = {"pcntf-warp": lambda: solve_eikonal(case.grid, case.goal, config=config, device=device)}
+                if skfmm is not None:
+                    fns["scikit-fmm"] = lambda: skfmm.travel_time(phi, speed, dx=h, order=order)
+                ms, out = _interleaved_ms(fns, repeats)
+                sol = out["pcntf-warp"]
                 rows.append({
                     "case": name, "n": n, "cells": n * n, "solver": "pcntf-warp", "order": order,
-                    "ms": ms, "mcells_per_s": n * n / ms / 1e3, "threads": sol.stats.threads,
-                    "rounds": sol.stats.rounds, "tile_visits": sol.stats.tile_visits,
+                    "ms": ms["pcntf-warp"], "mcells_per_s": n * n / ms["pcntf-warp"] / 1e3,
+                    "threads": sol.stats.threads, "rounds": sol.stats.rounds, "tile_visits": sol.stats.tile_visits,
                     "converged": sol.stats.converged, **_errors(case, sol.T),
                 })
-                if skfmm is None:
-                    continue
-                r0 = config.init_radius * case.grid.resolution
-                phi, speed = _skfmm_inputs(case, r0)
-                ms, tt = _median_ms(lambda: skfmm.travel_time(phi, speed, dx=case.grid.resolution, order=order),
-                                    repeats)
-                T = np.ma.filled(tt, np.inf) + r0
-                rows.append({
-                    "case": name, "n": n, "cells": n * n, "solver": "scikit-fmm", "order": order,
-                    "ms": ms, "mcells_per_s": n * n / ms / 1e3, "threads": 1, **_errors(case, T),
-                })
+                if skfmm is not None:
+                    T = np.ma.filled(out["scikit-fmm"], np.inf) + r0
+                    rows.append({
+                        "case": name, "n": n, "cells": n * n, "solver": "scikit-fmm", "order": order,
+                        "ms": ms["scikit-fmm"], "mcells_per_s": n * n / ms["scikit-fmm"] / 1e3, "threads": 1,
+                        **_errors(case, T),
+                    })
 
     def find(solver, case="maze", n=1024, order=2):
         return next((r for r in rows if (r["solver"], r["case"], r["n"], r["order"]) == (solver, case, n, order)), None)
@@ -279,7 +287,8 @@ def run_benchmark(args) -> dict:
         "repeats": repeats,
         "device": device,
         "versions": versions,
-        "config": {"tile": EikonalConfig().tile, "init_radius": init_radius, "tol": EikonalConfig().tol},
+        "config": {**{k: getattr(EikonalConfig(), k) for k in ("tile", "tol", "corner_radius", "window", "max_sweeps")},
+                   "init_radius": init_radius},
         "reference": "open: exact |x - g| at all free cells; maze: exact polygon geodesic (visibility graph) at "
                      f"{samples} random free cells; cells within init_radius + 2 cells of the goal excluded",
         "rows": rows,

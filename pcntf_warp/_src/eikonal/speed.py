@@ -76,7 +76,8 @@ def check_speed(grid: SceneGrid, speed, passable: np.ndarray) -> np.ndarray:
     passable cell; raise :class:`ArgumentError` naming the first offending cell otherwise."""
     speed = np.asarray(speed)
     if speed.shape != grid.shape:
-        raise ArgumentError(f"speed grid has shape {speed.shape}, expected the scene grid's shape {grid.shape} [ny, nx]")
+        raise ArgumentError(f"speed grid has shape {speed.shape}, expected the scene grid's shape {grid.shape} "
+                            "[ny, nx]")
     if not np.issubdtype(speed.dtype, np.number) or np.iscomplexobj(speed):
         raise ArgumentError(f"speed grid must hold real numbers [m/s], got dtype {speed.dtype}")
     speed = speed.astype(np.float32)
