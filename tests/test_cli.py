@@ -73,6 +73,7 @@ def test_demo_writes_png_usd_and_json(tmp_path, capsys):
 
     summary = run_json(capsys, "demo", "--out", str(tmp_path), "--steps", "12")
     assert summary["rollouts"] == 18
+    assert all(r["planned_path_length"] > 2.0 for r in summary["results"])
     assert summary["max_energy_residual"] < 1e-5
     assert summary["min_clearance_m"] > 0.25 - 2e-3
     travelled = {(r["episode"], r["payload_mass"], r["friction_scale"]): r["distance_travelled"]

@@ -1,9 +1,14 @@
 """The main job, ``pcntf demo``: one scene, a batch of rollouts under different payloads and grounds, and what
 they show (PNG over the map, animated USD over the scene, JSON summary).
 
-Success looks like: the same open-loop commands give visibly different trajectories; heavier payloads travel less
-far on high-rolling-resistance ground and slide wider where friction is low; no rollout passes through a wall; the
-energy balance of every rollout closes to float32 round-off (``max_energy_residual`` ~1e-6 of the kinetic energy).
+For each episode the demo plans the geometric shortest path (grid Eikonal solve with the clearance speed, footprint
+inflated) and tracks it closed-loop with pure pursuit in the physical simulator, under every payload and ground
+friction: the same plan and the same tracker meet different physics.
+
+Success looks like: the robots reach their goals (``time_to_goal``), later when heavy on high rolling resistance,
+sliding and bumping where friction is low (a geometry-only plan is not physically consistent, which is what
+PC-NTF corrects); no rollout passes through a wall (``min_clearance_m`` stays at the footprint radius); the energy
+balance of every rollout closes to float32 round-off (``max_energy_residual`` about 1e-6 of the kinetic energy).
 """
 
 from __future__ import annotations
@@ -25,21 +30,58 @@ class DemoConfig:
     episodes: int = 3  # episodes of the scene to drive from (one per terrain bay)
     payloads: tuple[float, ...] = (0.0, 15.0, 35.0)  # [kg]
     friction_scales: tuple[float, ...] = (1.0, 0.4)  # nominal and slippery ground
-    steps: int = 60  # control steps (dt = 0.1 s)
+    steps: int = 120  # control steps (dt = 0.1 s)
     speed: float = 0.9  # commanded forward speed [m/s]
 
 
-def open_loop_commands(start, goal, robot, steps: int, speed: float, dt: float) -> np.ndarray:
-    """``[steps, 2]`` commands: turn on the spot towards the goal, then drive straight at ``speed``."""
-    heading = math.atan2(goal[1] - start[1], goal[0] - start[0])
-    err = math.atan2(math.sin(heading - start[2]), math.cos(heading - start[2]))
-    turn_rate = 0.8 * robot.max_yaw_rate
-    turn_steps = min(steps, int(math.ceil(abs(err) / (turn_rate * dt))))
-    cmd = np.zeros((steps, 2), np.float32)
-    if turn_steps:
-        cmd[:turn_steps, 1] = err / (turn_steps * dt)
-    cmd[turn_steps:, 0] = speed
-    return cmd
+def pursuit_command(path: np.ndarray, arc: np.ndarray, pose, robot, speed: float, lookahead: float = 0.5):
+    """Pure-pursuit command ``(v, omega)`` that steers the pose ``(x, y, yaw)`` along the polyline ``path [M, 2]``
+    (cumulative arc length ``arc [M]``) at ``speed`` [m/s], towards the point ``lookahead`` [m] ahead of the nearest
+    path point; it turns on the spot while the heading error exceeds 60 degrees and stops within 0.15 m of the end."""
+    x, y, yaw = (float(v) for v in pose[:3])
+    if np.hypot(path[-1, 0] - x, path[-1, 1] - y) < 0.15:
+        return 0.0, 0.0
+    nearest = int(np.argmin(np.linalg.norm(path - (x, y), axis=1)))
+    target = [np.interp(arc[nearest] + lookahead, arc, path[:, i]) for i in range(2)]
+    err = math.atan2(target[1] - y, target[0] - x) - yaw
+    err = math.atan2(math.sin(err), math.cos(err))
+    omega = float(np.clip(2.5 * err, -robot.max_yaw_rate, robot.max_yaw_rate))
+    return (0.0 if abs(err) > math.radians(60) else speed * math.cos(err)), omega
+
+
+def track_paths(worlds, world, params, paths, starts, robot, steps: int, speed: float, sim):
+    """Drive every robot closed-loop along its path with :func:`pursuit_command`, one control step at a time;
+    returns the :class:`~.sim.rollout.Rollout` of all steps."""
+    from .sim.rollout import Rollout, RolloutEngine, initial_state
+
+    n = len(paths)
+    arcs = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]) for p in paths]
+    engine = RolloutEngine(worlds, n, 1, sim)
+    state = np.stack([initial_state(*st) for st in starts])
+    prev = np.zeros((n, 2), np.float32)
+    subs, energy, contact = [state[:, None]], [], []
+    for _ in range(steps):
+        cmd = np.array([pursuit_command(paths[i], arcs[i], state[i], robot, speed) for i in range(n)], np.float32)
+        engine.set_inputs(world=world, params=params, commands=cmd[:, None], prev_command=prev, state0=state)
+        engine.forward()
+        r = engine.result
+        subs.append(r.substates[:, 1:].copy())
+        energy.append(r.energy.copy())
+        contact.append(r.contact.copy())
+        state, prev = r.substates[:, -1].copy(), cmd
+    return Rollout(np.concatenate(subs, 1), np.concatenate(energy, 1), np.concatenate(contact, 1), sim.substeps,
+                   np.asarray(params))
+
+
+def geometric_path(scene, start, goal) -> np.ndarray:
+    """The geometric shortest path ``[M, 2]`` [m] for the robot's centre from ``start`` to ``goal``."""
+    from .eikonal.query import extract_path
+    from .eikonal.solver import solve_eikonal
+    from .eikonal.speed import footprint_blocked, geometric_speed
+
+    r = scene.robot.footprint_radius
+    solution = solve_eikonal(scene.grid, goal, geometric_speed(scene.grid, r), blocked=footprint_blocked(scene.grid, r))
+    return extract_path(solution, start[:2]).points
 
 
 def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device: str = "cpu") -> dict:
@@ -49,7 +91,7 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
     from .scenes.authoring import write_scene
     from .scenes.loader import load_scene
     from .scenes.suites import generate
-    from .sim.rollout import SimConfig, WorldStack, initial_state, robot_params, simulate
+    from .sim.rollout import SimConfig, WorldStack, robot_params
     from .sim.usd_export import write_rollouts_usd
 
     out = Path(out_dir)
@@ -65,18 +107,19 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
 
         x, y, yaw = scene.robot_pose
         episodes = (Episode("robot_pose", (x, y, yaw), (x + 3 * math.cos(yaw), y + 3 * math.sin(yaw))),)
-    rows, params, commands, state0 = [], [], [], []
+    rows, params, paths, starts = [], [], [], []
     for ep in episodes:
-        cmd = open_loop_commands(ep.start, ep.goal, scene.robot, config.steps, config.speed, sim.dt)
+        path = geometric_path(scene, ep.start, ep.goal)
         for payload in config.payloads:
             for mu_scale in config.friction_scales:
-                rows.append(dict(episode=ep.name, payload_mass=payload, friction_scale=mu_scale, goal=list(ep.goal)))
+                rows.append(dict(episode=ep.name, payload_mass=payload, friction_scale=mu_scale, goal=list(ep.goal),
+                                 planned_path_length=float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())))
                 params.append(robot_params(scene.robot, payload_mass=payload, friction_scale=mu_scale))
-                commands.append(cmd)
-                state0.append(initial_state(*ep.start))
+                paths.append(path)
+                starts.append(ep.start)
     worlds = WorldStack(scene.grid, device=device)
     t0 = time.perf_counter()
-    roll = simulate(worlds, 0, np.stack(params), np.stack(commands), state0=np.stack(state0), config=sim)
+    roll = track_paths(worlds, 0, np.stack(params), paths, starts, scene.robot, config.steps, config.speed, sim)
     elapsed = time.perf_counter() - t0
 
     states = roll.states
@@ -89,6 +132,7 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
             final_pose=[float(v) for v in states[i, -1, :3]],
             distance_travelled=float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()),
             final_distance_to_goal=float(np.linalg.norm(xy[-1] - np.asarray(row["goal"]))),
+            time_to_goal=_arrival_time(xy, row["goal"], sim.dt),
             max_speed=float(np.hypot(states[i, :, 3], states[i, :, 4]).max()),
             contact_steps=int(roll.step_contact[i].sum()),
             actuator_work=float(flows[i, 0]), slip_dissipation=float(flows[i, 1]),
@@ -115,6 +159,12 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
     return summary
 
 
+def _arrival_time(xy: np.ndarray, goal, dt: float, radius: float = 0.3):
+    """First time [s] the robot comes within ``radius`` [m] of the goal, or None."""
+    near = np.nonzero(np.linalg.norm(xy - np.asarray(goal), axis=1) < radius)[0]
+    return float(near[0] * dt) if len(near) else None
+
+
 def _min_clearance(scene, states) -> float:
     """Smallest distance [m] between a robot centre and an obstacle over all rollouts (>= footprint radius when
     nothing penetrates)."""
@@ -127,7 +177,7 @@ def _plot(scene, states, rows, dest) -> None:
     from .io import save_figure
     from .scenes.render import plot_scene
 
-    ax = plot_scene(scene, episodes=False, title="same commands, different payloads and grounds")
+    ax = plot_scene(scene, episodes=True, title="geometric plan executed under different payloads and grounds")
     payloads = sorted({r["payload_mass"] for r in rows})
     scales = sorted({r["friction_scale"] for r in rows}, reverse=True)
     cmap = plt.get_cmap("viridis")
@@ -138,7 +188,6 @@ def _plot(scene, states, rows, dest) -> None:
                 label=f"payload {r['payload_mass']:.0f} kg, mu x{r['friction_scale']:.1f}" if i < len(payloads) * len(
                     scales) else None)
         ax.plot(states[i, -1, 0], states[i, -1, 1], "o", color=color, ms=3)
-    ax.plot([], [], " ", label="start of each group: episode start")
     handles, labels = ax.get_legend_handles_labels()
     legend = ax.get_legend()
     ax.legend(handles, labels, loc="lower left", bbox_to_anchor=(1.01, 0.0), fontsize=7, frameon=False)
