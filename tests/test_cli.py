@@ -87,3 +87,18 @@ def test_demo_writes_png_usd_and_json(tmp_path, capsys):
               and not p.GetName().endswith("_path")]
     assert len(robots) == 18
     assert robots[0].GetAttribute("xformOp:translate").GetNumTimeSamples() == 13
+
+
+def test_demo_shows_that_physics_changes_how_a_geometric_plan_executes(tmp_path):
+    """The default demo: on the grass short cut the loaded robots arrive later or not at all; on slippery ground the
+    wet corner costs time; the nominal robot arrives everywhere."""
+    from pcntf_warp._src.demo import DemoConfig, run_demo
+
+    summary = run_demo(tmp_path, DemoConfig())
+    t = {(r["episode"], r["payload_mass"], r["friction_scale"]): r["time_to_goal"] for r in summary["results"]}
+    never = float("inf")
+    t = {k: never if v is None else v for k, v in t.items()}
+    assert all(t[(ep, 0.0, 1.0)] < never for ep in ("ep_000", "ep_001", "ep_002"))
+    assert t[("ep_000", 0.0, 1.0)] < t[("ep_000", 15.0, 1.0)] < t[("ep_000", 35.0, 1.0)]
+    assert t[("ep_001", 0.0, 0.4)] > t[("ep_001", 0.0, 1.0)]
+    assert summary["min_clearance_m"] > 0.25 - 2e-3
