@@ -184,11 +184,11 @@ def wheel_balance(u: wp.vec2, w_ref: float, w_guess: float, r: float, gain: floa
     direction and ``dw_du`` [rad/m] how the balanced wheel speed follows the contact's rolling speed.
 
     The balance is monotone in ``f_x`` on ``(-F, F)``, so a bisection bracket keeps the Newton iterations safe.
-    Iterations stop once the residual is below 1e-6 of ``r F``; the last one taken is then a Newton step from a
-    converged point, whose derivative is that of the root (implicit function theorem), so gradients through the
-    solve are right. From the warm start (the last substep's wheel speed) the balance converges within the six
-    iterations to float32 round-off (float64 check on random rollouts: largest residual 2e-7 of ``r F``; five
-    iterations leave 3e-4).
+    Iterations stop after the step taken from a point whose residual is below 1e-4 of ``r F``; that last step is a
+    Newton step from a converged point, whose derivative is that of the root (implicit function theorem), so
+    gradients through the solve are right. From the warm start (the last substep's wheel speed) this takes two
+    evaluations on average; measured in float64 on random rollouts, the largest residual left is 6e-5 of ``r F``
+    (99.9% of substeps below 7e-6).
     """
     big_f = wp.max(fmax, MIN_FRICTION_FORCE)
     big_s = wp.sqrt(u[1] * u[1] + v_slip * v_slip)  # slip scale across the rolling direction
@@ -196,7 +196,7 @@ def wheel_balance(u: wp.vec2, w_ref: float, w_guess: float, r: float, gain: floa
     f = big_f * s0 / wp.sqrt(s0 * s0 + big_s * big_s)  # warm start from the last wheel speed
     lo = -big_f
     hi = big_f
-    tol = 1.0e-6 * r * big_f
+    tol = 1.0e-4 * r * big_f  # the Newton step taken from there lands far closer
     done = int(0)
     tr = float(0.0)
     g = float(0.0)

@@ -91,7 +91,7 @@ def wheel_balance(o: _Ops, u_x, u_y, w_ref, w_guess, r, gain, stall, no_load, c_
     s0 = r * w_guess - u_x
     f = big_f * s0 / xp.sqrt(s0 * s0 + big_s * big_s)
     lo, hi = -big_f, big_f
-    tol = 1e-6 * r * big_f
+    tol = 1e-4 * r * big_f
     done = xp.zeros_like(f) > 1
     tr = g = 0.0 * f
     for _ in range(NEWTON_ITERATIONS):
