@@ -167,3 +167,9 @@ _FIELDS = {
     "config_id": "int64 [E] index into config.configs",
     "episode_seed": "int64 [E]",
 }
+
+
+def load_windows(root, split: str, history: int = 8, horizon: int = 8, stride: int = 8):
+    """Every window of one split as one in-memory :class:`~pcntf_warp._src.wm.batch.WMBatch` (what the world-model
+    trainer and evaluator take); ``stride`` 8 keeps about 1 GB of float32 frames for the default training split."""
+    return load_split(root, split, history, horizon, stride).all()

@@ -35,7 +35,7 @@ class ELWMConfig:
     # latent sizes
     slow_dim: int = 8  # M
     q_points: int = 4  # Q = q_points planar points, n = 2 * q_points
-    control_dim: int = 4  # u = E_u(a, o, mu_r)
+    control_dim: int = 8  # u = E_u(a, o, mu_r); B u is a rank-m separable force, so m bounds its expressivity
     # encoder
     conv_channels: tuple[int, ...] = (16, 32, 32)
     frame_features: int = 32  # per-frame image feature size
@@ -48,7 +48,7 @@ class ELWMConfig:
     inertia_depends_on_q: bool = True  # G(M, mu_r, c) with c = rho(Q): non-separable H, as in the paper
     dissipation_rank: int = 0  # columns of A in R = A A^T; 0 means n (full rank possible)
     # discrete-gradient integrator
-    quad_nodes: int = 3  # Gauss-Legendre nodes of the average-vector-field integral
+    quad_nodes: int = 4  # Gauss-Legendre nodes of the AVF integral (exact for polynomial H of degree <= 7)
     substeps: int = 1  # integrator steps per control step
     fp_max_iters: int = 30  # fixed-point iterations without gradient, at most
     fp_rtol: float = 1e-6  # stop when |dz|_inf <= fp_rtol * (1 + |z|_inf)
@@ -56,6 +56,7 @@ class ELWMConfig:
     fp_precondition: bool = True  # quasi-Newton step with the kinetic/dissipative part of the Jacobian
     # decoders
     decoder_hidden: int = 64
+    decode_from_velocity: bool = True  # decoders read V (ELWM: G^{-1} P) rather than the second half of Z
     # Generic WM transition width; 0 = chosen so that the parameter count matches ELWM's
     generic_hidden: int = 0
 

@@ -8,8 +8,11 @@ Observable motion of a window, relative to the current time ``t`` (history index
 - ``pose[:, k - 1]`` the pose at ``t + k`` relative to the pose at ``t``, in the robot frame at ``t``,
   ``k = 1 .. K``: the SE(2) composition of the increments.
 
-The twist decoder reads ``(rho(Q), P, M, mu_r)`` of one latent state; the step decoder reads the latent
-displacement ``(Q_{k+1} - Q_k) / dt`` with ``P_k, P_{k+1}, M, mu_r``. Both see only relative quantities of
+The twist decoder reads ``(rho(Q), W, M, mu_r)`` of one latent state; the step decoder reads the latent
+displacement ``(Q_{k+1} - Q_k) / dt`` with ``W_k, W_{k+1}, M, mu_r``. ``W`` is the latent velocity
+``V = dH/dP = G^{-1} P`` for ELWM and the ``V`` half of the Generic WM's latent (``ELWMConfig.
+decode_from_velocity``; otherwise the second half of ``Z`` itself, i.e. ``P`` for ELWM): the same quantity for
+both models, and the one that maps most directly to a twist. Both decoders see only relative quantities of
 ``Q``, so the decoded motion is invariant to a global translation of the latent, like ``U``. Poses are composed
 from decoded increments rather than regressed directly, so that a pose at ``t + k`` is consistent with the
 decoded motion before it (the composition is geometry, not learned physics, and is shared by both models).
@@ -83,15 +86,14 @@ class MotionDecoders(nn.Module):
         self.twist_net = mlp([2 * n + c, hid, hid, 2])
         self.step_net = mlp([3 * n + c, hid, hid, 4])
 
-    def forward(self, z_seq: torch.Tensor, ctx: torch.Tensor, norm) -> Motion:
-        """``z_seq [N, K + 1, 2n]`` (current latent first), ``ctx [N, c]`` -> :class:`Motion`."""
-        n = self.n
-        q, p = z_seq[..., :n], z_seq[..., n:]
-        ctx_seq = ctx.unsqueeze(1).expand(-1, z_seq.shape[1], -1)
-        tw = self.twist_net(torch.cat([centered(q, self.points), p, ctx_seq], -1))
+    def forward(self, q: torch.Tensor, w: torch.Tensor, ctx: torch.Tensor, norm) -> Motion:
+        """Latent coordinates ``q [N, K + 1, n]`` and velocities (or momenta) ``w [N, K + 1, n]`` (current state
+        first), context ``ctx [N, c]`` -> :class:`Motion`."""
+        ctx_seq = ctx.unsqueeze(1).expand(-1, q.shape[1], -1)
+        tw = self.twist_net(torch.cat([centered(q, self.points), w, ctx_seq], -1))
         twist = norm.twist_mean + norm.twist_std * tw
         dq = (q[:, 1:] - q[:, :-1]) / self.dt
-        st = self.step_net(torch.cat([dq, p[:, :-1], p[:, 1:], ctx_seq[:, 1:]], -1))
+        st = self.step_net(torch.cat([dq, w[:, :-1], w[:, 1:], ctx_seq[:, 1:]], -1))
         increments = norm.inc_mean + norm.inc_std * st[..., :3]
         progress = norm.progress_scale * F.softplus(st[..., 3])
         return Motion(twist=twist, increments=increments, progress=progress, pose=compose_increments(increments))

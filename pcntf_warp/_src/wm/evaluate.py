@@ -10,7 +10,9 @@ Definitions (all over the windows of one split, horizon ``K = 8`` steps = 0.8 s,
   ``nrmse_final``: the same at the 0.8 s step only (normalised by the spread at that step).
 - ``action_intervention``: ``nrmse_0p8s`` with the future commands permuted across windows (a derangement)
   over ``nrmse_0p8s`` with the true ones; ``slow_m_intervention``: the same with ``M`` permuted.
-- ``latent_mse``: mean over windows and steps of ``|Zhat_{t+k} - Z+_{t+k}|^2 / d_z``.
+- ``latent_mse``: mean over windows and steps of ``|Zhat_{t+k} - Z+_{t+k}|^2 / d_z``; it depends on the scale of
+  each model's latent (an untrained encoder's latents are nearly collapsed), so ``latent_nmse`` also divides it
+  by the mean per-dimension variance of the targets across windows.
 - ``energy_residual``: per window ``max_k |dH - (h y^T u - h gbar^T R gbar)|`` over ``max_k |H|``, averaged over
   windows; ``energy_residual_max``: worst window; ``dissipation_nonneg_fraction``: fraction of rollout steps
   with ``gbar^T R gbar >= 0``; ``momentum_residual``: relative translation-momentum balance residual. These are
@@ -23,6 +25,7 @@ Definitions (all over the windows of one split, horizon ``K = 8`` steps = 0.8 s,
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import torch
 
@@ -68,7 +71,7 @@ def random_init_like(model: WorldModel, seed: int = 0) -> WorldModel:
 
 
 def _cat_states(states: list[LatentState]) -> LatentState:
-    return LatentState(**{k: torch.cat([getattr(s, k) for s in states]) for k in ("M", "z", "meta_n", "obs_n")})
+    return LatentState(**{f.name: torch.cat([getattr(s, f.name) for s in states]) for f in fields(LatentState)})
 
 
 @torch.no_grad()
@@ -130,6 +133,7 @@ def evaluate_model(model: WorldModel, data: WMBatch, batch_size: int = 256, seed
         "action_intervention": nrmse(torch.cat(shuffled), obs_true, std).mean().item() / max(base, 1e-30),
         "slow_m_intervention": nrmse(torch.cat(slow), obs_true, std).mean().item() / max(base, 1e-30),
         "latent_mse": torch.cat(lat).double().mean().item(),
+        "latent_nmse": torch.cat(lat).double().mean().item() / _latent_variance(target_z),
         "params": model.num_parameters(),
         "windows": n,
     }
@@ -145,6 +149,11 @@ def evaluate_model(model: WorldModel, data: WMBatch, batch_size: int = 256, seed
         out.update({k: None for k in energy_keys})
         out["target_energy_residual"] = out["target_momentum_residual"] = None
     return out
+
+
+def _latent_variance(target_z: torch.Tensor) -> float:
+    """Mean per-dimension variance of the targets ``[N, K, d_z]`` over windows (the scale of ``latent_mse``)."""
+    return target_z.double().var(0).mean().clamp_min(1e-30).item()
 
 
 def _merge_energy(logs):
@@ -170,12 +179,12 @@ def evaluate_world_models(elwm: WorldModel, generic: WorldModel, splits: dict[st
 def evaluate_from_dirs(elwm_dir, generic_dir, root, loader=None, splits=SPLITS, device="cpu", seed: int = 0,
                        batch_size: int = 256) -> dict:
     """Load both checkpoints (files or training folders) and evaluate them on ``splits`` of the dataset at
-    ``root`` (``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_split``)."""
+    ``root`` (``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_windows``)."""
     from .checkpoint import load_checkpoint
     from .train import torch_device
 
     if loader is None:
-        from ..data import load_split as loader
+        from ..data import load_windows as loader
     dev = torch_device(device)
     elwm, generic = load_checkpoint(elwm_dir, dev), load_checkpoint(generic_dir, dev)
     data = {s: loader(root, s) for s in splits}
@@ -206,7 +215,7 @@ def format_tables(results: dict) -> str:
     splits = list(results)
     lines.append("Table 2 - comparison with random initialisation")
     lines.append(f"{'metric':<16}{'setting':<13}" + "".join(f"{s:>16}" for s in splits))
-    for metric, label in (("nrmse_0p8s", "motion NRMSE"), ("latent_mse", "latent MSE")):
+    for metric, label in (("nrmse_0p8s", "motion NRMSE"), ("latent_mse", "latent MSE"), ("latent_nmse", "latent NMSE")):
         for name in ("random_init", "elwm"):
             vals = "".join(f"{_fmt(results[s].get(name, {}).get(metric), '.4f'):>16}" for s in splits)
             lines.append(f"{label:<16}{name:<13}{vals}")

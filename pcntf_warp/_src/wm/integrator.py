@@ -6,8 +6,8 @@ One step of size ``h`` from ``z0 = [q0, p0]`` with input ``u`` solves
 
 with ``R`` and ``B`` frozen at the midpoint ``(z0 + z1) / 2`` and the integral taken by Gauss-Legendre
 quadrature along the segment. Because ``H(z1) - H(z0) = gbar^T (z1 - z0)`` (fundamental theorem of calculus,
-up to the quadrature error, which for a smooth ``H`` and a step of latent size ~0.1 is far below float32
-round-off) and ``gbar^T J gbar = 0``, the step satisfies the discrete energy balance
+up to the quadrature error, which for a smooth ``H``, 4 nodes and the latent steps of a trained model
+(|dz| ~ 0.3) is far below float32 round-off) and ``gbar^T J gbar = 0``, the step satisfies the discrete energy balance
 
     H(z1) - H(z0) = h (y^T u - gbar^T R gbar),    y = B^T gbar,
 
@@ -20,8 +20,8 @@ does ``gbar_Q``, and the translation momenta change only by the projected port a
 
 Solve: a fixed-point iteration, preconditioned by the part of its Jacobian that makes it stiff,
 ``(h/2) (J - R) diag(0, G^{-1})`` (inertia and dissipation; the curvature of ``U`` is left out), which turns it
-into a quasi-Newton iteration that converges in a few steps even for a strongly damped latent (a motor lag of
-one control period). It runs without gradient until ``|dz|_inf <= rtol (1 + |z|_inf)``, then
+into a quasi-Newton iteration that converges (contraction ~0.15 per iteration, 6-9 iterations to 1e-6) on
+trained models whose learned dissipation makes ``h |R G^{-1}|`` reach ~1.7, where the plain iteration diverges. It runs without gradient until ``|dz|_inf <= rtol (1 + |z|_inf)``, then
 ``fp_grad_iters`` more iterations run with gradient. Differentiating only those last iterations is the
 truncated Neumann series of the implicit-function gradient ``(I - dF/dz1)^{-1} dF/dtheta``; with the
 preconditioner, one iteration already applies ``P^{-1} ~ (I - dF/dz1)^{-1}``. Unrolling every iteration
@@ -39,18 +39,14 @@ import torch
 from .structure import PortHamiltonian, translation_momentum
 
 
-@lru_cache(maxsize=16)
-def _gauss_legendre_np(nodes: int):
+@lru_cache(maxsize=32)
+def gauss_legendre(nodes: int, dtype=torch.float32, device="cpu"):
+    """Gauss-Legendre nodes ``s [nodes]`` on [0, 1] and weights ``w [nodes]`` (summing to 1); cached, read-only."""
     import numpy as np
 
-    x, w = np.polynomial.legendre.leggauss(nodes)
-    return tuple(0.5 * (x + 1.0)), tuple(0.5 * w)
-
-
-def gauss_legendre(nodes: int, dtype=torch.float32, device="cpu"):
-    """Gauss-Legendre nodes ``s [nodes]`` on [0, 1] and weights ``w [nodes]`` (summing to 1)."""
-    s, w = _gauss_legendre_np(int(nodes))
-    return torch.tensor(s, dtype=dtype, device=device), torch.tensor(w, dtype=dtype, device=device)
+    x, w = np.polynomial.legendre.leggauss(int(nodes))
+    as_t = lambda a: torch.tensor(a, dtype=torch.float64).to(dtype=dtype, device=device)  # noqa: E731
+    return as_t(0.5 * (x + 1.0)), as_t(0.5 * w)
 
 
 @dataclass

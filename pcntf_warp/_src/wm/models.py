@@ -17,13 +17,13 @@ Indexing of a window (``S = L + K`` steps, the current time ``t`` is index ``L -
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import nn
 
 from ..errors import ArgumentError
-from .batch import WMBatch
+from .batch import PROPRIO_FIELDS, WMBatch
 from .config import ELWMConfig
 from .decoders import Motion, MotionDecoders
 from .encoder import HistoryEncoder, Normalizer, mlp
@@ -33,13 +33,15 @@ from .structure import ControlEncoder, PortHamiltonian, translation_momentum
 
 @dataclass
 class LatentState:
-    """The encoded state at ``t``: ``M [N, m]``, ``z [N, d_z]``, normalised ``meta_n [N, 8]`` and the normalised
-    latest proprio vector ``obs_n [N, 7]`` (the ``o_t`` of the control encoder)."""
+    """The encoded state at ``t``: ``M [N, m]``, ``z [N, d_z]``, normalised ``meta_n [N, 8]``, the normalised
+    latest proprio vector ``obs_n [N, 7]`` (the ``o_t`` of the control encoder) and the command executed over
+    the step before ``t``, ``prev_action [N, 2]`` (physical units; the first "previous command" of a rollout)."""
 
     M: torch.Tensor
     z: torch.Tensor
     meta_n: torch.Tensor
     obs_n: torch.Tensor
+    prev_action: torch.Tensor
 
     @property
     def ctx(self) -> torch.Tensor:
@@ -61,7 +63,7 @@ class LatentState:
 
     def with_slow(self, M: torch.Tensor) -> "LatentState":
         """The same state with another slow latent (slow-M intervention)."""
-        return LatentState(M=M, z=self.z, meta_n=self.meta_n, obs_n=self.obs_n)
+        return replace(self, M=M)
 
 
 @dataclass
@@ -131,7 +133,7 @@ class WorldModel(nn.Module):
 
     def _state(self, M, Q, V, meta_n, proprio_t) -> LatentState:
         return LatentState(M=M, z=self.to_latent(M, Q, V, meta_n), meta_n=meta_n,
-                           obs_n=self.norm.normalize("proprio", proprio_t))
+                           obs_n=self.norm.normalize("proprio", proprio_t), prev_action=_prev_command(proprio_t))
 
     def encode(self, rgbd: torch.Tensor, proprio: torch.Tensor, meta: torch.Tensor) -> LatentState:
         """History ``rgbd [N, T, 4, H, W]``, ``proprio [N, T, 7]`` (the last ``L`` steps are used), ``meta [N, 8]``
@@ -148,8 +150,9 @@ class WorldModel(nn.Module):
         L, K = self.cfg.history, self.cfg.horizon
         M, Q, V, meta_n = self._encode_steps(batch.rgbd[:, : L + K], batch.proprio[:, : L + K], batch.meta)
         z = self.to_latent(M, Q, V, meta_n.unsqueeze(1).expand(-1, K + 1, -1))  # [N, K+1, d_z]
-        current = LatentState(M=M[:, 0], z=z[:, 0], meta_n=meta_n,
-                              obs_n=self.norm.normalize("proprio", batch.proprio[:, L - 1]))
+        proprio_t = batch.proprio[:, L - 1]
+        current = LatentState(M=M[:, 0], z=z[:, 0], meta_n=meta_n, obs_n=self.norm.normalize("proprio", proprio_t),
+                              prev_action=_prev_command(proprio_t))
         return WindowEncoding(current=current, target_z=z[:, 1:], target_M=M[:, 1:])
 
     def _check_batch(self, batch: WMBatch) -> None:
@@ -168,8 +171,15 @@ class WorldModel(nn.Module):
         return batch.actions[:, L - 1 : L - 1 + K]
 
     def control_input(self, state: LatentState, actions: torch.Tensor) -> torch.Tensor:
-        """``u = E_u(a, o_t, mu_r)`` for commands ``actions [N, K', 2]`` (physical units)."""
-        return self.control(self.norm.normalize("action", actions), state.obs_n, state.meta_n)
+        """``u_k = E_u(a_k, o_k, mu_r)`` for commands ``actions [N, K', 2]`` (physical units).
+
+        ``o_k`` is the observation at ``t`` with its previous-command part advanced along the rollout: the
+        command before ``a_k`` is known when planning (``a_{k-1}``, or the executed one for ``k = 0``), the
+        sensor readings after ``t`` are not. This lets the port represent an actuation delay of a step.
+        """
+        prev = torch.cat([state.prev_action.unsqueeze(1), actions[:, :-1]], 1)
+        norm = lambda a: self.norm.normalize("action", a)  # noqa: E731
+        return self.control(norm(actions), norm(prev), state.obs_n, state.meta_n)
 
     def rollout(self, state_or_batch, actions: torch.Tensor | None = None) -> Rollout:
         """Roll the latent forward under ``actions [N, K', 2]`` (``K'`` any length; default: a batch's own
@@ -194,7 +204,13 @@ class WorldModel(nn.Module):
         ctx = state.ctx
         if detach:
             z_seq, ctx = z_seq.detach(), ctx.detach()
-        return self.decoders(z_seq, ctx, self.norm)
+        n = self.cfg.n
+        w = self.latent_velocity(z_seq, ctx) if self.cfg.decode_from_velocity else z_seq[..., n:]
+        return self.decoders(z_seq[..., :n], w, ctx, self.norm)
+
+    def latent_velocity(self, z_seq: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+        """The latent velocity ``V [N, T, n]`` of latents ``z_seq [N, T, d_z]`` with context ``ctx [N, c]``."""
+        return z_seq[..., self.cfg.n :]
 
     def predict_motion(self, state: LatentState, actions: torch.Tensor) -> Motion:
         """Planner entry point: the decoded motion of ``actions [N, K', 2]`` from ``state``."""
@@ -202,6 +218,14 @@ class WorldModel(nn.Module):
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+
+_PREV_CMD = PROPRIO_FIELDS.index("prev_cmd_v")
+
+
+def _prev_command(proprio_t: torch.Tensor) -> torch.Tensor:
+    """The command executed over the step before ``t`` from the proprio vector at ``t``: ``[N, 2]``."""
+    return proprio_t[..., _PREV_CMD : _PREV_CMD + 2]
 
 
 class ELWM(WorldModel):
@@ -218,6 +242,14 @@ class ELWM(WorldModel):
         lead = Q.shape[:-1]
         P = self.ph.momentum(Q.reshape(-1, Q.shape[-1]), V.reshape(-1, V.shape[-1]), ctx.reshape(-1, ctx.shape[-1]))
         return torch.cat([Q, P.view(*lead, -1)], -1)
+
+    def latent_velocity(self, z_seq, ctx):
+        """``V = dH/dP = G(Q)^{-1} P``."""
+        n, (N, T, d) = self.cfg.n, z_seq.shape
+        z = z_seq.reshape(N * T, d)
+        c = ctx.unsqueeze(1).expand(-1, T, -1).reshape(N * T, -1)
+        G = self.ph.inertia(z[:, :n], c)
+        return torch.linalg.solve(G, z[:, n:]).view(N, T, n)
 
     def energy(self, z: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         """``H(z) [B]`` for ``z [B, d_z]``, ``ctx [B, c]``."""

@@ -10,8 +10,9 @@ the trapezoid rule on ``knots`` points of ``[0, t_max]`` with the weights double
 ``t < 0`` (``phi_hat(-t)`` is the conjugate of ``phi_hat(t)``). The result is averaged over the slices and over
 any leading dimensions.
 
-Scale: under the null (Gaussian samples) ``E[T]`` does not depend on ``N`` (about 0.3-0.6 with the defaults);
-for a fixed non-Gaussian distribution ``T`` grows linearly with ``N`` (a collapsed embedding gives ``T ~ 0.7 N``).
+Scale: under the null (Gaussian samples) ``E[T] = int (1 - exp(-t^2)) exp(-t^2/2) dt ~ 1.05`` whatever ``N``;
+for a fixed non-Gaussian distribution ``T`` grows linearly with ``N`` (a collapsed embedding, all samples equal
+to zero, gives ``T = N int (1 - exp(-t^2/2))^2 exp(-t^2/2) dt ~ 0.40 N``).
 The weight ``lambda_sig`` therefore interacts with the batch size, as in LeJEPA.
 """
 

@@ -147,8 +147,10 @@ class PortHamiltonian(nn.Module):
         raw_l, acts_l = self.inertia_net.forward_cached(self._inertia_input(rho, ctx))
         L = self._factor(raw_l)
         chol = torch.linalg.cholesky(L @ L.mT + self.eps * torch.eye(self.n, dtype=q.dtype, device=q.device))
-        v = torch.cholesky_solve(p.unsqueeze(-1), chol).squeeze(-1)
-        kinetic = 0.5 * (p * v).sum(-1)
+        # K = 1/2 |C^{-1} p|^2 with G = C C^T: a sum of squares, more accurate in float32 than 1/2 p^T G^{-1} p
+        y = torch.linalg.solve_triangular(chol, p.unsqueeze(-1), upper=False)
+        v = torch.linalg.solve_triangular(chol.mT, y, upper=True).squeeze(-1)
+        kinetic = 0.5 * y.squeeze(-1).square().sum(-1)
         # potential
         x_u = torch.cat([rho, ctx], -1)
         raw_u, acts_u = self.potential_net.forward_cached(x_u)
@@ -181,18 +183,20 @@ class PortHamiltonian(nn.Module):
 
 
 class ControlEncoder(nn.Module):
-    """``u = E_u(a, o, mu_r)``: latent control input from the command, the latest observation and the meta-info.
+    """``u = E_u(a, o, mu_r)``: latent control input from the command, the observation and the meta-information.
 
-    ``o`` is the proprioceptive vector at the current time ``t`` (future observations are not available when
-    planning), held over the rollout. All inputs are normalised by the caller.
+    The observation is the proprioceptive vector at the current time ``t`` (sensor readings after ``t`` are not
+    available when planning), held over the rollout, plus the previous command, which *is* known at every step
+    of a rollout. All inputs are normalised by the caller.
     """
 
     def __init__(self, cfg):
         super().__init__()
-        self.net = TanhMLP([cfg.action_dim + cfg.proprio_dim + cfg.meta_dim, cfg.control_hidden, cfg.control_dim])
+        d_in = 2 * cfg.action_dim + cfg.proprio_dim + cfg.meta_dim
+        self.net = TanhMLP([d_in, cfg.control_hidden, cfg.control_dim])
 
-    def forward(self, actions: torch.Tensor, obs: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
-        """actions ``[N, K, a]``, obs ``[N, o]``, meta ``[N, mu]`` -> ``u [N, K, m]``."""
+    def forward(self, actions, prev_actions, obs, meta) -> torch.Tensor:
+        """actions and prev_actions ``[N, K, a]``, obs ``[N, o]``, meta ``[N, mu]`` -> ``u [N, K, m]``."""
         k = actions.shape[1]
         ctx = torch.cat([obs, meta], -1).unsqueeze(1).expand(-1, k, -1)
-        return self.net(torch.cat([actions, ctx], -1))
+        return self.net(torch.cat([actions, prev_actions, ctx], -1))

@@ -113,24 +113,42 @@ def plot_loss_curves(history: list[dict], dest, title: str = "") -> None:
         ax.grid(alpha=0.3)
     ax2 = axes[0].twinx()
     ax2.plot(steps, [h["val"].get("sigreg", math.nan) for h in history], "k:", label="val SIGReg")
-    ax2.set_ylabel("SIGReg")
-    axes[0].legend(loc="upper right", fontsize=8)
+    ax2.set_ylabel("SIGReg (val)")
+    handles = axes[0].get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    axes[0].legend(handles=handles, loc="upper right", fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
     save_figure(fig, dest)
 
 
+def adapt_config(mcfg: ELWMConfig, batch: WMBatch) -> ELWMConfig:
+    """``mcfg`` with the data-dependent sizes (history, horizon, dt, image, proprio, meta, action) of ``batch``."""
+    return replace(
+        mcfg,
+        history=batch.history,
+        horizon=min(mcfg.horizon, batch.horizon),
+        dt=float(batch.dt),
+        image_hw=tuple(batch.rgbd.shape[-2:]),
+        proprio_dim=batch.proprio.shape[-1],
+        meta_dim=batch.meta.shape[-1],
+        action_dim=batch.actions.shape[-1],
+    ).validate()
+
+
 def train_world_model(kind: str, train: WMBatch, val: WMBatch, out_dir=None, model_cfg: ELWMConfig | None = None,
                       train_cfg: TrainConfig | None = None) -> TrainResult:
-    """Train an ``"elwm"`` or ``"generic"`` world model on ``train``, select on ``val``, write ``out_dir``."""
+    """Train an ``"elwm"`` or ``"generic"`` world model on ``train``, select on ``val``, write ``out_dir``.
+
+    The data-dependent sizes of ``model_cfg`` are taken from ``train`` (:func:`adapt_config`); the horizon is
+    capped by the windows'. ``out_dir=None`` trains without writing anything.
+    """
     mcfg = (model_cfg or ELWMConfig()).validate()
     tcfg = (train_cfg or TrainConfig()).validate()
     device = torch_device(tcfg.device)
     if tcfg.threads > 0:
         torch.set_num_threads(tcfg.threads)
-    if train.history != mcfg.history or train.horizon < mcfg.horizon:
-        mcfg = replace(mcfg, history=train.history, horizon=min(mcfg.horizon, train.horizon))
+    mcfg = adapt_config(mcfg, train)
     if len(train) < tcfg.batch_size:
         raise ArgumentError(f"training split has {len(train)} windows, fewer than batch_size={tcfg.batch_size}")
     out = Path(out_dir) if out_dir is not None else None
@@ -226,11 +244,11 @@ def train_from_root(kind: str, root, out_dir, quick: bool = False, loader=None, 
                     **overrides) -> TrainResult:
     """Train on the ``train`` / ``val`` splits of the dataset at ``root`` with the quick or default preset.
 
-    ``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_split``; ``overrides`` replace
+    ``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_windows``; ``overrides`` replace
     fields of the :class:`TrainConfig` preset (e.g. ``steps=100``).
     """
     if loader is None:
-        from ..data import load_split as loader
+        from ..data import load_windows as loader
     mcfg, tcfg = preset(quick)
     if device is not None:
         overrides["device"] = device

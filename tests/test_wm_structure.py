@@ -1,0 +1,102 @@
+"""Structure of ELWM's port-Hamiltonian block: PD inertia, PSD dissipation, exact gradient, translation invariance."""
+
+import pytest
+import torch
+
+from pcntf_warp._src.wm.config import ELWMConfig
+from pcntf_warp._src.wm.structure import PortHamiltonian, centered, translation_momentum
+
+
+def random_structure(seed: int, scale: float = 1.0, dtype=torch.float32, **cfg_kw):
+    """A PortHamiltonian with default-initialised weights multiplied by ``scale`` (a harder, random H)."""
+    torch.manual_seed(seed)
+    cfg = ELWMConfig(**cfg_kw)
+    ph = PortHamiltonian(cfg).to(dtype)
+    with torch.no_grad():
+        for p in ph.parameters():
+            p.mul_(scale)
+    return cfg, ph
+
+
+def random_inputs(cfg, batch: int, seed: int, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    z = torch.randn(batch, cfg.d_z, generator=g).to(dtype)
+    ctx = torch.randn(batch, cfg.slow_dim + cfg.meta_dim, generator=g).to(dtype)
+    u = torch.randn(batch, cfg.control_dim, generator=g).to(dtype)
+    return z, ctx, u
+
+
+@pytest.mark.parametrize("seed,scale", [(0, 1.0), (1, 2.0), (2, 4.0)])
+def test_inertia_is_symmetric_positive_definite(seed, scale):
+    cfg, ph = random_structure(seed, scale)
+    z, ctx, _ = random_inputs(cfg, 256, seed)
+    G = ph.inertia(z[:, : cfg.n], ctx)
+    assert torch.allclose(G, G.mT)
+    eig = torch.linalg.eigvalsh(G.double())
+    assert eig.min() >= 0.99 * cfg.inertia_eps  # L L^T is PSD, the eps I floor makes G PD
+
+
+@pytest.mark.parametrize("seed,scale", [(0, 1.0), (1, 3.0)])
+def test_dissipation_is_psd_and_acts_on_momenta_only(seed, scale):
+    cfg, ph = random_structure(seed, scale)
+    z, ctx, _ = random_inputs(cfg, 256, seed)
+    n = cfg.n
+    R = ph.dissipation(z[:, :n], z[:, n:], ctx).double()
+    assert torch.allclose(R, R.mT)
+    eig = torch.linalg.eigvalsh(R)
+    assert eig.min() >= -1e-6 * eig.abs().max()
+    assert R[:, :n, :].abs().max() == 0 and R[:, :, :n].abs().max() == 0  # dQ/dt = V exactly
+
+
+def test_energy_gradient_matches_autograd():
+    cfg, ph = random_structure(3, 1.5, dtype=torch.float64)
+    z, ctx, _ = random_inputs(cfg, 64, 3, torch.float64)
+    n = cfg.n
+    q, p = z[:, :n].clone().requires_grad_(True), z[:, n:].clone().requires_grad_(True)
+    H = ph.energy(q, p, ctx)
+    gq, gp = torch.autograd.grad(H.sum(), (q, p))
+    ev = ph.energy_and_grad(z[:, :n], z[:, n:], ctx)
+    assert torch.allclose(ev.H, H.detach())
+    assert torch.allclose(ev.dq, gq, rtol=1e-9, atol=1e-11)
+    assert torch.allclose(ev.dp, gp, rtol=1e-9, atol=1e-11)
+    # dH/dP = G^{-1} P = V: the Hamiltonian flow of Q is the latent velocity
+    v = torch.linalg.solve(ph.inertia(z[:, :n], ctx), z[:, n:])
+    assert torch.allclose(ev.dp, v)
+
+
+def test_energy_gradient_without_configuration_dependent_inertia():
+    cfg, ph = random_structure(4, 1.0, dtype=torch.float64, inertia_depends_on_q=False)
+    z, ctx, _ = random_inputs(cfg, 32, 4, torch.float64)
+    n = cfg.n
+    q = z[:, :n].clone().requires_grad_(True)
+    (gq,) = torch.autograd.grad(ph.energy(q, z[:, n:], ctx).sum(), q)
+    assert torch.allclose(ph.energy_and_grad(z[:, :n], z[:, n:], ctx).dq, gq, rtol=1e-9, atol=1e-11)
+
+
+def test_potential_energy_and_fields_are_translation_invariant():
+    # float64: in float32 the shifted coordinates themselves lose ~|shift| * 6e-8 to rounding
+    cfg, ph = random_structure(5, 2.0, dtype=torch.float64)
+    z, ctx, _ = random_inputs(cfg, 128, 5, torch.float64)
+    n = cfg.n
+    q, p = z[:, :n], z[:, n:]
+    shift = torch.tensor([3.7, -12.5], dtype=torch.float64).repeat(cfg.q_points)  # global planar translation
+    qs = q + shift
+    assert torch.allclose(ph.potential(qs, ctx), ph.potential(q, ctx), rtol=1e-12, atol=1e-12)
+    assert torch.allclose(ph.energy(qs, p, ctx), ph.energy(q, p, ctx), rtol=1e-10, atol=1e-10)
+    A0, B0 = ph.dissipation_port(q, p, ctx)
+    A1, B1 = ph.dissipation_port(qs, p, ctx)
+    assert torch.allclose(A0, A1, atol=1e-12) and torch.allclose(B0, B1, atol=1e-12)
+    # a non-translation perturbation does change U (the invariance is not a triviality)
+    assert not torch.allclose(ph.potential(q * 1.1, ctx), ph.potential(q, ctx), atol=1e-4)
+    # and the gradient of H has no component along the translations
+    dq = ph.energy_and_grad(q, p, ctx).dq
+    assert translation_momentum(dq, cfg.q_points).abs().max() < 1e-12
+
+
+def test_centering_is_an_orthogonal_projector():
+    q = torch.randn(10, 8, dtype=torch.float64)
+    r = centered(q, 4)
+    assert torch.allclose(centered(r, 4), r)
+    assert torch.allclose(translation_momentum(r, 4), torch.zeros(10, 2, dtype=torch.float64), atol=1e-12)
+    g = torch.randn(10, 8, dtype=torch.float64)
+    assert torch.allclose((centered(q, 4) * g).sum(), (q * centered(g, 4)).sum())  # self-adjoint
