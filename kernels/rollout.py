@@ -175,60 +175,104 @@ def rolling_torque(w: float, r: float, c: float, v_roll: float):
 
 
 @wp.func
-def wheel_balance(u: wp.vec2, w_ref: float, w_guess: float, r: float, gain: float, stall: float, no_load: float,
-                  c_roll: float, fmax: float, v_slip: float, v_roll: float, sharpness: float):
-    """Quasi-static wheel at contact velocity ``u`` [m/s]: solve ``r f_x = tau_motor(w) + tau_roll(w)`` for the
-    tyre force ``f`` [N], where the slip ``r w - u_x`` follows from ``f_x`` by inverting the friction circle.
+def balance_residual(f: float, u_x: float, big_s: float, big_f: float, w_ref: float, r: float, gain: float,
+                     stall: float, no_load: float, c_roll: float, v_roll: float, sharpness: float):
+    """Torque balance ``chi = r f - tau_motor(w) - tau_roll(w)`` [N m] of a massless wheel whose tyre carries the
+    longitudinal force ``f`` [N] (the wheel speed ``w`` follows from inverting the friction circle), its slope
+    d chi / d f, the rolling torque and the torque stiffness ``g = -d(tau_motor + tau_roll)/dw``."""
+    inv_den = 1.0 / wp.sqrt(big_f * big_f - f * f)
+    w = (u_x + big_s * f * inv_den) / r
+    tm, dtm = motor_torque(w, w_ref, r, gain, stall, no_load, sharpness)
+    tr, dtr = rolling_torque(w, r, c_roll, v_roll)
+    g = -(dtm + dtr)
+    return r * f - tm - tr, r + g * big_s * big_f * big_f * inv_den * inv_den * inv_den / r, tr, g
 
-    Returns ``(f, w, tau_roll, k, dw_du)`` with ``k`` the force stiffness [N s/m] along and across the rolling
-    direction and ``dw_du`` [rad/m] how the balanced wheel speed follows the contact's rolling speed.
+
+@wp.func
+def bracketed_newton(f: float, lo: float, hi: float, chi: float, dchi: float):
+    """One Newton step on the increasing function ``chi(f)``, kept inside its shrinking bracket ``[lo, hi]``."""
+    if chi > 0.0:
+        hi = f
+    else:
+        lo = f
+    step = f - chi / dchi
+    if step < lo or step > hi:  # (a converged step may land on the bracket itself)
+        step = 0.5 * (lo + hi)
+    return step, lo, hi
+
+
+@wp.func
+def warm_start(u: wp.vec2, w_guess: float, r: float, big_f: float, big_s: float):
+    """The tyre force the last wheel speed would give at the new contact velocity."""
+    s0 = r * w_guess - u[0]
+    return big_f * s0 / wp.sqrt(s0 * s0 + big_s * big_s)
+
+
+@wp.func
+def wheel_solution(f: float, u: wp.vec2, big_f: float, big_s: float, r: float, g: float):
+    """At the solved longitudinal force ``f``: the tyre force ``(f, f_y)`` [N], the wheel speed [rad/s], the force
+    stiffness [N s/m] along and across the rolling direction, and ``dw_du`` [rad/m], how the balanced wheel speed
+    follows the contact's rolling speed."""
+    den = wp.sqrt(big_f * big_f - f * f)
+    s_x = big_s * f / den
+    ds_df = big_s * big_f * big_f / (den * den * den)
+    rho = big_s * big_f / den  # |(s_x, s_y, v_slip)|
+    k_x = g / (r * r + g * ds_df)
+    k_y = big_f * (rho * rho - u[1] * u[1]) / (rho * rho * rho)
+    return wp.vec2(f, -big_f * u[1] / rho), (u[0] + s_x) / r, wp.vec2(k_x, k_y), r / (r * r + g * ds_df)
+
+
+@wp.func
+def wheel_pair_balance(u_l: wp.vec2, u_r: wp.vec2, ref_l: float, ref_r: float, w_l: float, w_r: float, r: float,
+                       gain: float, stall: float, no_load: float, c_roll: float, fmax: float, v_slip: float,
+                       v_roll: float, sharpness: float):
+    """Quasi-static wheels: for each wheel at contact velocity ``u`` [m/s] solve
+    ``r f_x = tau_motor(w) + tau_roll(w)`` for the tyre force, where the slip ``r w - u_x`` follows from ``f_x`` by
+    inverting the friction circle of bound ``F = mu N``.
 
     The balance is monotone in ``f_x`` on ``(-F, F)``, so a bisection bracket keeps the Newton iterations safe.
-    Iterations stop after the step taken from a point whose residual is below 1e-4 of ``r F``; that last step is a
+    A wheel stops after the step taken from a point whose residual is below 1e-4 of ``r F``; that last step is a
     Newton step from a converged point, whose derivative is that of the root (implicit function theorem), so
     gradients through the solve are right. From the warm start (the last substep's wheel speed) this takes two
     evaluations on average; measured in float64 on random rollouts, the largest residual left is 6e-5 of ``r F``
-    (99.9% of substeps below 7e-6).
+    (99.9% of substeps below 7e-6). The two wheels iterate in step so that their independent work overlaps.
+
+    Returns, for the left then the right wheel: tyre force, wheel speed, rolling torque, stiffness, ``dw_du``.
     """
     big_f = wp.max(fmax, MIN_FRICTION_FORCE)
-    big_s = wp.sqrt(u[1] * u[1] + v_slip * v_slip)  # slip scale across the rolling direction
-    s0 = r * w_guess - u[0]
-    f = big_f * s0 / wp.sqrt(s0 * s0 + big_s * big_s)  # warm start from the last wheel speed
-    lo = -big_f
-    hi = big_f
-    tol = 1.0e-4 * r * big_f  # the Newton step taken from there lands far closer
-    done = int(0)
-    tr = float(0.0)
-    g = float(0.0)
+    tol = 1.0e-4 * r * big_f
+    # slip scale across the rolling direction (both wheels sit on the axle, so they share the lateral velocity)
+    s_l = wp.sqrt(u_l[1] * u_l[1] + v_slip * v_slip)
+    s_r = s_l
+    f_l = warm_start(u_l, w_l, r, big_f, s_l)
+    f_r = warm_start(u_r, w_r, r, big_f, s_r)
+    lo_l = -big_f
+    hi_l = big_f
+    lo_r = -big_f
+    hi_r = big_f
+    done_l = int(0)
+    done_r = int(0)
+    tr_l = float(0.0)
+    tr_r = float(0.0)
+    g_l = float(0.0)
+    g_r = float(0.0)
     for _it in range(NEWTON_ITERATIONS):
-        if done == 0:
-            den = wp.sqrt(big_f * big_f - f * f)
-            w = (u[0] + big_s * f / den) / r
-            tm, dtm = motor_torque(w, w_ref, r, gain, stall, no_load, sharpness)
-            tr, dtr = rolling_torque(w, r, c_roll, v_roll)
-            g = -(dtm + dtr)  # torque stiffness of motor plus rolling resistance [N m s/rad]
-            chi = r * f - tm - tr
-            dchi = r + g * big_s * big_f * big_f / (den * den * den * r)
-            if chi > 0.0:
-                hi = f
-            else:
-                lo = f
-            step = f - chi / dchi
-            if step < lo or step > hi:  # (a converged step may land on the bracket itself)
-                step = 0.5 * (lo + hi)
-            f = step
+        if done_l == 0:
+            chi, dchi, tr_l, g_l = balance_residual(f_l, u_l[0], s_l, big_f, ref_l, r, gain, stall, no_load, c_roll,
+                                                    v_roll, sharpness)
+            f_l, lo_l, hi_l = bracketed_newton(f_l, lo_l, hi_l, chi, dchi)
             if wp.abs(chi) < tol:
-                done = 1
-    # the force, slip and stiffnesses at the solution (tr and g from the last iterate: converged, so the same)
-    den = wp.sqrt(big_f * big_f - f * f)
-    s_x = big_s * f / den
-    w = (u[0] + s_x) / r
-    ds_df = big_s * big_f * big_f / (den * den * den)
-    rho = big_s * big_f / den  # |(s_x, s_y, v_slip)|
-    f_y = -big_f * u[1] / rho
-    k_x = g / (r * r + g * ds_df)
-    k_y = big_f * (rho * rho - u[1] * u[1]) / (rho * rho * rho)
-    return wp.vec2(f, f_y), w, tr, wp.vec2(k_x, k_y), r / (r * r + g * ds_df)
+                done_l = 1
+        if done_r == 0:
+            chi, dchi, tr_r, g_r = balance_residual(f_r, u_r[0], s_r, big_f, ref_r, r, gain, stall, no_load, c_roll,
+                                                    v_roll, sharpness)
+            f_r, lo_r, hi_r = bracketed_newton(f_r, lo_r, hi_r, chi, dchi)
+            if wp.abs(chi) < tol:
+                done_r = 1
+    # tr and g come from the last iterate: converged, so the same as at the solution
+    force_l, wl, k_l, dw_l = wheel_solution(f_l, u_l, big_f, s_l, r, g_l)
+    force_r, wr, k_r, dw_r = wheel_solution(f_r, u_r, big_f, s_r, r, g_r)
+    return force_l, wl, tr_l, k_l, dw_l, force_r, wr, tr_r, k_r, dw_r
 
 
 @wp.kernel
@@ -316,12 +360,9 @@ def rollout(
         c = wp.cos(psi)
         s = wp.sin(psi)
         q = wp.vec3(c * vx + s * vy, -s * vx + c * vy, om)  # (u_long, u_lat, omega)
-        f_l, w_l, tr_l, k_l, dw_l = wheel_balance(contact_velocity(q, hb_l), ref_l1, wl, r, gain, stall, no_load,
-                                                  c_roll, fmax, settings.slip_velocity, settings.rolling_velocity,
-                                                  sharp)
-        f_r, w_r, tr_r, k_r, dw_r = wheel_balance(contact_velocity(q, hb_r), ref_r1, wr, r, gain, stall, no_load,
-                                                  c_roll, fmax, settings.slip_velocity, settings.rolling_velocity,
-                                                  sharp)
+        f_l, w_l, tr_l, k_l, dw_l, f_r, w_r, tr_r, k_r, dw_r = wheel_pair_balance(
+            contact_velocity(q, hb_l), contact_velocity(q, hb_r), ref_l1, ref_r1, wl, wr, r, gain, stall, no_load,
+            c_roll, fmax, settings.slip_velocity, settings.rolling_velocity, sharp)
 
         # 5. linearly implicit body step: (M + h sum A^T diag(k) A) dq = h sum A^T f, whose lateral row decouples
         rhs = (body_force(f_l, hb_l) + body_force(f_r, hb_r)) * h
