@@ -140,9 +140,9 @@ def run_benchmark(args) -> dict:
         "warp_forward_backward_robot_steps_per_s": steps / bwd["median_s"],
         "numpy_forward_robot_steps_per_s": steps / np_fwd["median_s"],
         "torch_forward_backward_robot_steps_per_s": steps / t_bwd["median_s"],
-        "warp_peak_memory_mb": peak_memory_mb(imp.warp_backward),
-        "numpy_peak_memory_mb": peak_memory_mb(imp.numpy_forward),
-        "torch_peak_memory_mb": peak_memory_mb(imp.torch_backward),
+        "warp_forward_backward_peak_memory_mb": _peak_memory_in_subprocess("warp_backward", batch),
+        "numpy_forward_peak_memory_mb": _peak_memory_in_subprocess("numpy_forward", batch),
+        "torch_forward_backward_peak_memory_mb": _peak_memory_in_subprocess("torch_backward", batch),
         "warp_buffer_memory_mb": _engine_bytes(imp.engine) / 2**20,
     }
     report["forward_speedup_vs_numpy"] = np_fwd["median_s"] / fwd["median_s"]
@@ -176,3 +176,23 @@ def _engine_bytes(engine) -> int:
     if engine._adj is not None:
         arrays += list(engine._adj_in.values()) + list(engine._adj_out)
     return sum(a.capacity for a in arrays)
+
+
+def _peak_memory_in_subprocess(method: str, batch: int, steps: int = 40) -> float:
+    """Peak resident memory [MB] that one call of ``_Implementations.<method>`` adds, measured in a fresh process
+    (set-up, imports and the workload are resident before the high-water mark is reset)."""
+    import json
+    import subprocess
+    import sys
+
+    code = (f"import json; from pcntf_warp._src.bench.rollout import _memory_probe; "
+            f"print(json.dumps(_memory_probe({method!r}, {batch}, {steps})))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def _memory_probe(method: str, batch: int, steps: int) -> float:
+    imp = _Implementations(*_workload(batch, steps))
+    if method.startswith("warp"):
+        imp.warp_forward()  # buffers and compiled kernels are part of the set-up, not of the call
+    return peak_memory_mb(getattr(imp, method))
