@@ -102,3 +102,26 @@ def test_demo_shows_that_physics_changes_how_a_geometric_plan_executes(tmp_path)
     assert t[("ep_000", 0.0, 1.0)] < t[("ep_000", 15.0, 1.0)] < t[("ep_000", 35.0, 1.0)]
     assert t[("ep_001", 0.0, 0.4)] > t[("ep_001", 0.0, 1.0)]
     assert summary["min_clearance_m"] > 0.25 - 2e-3
+
+
+def test_train_and_eval_world_models_quick(tmp_path, capsys):
+    """`pcntf data generate`, `pcntf train wm` for both models and `pcntf eval wm` compose end to end."""
+    data = tmp_path / "data"
+    assert main(["data", "generate", "--out", str(data), "--quick", "--json"]) == 0
+    manifest = json.loads(capsys.readouterr().out)
+    assert manifest["episodes"]["train"] == 48
+    for model in ("elwm", "generic"):
+        summary = run_json(capsys, "train", "wm", "--model", model, "--quick", "--data", str(data), "--out",
+                           str(tmp_path / model), "--steps", "20")
+        assert summary["params"] > 1000
+        assert (tmp_path / model / "checkpoint.pt").exists() and (tmp_path / model / "loss_curves.png").exists()
+    results = run_json(capsys, "eval", "wm", "--elwm", str(tmp_path / "elwm"), "--generic", str(tmp_path / "generic"),
+                       "--data", str(data))
+    assert set(results) == {"heldout_regime", "heldout_scene"}
+    for split in results.values():
+        assert set(split) == {"elwm", "generic", "random_init"}
+        for key in ("nrmse_0p8s", "pose_error", "twist_error", "action_intervention", "params"):
+            assert key in split["elwm"]
+        assert split["elwm"]["energy_residual"] < 1e-6
+        assert split["elwm"]["dissipation_nonneg_fraction"] == 1.0
+        assert abs(split["elwm"]["params"] - split["generic"]["params"]) <= 0.1 * split["elwm"]["params"]

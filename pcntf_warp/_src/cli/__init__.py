@@ -13,7 +13,7 @@ import sys
 from ..errors import PcntfError
 
 #: Modules under ``pcntf_warp._src.cli`` that contribute sub-commands, in ``--help`` order.
-COMMAND_MODULES = ("demo", "scene", "eikonal", "data", "bench")
+COMMAND_MODULES = ("demo", "scene", "eikonal", "data", "train", "evaluate", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

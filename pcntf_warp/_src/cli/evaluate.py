@@ -1,0 +1,39 @@
+"""``pcntf eval wm``: the paper's world-model tables on the held-out splits."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate models", description="Evaluate the project's models.")
+    es = p.add_subparsers(dest="eval_command", metavar="MODEL", required=True)
+    w = es.add_parser("wm", help="ELWM vs the generic world model on the held-out splits",
+                      description="Evaluate trained ELWM and generic checkpoints (and a randomly initialised ELWM) on "
+                      "the heldout_regime and heldout_scene splits: NRMSE@0.8s, pose and twist errors, action and "
+                      "slow-M intervention ratios, latent MSE, energy-balance residual, dissipation sign, params.")
+    w.add_argument("--elwm", required=True, help="ELWM training folder or checkpoint")
+    w.add_argument("--generic", required=True, help="generic-WM training folder or checkpoint")
+    w.add_argument("--data", default=None, help="dataset folder (default data/wm)")
+    w.add_argument("--seed", type=int, default=0, help="seed of the random-init reference and of the permutations")
+    w.add_argument("--device", default="cpu", help="torch device, cpu or cuda:N")
+    w.add_argument("--out", default=None, help="also write the JSON results to this file")
+    w.add_argument("--json", action="store_true", help="print {split: {model: {metric: value}}} as JSON")
+    w.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import json
+
+    from ..io import _json_default, write_json
+    from ..wm.evaluate import check_targets, evaluate_from_dirs, format_tables
+    from .train import DEFAULT_DATA
+
+    results = evaluate_from_dirs(args.elwm, args.generic, args.data or DEFAULT_DATA, device=args.device,
+                                 seed=args.seed)
+    if args.out:
+        write_json(args.out, {"results": results, "targets": check_targets(results)})
+    if args.json:
+        print(json.dumps(results, indent=2, default=_json_default))
+    else:
+        print(format_tables(results))
+        print("targets:", json.dumps(check_targets(results), indent=2))
+    return 0
