@@ -287,7 +287,7 @@ def rollout(
     ground: wp.array(dtype=wp.vec3),
     params: wp.array2d(dtype=float),
     commands: wp.array2d(dtype=wp.vec2),
-    prev_command: wp.array(dtype=wp.vec2),
+    prev_commands: wp.array2d(dtype=wp.vec2),
     state0: wp.array2d(dtype=float),
     first: int,
     states: wp.array3d(dtype=float),
@@ -296,8 +296,9 @@ def rollout(
 ):
     """Roll out rollout ``first + tid`` for ``steps * substeps`` substeps.
 
-    Inputs: ``commands[B, T]`` (v [m/s], omega [rad/s]) per control step, ``prev_command[B]`` (in force before
-    t = 0), ``state0[B, 10]``, ``params[B, P]``. Outputs: ``states[B, T*S+1, 10]``, ``energy[B, T*S, 4]`` (actuator
+    Inputs: ``commands[B, T]`` (v [m/s], omega [rad/s]) per control step, ``prev_commands[B, H]`` (the commands
+    of the H control steps before t = 0, oldest first, so that a delay of up to ``H dt`` reads real history),
+    ``state0[B, 10]``, ``params[B, P]``. Outputs: ``states[B, T*S+1, 10]``, ``energy[B, T*S, 4]`` (actuator
     work, slip, rolling and contact dissipation [J] per substep), ``contact[B, T*S]`` (1 where the footprint touched
     an obstacle). Each substep writes its own slots, which is what lets Warp differentiate the time loop.
     """
@@ -345,7 +346,7 @@ def rollout(
 
         # 1-2. delayed, clamped command -> wheel targets -> slew-limited servo references
         ci = int(wp.floor((float(j) * h - delay) / settings.dt + 1.0e-4))
-        cmd = prev_command[b]
+        cmd = prev_commands[b, wp.max(prev_commands.shape[1] + ci, 0)]
         if ci >= 0:
             cmd = commands[b, wp.min(ci, settings.steps - 1)]
         v_c = smooth_clamp(cmd[0], params[b, P_MAX_SPEED], sharp)

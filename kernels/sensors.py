@@ -76,12 +76,14 @@ def render_rgbd(
     grid_offset: wp.array(dtype=int),
     ground_color: wp.array(dtype=wp.vec3),
     seed: int,
+    frame_offset: int,
     out: wp.array4d(dtype=float),
 ):
     """Render pixel ``(v, u)`` of frame ``f`` (``tid = (f, v, u)``) from robot pose ``poses[f] = (x, y, psi)``.
 
     Rays hit the obstacle mesh of the frame's world (face colours) or the ground plane z = 0 (the colour of the
     material under the hit point). ``out[f] = (R, G, B, depth [m])`` with depth measured along the optical axis.
+    Noise is drawn per pixel of frame ``frame_offset + f``, so it does not depend on how a batch is sharded.
     """
     f, v, u = wp.tid()
     pose = poses[f]
@@ -122,7 +124,7 @@ def render_rgbd(
         best_t = query.t
         color = face_color[face_offset[w] + query.face]
         hit = 1
-    state = wp.rand_init(seed, (f * camera.height + v) * camera.width + u)
+    state = wp.rand_init(seed, ((frame_offset + f) * camera.height + v) * camera.width + u)
     depth = float(0.0)
     if hit == 1:
         depth = best_t * wp.dot(ray, axis)

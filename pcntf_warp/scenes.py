@@ -8,9 +8,11 @@ from ._src.scenes.grid import FREE, OBSTACLE, UNKNOWN, Material, SceneGrid
 from ._src.scenes.loader import Footprints, Scene, load_scene, rasterize
 from ._src.scenes.materials import MATERIALS, material
 from ._src.scenes.robot import RobotSpec
+from ._src.scenes.rosmap import OccupancyMap, map_to_description, read_rosmap
+from ._src.scenes.suites import SUITES, generate
 
 __all__ = [
-    "FREE", "MATERIALS", "OBSTACLE", "UNKNOWN", "Box", "Disc", "Episode", "Footprints", "Material", "Obstacle",
-    "RobotSpec", "Scene", "SceneDescription", "SceneGrid", "TerrainPatch", "build_stage", "load_scene", "material",
-    "rasterize", "write_scene",
+    "FREE", "MATERIALS", "OBSTACLE", "SUITES", "UNKNOWN", "Box", "Disc", "Episode", "Footprints", "Material", "Obstacle",
+    "OccupancyMap", "RobotSpec", "Scene", "SceneDescription", "SceneGrid", "TerrainPatch", "build_stage", "generate",
+    "load_scene", "map_to_description", "material", "rasterize", "read_rosmap", "write_scene",
 ]

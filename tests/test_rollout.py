@@ -199,7 +199,7 @@ def test_kernel_matches_float64_reference(flat_scene, rng):
                                     actuation_delay=rng.uniform(0, 0.15)) for _ in range(b)])
     cmd = rng.uniform([-0.3, -2.0], [1.2, 2.0], (b, steps, 2)).astype(np.float32)
     x0 = np.stack([initial_state(rng.uniform(0.6, 2.0), rng.uniform(0.6, 1.5), rng.uniform(-3, 3)) for _ in range(b)])
-    prev = rng.uniform(-0.3, 0.3, (b, 2)).astype(np.float32)
+    prev = rng.uniform(-0.3, 0.3, (b, 2, 2)).astype(np.float32)  # two steps of history: delays up to 0.2 s
     r = simulate(WorldStack(g), 0, params, cmd, prev, x0)
     fields = np.stack([g.sdf, g.friction, g.rolling_resistance], -1).astype(np.float64)
     ref, energy, contact = rollout_reference(np, fields, np.array(g.origin), g.resolution, params.astype(np.float64),
@@ -264,3 +264,42 @@ def test_same_rollout_on_every_device(flat_scene, device, rng):
 def test_unknown_device_is_rejected(flat_scene):
     with pytest.raises(ArgumentError, match="not available"):
         WorldStack(flat_scene.grid, device="cuda:7")
+
+
+def test_stepping_one_control_step_at_a_time_matches_one_launch(flat_scene, rng):
+    """Closed-loop drivers step a one-step engine with the command history; with a delay longer than the control
+    period (0.15 s > 0.1 s) that history must reproduce the open-loop rollout exactly."""
+    from pcntf_warp.sim import RolloutEngine
+
+    robot = flat_scene.robot.with_(actuation_delay=0.15)
+    b, steps = 4, 12
+    cmd = rng.uniform([0.0, -1.0], [1.0, 1.0], (b, steps, 2)).astype(np.float32)
+    x0 = initial_state(1.5, 1.2, 0.2)
+    worlds = WorldStack(flat_scene.grid)
+    whole = simulate(worlds, 0, robot_params(robot), cmd, state0=x0)
+    engine = RolloutEngine(worlds, b, 1, history=2)
+    state, past = np.tile(x0, (b, 1)), np.zeros((b, 2, 2), np.float32)
+    for t in range(steps):
+        engine.set_inputs(world=0, params=robot_params(robot), commands=cmd[:, t:t + 1], prev_command=past,
+                          state0=state)
+        engine.forward()
+        state = engine.result.substates[:, -1].copy()
+        past = np.concatenate([past[:, 1:], cmd[:, t:t + 1]], axis=1)
+    np.testing.assert_array_equal(state, whole.substates[:, -1])
+    # and one step of history is not enough for this delay
+    short = RolloutEngine(worlds, b, 1, history=1)
+    short.set_inputs(world=0, params=robot_params(robot), commands=cmd[:, 1:2], prev_command=cmd[:, 0],
+                     state0=whole.states[:, 1])
+    short.forward()
+    assert not np.array_equal(short.result.substates[:, -1], whole.states[:, 2])
+
+
+def test_reference_mirrors_the_kernel_constants():
+    from kernels import rollout as k
+
+    from pcntf_warp._src.sim import reference
+    from pcntf_warp._src.sim.rollout import PARAM_DIM, STATE_DIM
+
+    assert reference.NEWTON_ITERATIONS == k.NEWTON_ITERATIONS
+    assert reference.MIN_FRICTION_FORCE == pytest.approx(k.MIN_FRICTION_FORCE)
+    assert (STATE_DIM, PARAM_DIM) == (k.STATE_DIM, k.PARAM_DIM)

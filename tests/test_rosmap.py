@@ -96,3 +96,17 @@ def test_unreadable_image_and_yaml(tmp_path):
         read_rosmap(tmp_path / "bad.yaml")
     with pytest.raises(MapError, match="does not exist"):
         read_rosmap(tmp_path / "none.yaml")
+
+
+def test_transparent_pixels_are_unknown_even_when_negated(tmp_path):
+    from PIL import Image
+
+    la = np.zeros((4, 4, 2), np.uint8)
+    la[..., 0] = 0  # black: free when negated
+    la[..., 1] = 255
+    la[0, :2, 1] = 0  # two fully transparent pixels on the top row
+    Image.fromarray(la, mode="LA").save(tmp_path / "m.png")
+    (tmp_path / "m.yaml").write_text("image: m.png\nresolution: 0.1\norigin: [0, 0, 0]\nnegate: 1\n"
+                                     "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    occ = read_rosmap(tmp_path / "m.yaml")
+    assert np.all(occ.cells[-1, :2] == UNKNOWN) and (occ.cells == FREE).sum() == 14

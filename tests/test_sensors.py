@@ -87,3 +87,11 @@ def test_camera_resolution_is_configurable_and_validated(flat_scene):
         CameraConfig(width=0)
     with pytest.raises(ArgumentError, match="world indices"):
         renderer.render([[2.0, 1.0, 0.0]], world=3)
+
+
+def test_camera_noise_does_not_depend_on_thread_sharding(flat_scene, rng):
+    renderer = SceneRenderer(flat_scene)
+    poses = np.stack([rng.uniform(0.6, 2.5, 7), rng.uniform(0.6, 1.6, 7), rng.uniform(-3, 3, 7)], axis=1)
+    one = renderer.render(poses, seed=5, threads=1)
+    three = renderer.render(poses, seed=5, threads=3)
+    np.testing.assert_array_equal(one, three)

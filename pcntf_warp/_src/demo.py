@@ -52,25 +52,28 @@ def pursuit_command(path: np.ndarray, arc: np.ndarray, pose, robot, speed: float
 def track_paths(worlds, world, params, paths, starts, robot, steps: int, speed: float, sim):
     """Drive every robot closed-loop along its path with :func:`pursuit_command`, one control step at a time;
     returns the :class:`~.sim.rollout.Rollout` of all steps."""
-    from .sim.rollout import Rollout, RolloutEngine, initial_state
+    from .sim.rollout import PARAM_FIELDS, Rollout, RolloutEngine, initial_state
 
     n = len(paths)
     arcs = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]) for p in paths]
-    engine = RolloutEngine(worlds, n, 1, sim)
+    delay = np.asarray(params)[:, PARAM_FIELDS.index("actuation_delay")].max()
+    history = max(1, math.ceil(delay / sim.dt - 1e-9))  # the command history a delay reaches back to
+    engine = RolloutEngine(worlds, n, 1, sim, history=history)
     state = np.stack([initial_state(*st) for st in starts])
-    prev = np.zeros((n, 2), np.float32)
+    past = np.zeros((n, history, 2), np.float32)
     subs, energy, contact = [state[:, None]], [], []
     for _ in range(steps):
         cmd = np.array([pursuit_command(paths[i], arcs[i], state[i], robot, speed) for i in range(n)], np.float32)
-        engine.set_inputs(world=world, params=params, commands=cmd[:, None], prev_command=prev, state0=state)
+        engine.set_inputs(world=world, params=params, commands=cmd[:, None], prev_command=past, state0=state)
         engine.forward()
         r = engine.result
         subs.append(r.substates[:, 1:].copy())
         energy.append(r.energy.copy())
         contact.append(r.contact.copy())
-        state, prev = r.substates[:, -1].copy(), cmd
+        state = r.substates[:, -1].copy()
+        past = np.concatenate([past[:, 1:], cmd[:, None]], axis=1)
     return Rollout(np.concatenate(subs, 1), np.concatenate(energy, 1), np.concatenate(contact, 1), sim.substeps,
-                   np.asarray(params))
+                   np.asarray(params), sim.dt)
 
 
 def geometric_path(scene, start, goal) -> np.ndarray:
@@ -94,6 +97,10 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
     from .sim.rollout import SimConfig, WorldStack, robot_params
     from .sim.usd_export import write_rollouts_usd
 
+    if config.steps < 1:
+        from .errors import ArgumentError
+
+        raise ArgumentError(f"steps must be >= 1, got {config.steps}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if scene_path is None:
@@ -153,7 +160,7 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
                     "json": str(out / "summary.json")},
     }
     _plot(scene, states, rows, out / "rollouts.png")
-    names = [f"{r['episode']}_p{int(r['payload_mass'])}_mu{r['friction_scale']:.1f}".replace(".", "_") for r in rows]
+    names = [f"{r['episode']}_p{r['payload_mass']:g}_mu{r['friction_scale']:g}".replace(".", "_") for r in rows]
     write_rollouts_usd(out / "rollouts.usda", scene_path, states[..., :3], sim.dt, scene.robot.footprint_radius, names)
     write_json(out / "summary.json", summary)
     return summary
@@ -172,7 +179,7 @@ def _min_clearance(scene, states) -> float:
 
 
 def _plot(scene, states, rows, dest) -> None:
-    import matplotlib.pyplot as plt
+    import matplotlib
 
     from .io import save_figure
     from .scenes.render import plot_scene
@@ -180,7 +187,7 @@ def _plot(scene, states, rows, dest) -> None:
     ax = plot_scene(scene, episodes=True, title="geometric plan executed under different payloads and grounds")
     payloads = sorted({r["payload_mass"] for r in rows})
     scales = sorted({r["friction_scale"] for r in rows}, reverse=True)
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     for i, r in enumerate(rows):
         color = cmap(payloads.index(r["payload_mass"]) / max(1, len(payloads) - 1))
         style = ["-", "--", ":"][scales.index(r["friction_scale"]) % 3]

@@ -50,13 +50,21 @@ def save_npy(dest: str | os.PathLike, array) -> None:
         np.save(tmp, np.asarray(array))
 
 
-def save_figure(fig, dest: str | os.PathLike, dpi: int = 120) -> None:
-    """Save a matplotlib figure as PNG atomically and close it."""
-    import matplotlib.pyplot as plt
+def new_figure(nrows: int = 1, ncols: int = 1, figsize=(7, 5)):
+    """A matplotlib figure and its axes drawn off-screen (Agg canvas), without pyplot: the caller's backend and
+    pyplot state are left alone."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols)
+
+
+def save_figure(fig, dest: str | os.PathLike, dpi: int = 120) -> None:
+    """Save a matplotlib figure (from :func:`new_figure`) as PNG atomically."""
     with atomic_path(dest, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
 
 
 def _json_default(o):

@@ -54,6 +54,6 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except PcntfError as exc:
+    except (PcntfError, OSError) as exc:  # bad input, or a file that cannot be read or written (named by OSError)
         print(f"pcntf {args.command}: error: {exc}", file=sys.stderr)
         return 2

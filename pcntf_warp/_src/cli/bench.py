@@ -16,7 +16,7 @@ def register(sub) -> None:
     bs = p.add_subparsers(dest="bench_command", metavar="BENCHMARK", required=True)
     for name, text in BENCHMARKS.items():
         b = bs.add_parser(name, help=text, description=text)
-        b.add_argument("--json", action="store_true", help="print only the JSON report (default prints it too)")
+        b.add_argument("--json", action="store_true", help="accepted for uniformity: the report is always JSON")
         b.add_argument("--out", default=None, help="also write the JSON report to this file")
         module = importlib.import_module(f"..bench.{name}", __package__)
         if hasattr(module, "add_arguments"):

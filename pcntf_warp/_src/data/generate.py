@@ -149,54 +149,66 @@ def plan_episodes(config: DatasetConfig, scenes) -> list[EpisodePlan]:
     return plans
 
 
-def exploration_commands(rng, grid, robot, states, prev, config_dt: float) -> np.ndarray:
-    """Next command ``[B, 2]`` of the exploration policy from current ``states [B, 10]`` and ``prev [B, 2]``.
+def episode_noise(seed: int, steps: int) -> np.ndarray:
+    """``[steps, 4]`` the exploration policy's randomness for one episode: two standard normals (speed, turn) and
+    two uniforms (brake event, brake strength) per step, from the episode's own seed."""
+    rng = np.random.default_rng(seed)
+    return np.concatenate([rng.standard_normal((steps, 2)), rng.random((steps, 2))], axis=1)
+
+
+def exploration_commands(noise, grid, robot, states, prev, dt: float) -> np.ndarray:
+    """Next command ``[B, 2]`` of the exploration policy from current ``states [B, 10]``, the previous commands
+    ``prev [B, 2]`` and this step's ``noise [B, 4]`` (:func:`episode_noise`).
 
     Commands vary smoothly (Ornstein-Uhlenbeck around a cruising speed) and turn away from obstacles: the policy
     probes the signed distance 0.5 m ahead, left-ahead and right-ahead and steers towards the clearer side when the
     way ahead closes in. It sometimes brakes hard or reverses, so the data shows the whole envelope.
     """
-    b = len(states)
     x, y, psi = states[:, 0], states[:, 1], states[:, 2]
 
     def probe(angle, dist=0.5):
         return grid.sample("sdf", np.stack([x + dist * np.cos(psi + angle), y + dist * np.sin(psi + angle)], 1))
 
     ahead, left, right = probe(0.0), probe(0.6), probe(-0.6)
-    theta = 1.0 - math.exp(-config_dt / 0.6)  # OU relaxation over ~0.6 s
+    theta = 1.0 - math.exp(-dt / 0.6)  # OU relaxation over ~0.6 s
     cruise = 0.6 * robot.max_speed
-    v = prev[:, 0] + theta * (cruise - prev[:, 0]) + 0.12 * robot.max_speed * rng.standard_normal(b)
-    w = prev[:, 1] * (1 - theta) + 0.45 * robot.max_yaw_rate * rng.standard_normal(b) * math.sqrt(theta)
+    v = prev[:, 0] + theta * (cruise - prev[:, 0]) + 0.12 * robot.max_speed * noise[:, 0]
+    w = prev[:, 1] * (1 - theta) + 0.45 * robot.max_yaw_rate * noise[:, 1] * math.sqrt(theta)
     blocked = ahead < robot.footprint_radius + 0.2
     turn = np.where(left > right, 1.0, -1.0) * 0.8 * robot.max_yaw_rate
     v = np.where(blocked, np.minimum(v, 0.15 * robot.max_speed), v)
     w = np.where(blocked, turn, w)
-    brake = rng.random(b) < 0.02
-    v = np.where(brake, -0.3 * robot.max_speed * rng.random(b), v)
+    v = np.where(noise[:, 2] < 0.02, -0.3 * robot.max_speed * noise[:, 3], v)  # occasional hard brake / reverse
     v = np.clip(v, -0.4 * robot.max_speed, robot.max_speed)
     w = np.clip(w, -robot.max_yaw_rate, robot.max_yaw_rate)
     return np.stack([v, w], axis=1).astype(np.float32)
 
 
 def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, progress=None) -> Episodes:
-    """Drive every planned episode closed-loop (one control step at a time, all episodes batched) and record it."""
+    """Drive every planned episode closed-loop (one control step at a time, all episodes batched) and record it.
+
+    The policy's randomness comes from each episode's seed, the sensor noise from seeds of the split, so no two
+    splits share noise and an episode does not depend on which others share its batch.
+    """
     from ..sim.rollout import Rollout, RolloutEngine, SimConfig, WorldStack, initial_state
     from ..sim.sensors import CameraConfig, ImuConfig, SceneRenderer, imu_odometry
     from ..wm.batch import META_FIELDS
 
     sim = SimConfig()
     n, steps = len(plans), config.steps
+    split_index = SPLITS.index(plans[0].split)
     worlds = WorldStack([s.grid for s in scenes])
     params = np.stack([_params(p, scenes[p.scene_id].robot, config) for p in plans])
     robots = [_robot(p, scenes[p.scene_id].robot, config) for p in plans]
-    engine = RolloutEngine(worlds, n, 1, sim)
+    # the command history reaches back as far as the longest actuation delay
+    history = max(1, math.ceil(max(config.delays) / sim.dt - 1e-9))
+    engine = RolloutEngine(worlds, n, 1, sim, history=history)
     state = np.stack([initial_state(*p.start) for p in plans])
-    prev = np.zeros((n, 2), np.float32)
+    past = np.zeros((n, history, 2), np.float32)
+    noise = np.stack([episode_noise(p.seed, steps) for p in plans])  # [E, T, 4]
     by_scene = {}
     for i, p in enumerate(plans):
         by_scene.setdefault(p.scene_id, []).append(i)
-    # one policy generator per scene group keeps the policy vectorised and reproducible
-    policy_rng = {sid: np.random.default_rng([config.seed, 3, sid]) for sid in by_scene}
 
     sub_states = [state[:, None]]
     energy, contact, actions = [], [], []
@@ -204,9 +216,9 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
         cmd = np.zeros((n, 2), np.float32)
         for sid, idx in by_scene.items():
             idx = np.asarray(idx)
-            cmd[idx] = exploration_commands(policy_rng[sid], scenes[sid].grid, robots[idx[0]], state[idx], prev[idx],
-                                            sim.dt)
-        engine.set_inputs(world=[p.scene_id for p in plans], params=params, commands=cmd[:, None], prev_command=prev,
+            cmd[idx] = exploration_commands(noise[idx, t], scenes[sid].grid, robots[idx[0]], state[idx],
+                                            past[idx, -1], sim.dt)
+        engine.set_inputs(world=[p.scene_id for p in plans], params=params, commands=cmd[:, None], prev_command=past,
                           state0=state)
         engine.forward()
         r = engine.result
@@ -215,13 +227,13 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
         contact.append(r.contact.copy())
         actions.append(cmd)
         state = r.substates[:, -1].copy()
-        prev = cmd
+        past = np.concatenate([past[:, 1:], cmd[:, None]], axis=1)
         if progress is not None:
             progress.update(n)
     roll = Rollout(np.concatenate(sub_states, axis=1), np.concatenate(energy, axis=1),
-                   np.concatenate(contact, axis=1), sim.substeps, params)
-    seed = int(np.random.default_rng([config.seed, 2]).integers(2**31))
-    imu = imu_odometry(roll, ImuConfig(), seed=seed, dt=sim.dt)  # [E, T+1, 5]
+                   np.concatenate(contact, axis=1), sim.substeps, params, sim.dt)
+    seed = int(np.random.default_rng([config.seed, 2, split_index]).integers(2**31))
+    imu = imu_odometry(roll, ImuConfig(), seed=seed)  # [E, T+1, 5]
     states = roll.states  # [E, T+1, 10]
 
     camera = CameraConfig(width=config.camera_width, height=config.camera_height)
@@ -229,7 +241,6 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
     poses = states[:, :steps, :3]  # the frame seen at each step, before its command acts
     frames = renderer.render(poses.reshape(-1, 3), world=np.repeat([p.scene_id for p in plans], steps),
                              camera=camera, seed=seed + 1).reshape(n, steps, 4, camera.height, camera.width)
-
     acts = np.stack(actions, axis=1)  # [E, T, 2]: command issued at each step
     prev_cmd = np.concatenate([np.zeros((n, 1, 2), np.float32), acts[:, :-1]], axis=1)
     psi = states[:, :steps, 2]
@@ -249,7 +260,7 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
         "pose": states[:, :steps, :3].astype(np.float32),
         "twist": np.stack([v_body, states[:, :steps, 5]], axis=2).astype(np.float32),
         "progress": progress_m.astype(np.float32),
-        "energy": roll.step_energy[:, :steps].astype(np.float32),
+        "energy": roll.step_energy[:, :steps].astype(np.float32),  # during the step that starts at the index
         "contact": roll.step_contact[:, :steps].astype(np.uint8),
         "scene_id": np.array([p.scene_id for p in plans], np.int64),
         "surface_id": np.array([p.surface_id for p in plans], np.int64),

@@ -17,7 +17,8 @@ pose            float32 [E, T, 3]           ground-truth x, y [m], yaw [rad] (un
 twist           float32 [E, T, 2]           ground-truth body speed [m/s] and yaw rate [rad/s]
 progress        float32 [E, T]              path length [m] of the step ending at the index
 energy          float32 [E, T, 4]           actuator work, slip, rolling, contact dissipation [J]
-contact         uint8 [E, T]                1 where the robot touched an obstacle during the step
+                                            during the step that *starts* at the index
+contact         uint8 [E, T]                1 where the robot touched an obstacle during that step
 scene_id        int64 [E]                   index into the manifest's scene list
 surface_id      int64 [E]                   index of the ground modifier
 config_id       int64 [E]                   index of the robot configuration
@@ -37,6 +38,7 @@ import numpy as np
 
 from ..errors import ArgumentError
 from ..io import atomic_path, write_json
+from ..sim.rollout import SimConfig
 from .generate import SPLITS, DatasetConfig, config_json, plan_episodes, scene_specs, simulate_episodes
 
 FORMAT_VERSION = 1
@@ -52,6 +54,8 @@ def generate_dataset(root, config: DatasetConfig = DatasetConfig(), progress: bo
 
     root = Path(root)
     (root / "scenes").mkdir(parents=True, exist_ok=True)
+    # the manifest is written last: remove an old one first so an interrupted run never looks complete
+    (root / "manifest.json").unlink(missing_ok=True)
     scenes = []
     for suite, seed in tqdm(scene_specs(config), desc="scenes", disable=not progress):
         path = root / "scenes" / f"{suite}_{seed}.usda"
@@ -68,7 +72,7 @@ def generate_dataset(root, config: DatasetConfig = DatasetConfig(), progress: bo
             np.savez(tmp, **episodes.arrays)
         counts[split] = len(episodes)
     manifest = {"format_version": FORMAT_VERSION, "config": config_json(config), "episodes": counts,
-                "dt": 0.1, "fields": _FIELDS}
+                "dt": SimConfig().dt, "fields": _FIELDS}
     write_json(root / "manifest.json", manifest)
     return manifest
 
@@ -77,7 +81,10 @@ def load_manifest(root) -> dict:
     path = Path(root) / "manifest.json"
     if not path.is_file():
         raise ArgumentError(f"{str(root)!r} is not a dataset folder (no manifest.json); run `pcntf data generate`")
-    manifest = json.loads(path.read_text())
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ArgumentError(f"{str(path)!r} is not valid JSON ({exc}); regenerate the dataset") from None
     if manifest.get("format_version") != FORMAT_VERSION:
         raise ArgumentError(f"{str(path)!r}: dataset format {manifest.get('format_version')} is not "
                             f"{FORMAT_VERSION}; regenerate it")
@@ -89,7 +96,10 @@ def load_episodes(root, split: str) -> dict:
     if split not in SPLITS:
         raise ArgumentError(f"unknown split {split!r}; choose one of {SPLITS}")
     load_manifest(root)
-    with np.load(Path(root) / f"{split}.npz") as data:
+    path = Path(root) / f"{split}.npz"
+    if not path.is_file():
+        raise ArgumentError(f"{str(path)!r} is missing from the dataset; regenerate it")
+    with np.load(path) as data:
         return {k: data[k] for k in data.files}
 
 
@@ -160,8 +170,9 @@ _FIELDS = {
     "pose": "float32 [E, T, 3] ground-truth x, y [m], yaw [rad] (unwrapped)",
     "twist": "float32 [E, T, 2] ground-truth body speed [m/s] and yaw rate [rad/s]",
     "progress": "float32 [E, T] path length [m] of the step ending at the index",
-    "energy": "float32 [E, T, 4] actuator work, slip, rolling, contact dissipation [J] during the step",
-    "contact": "uint8 [E, T] 1 where the robot touched an obstacle during the step",
+    "energy": "float32 [E, T, 4] actuator work, slip, rolling, contact dissipation [J] during the step starting at "
+              "the index (future information: not an input)",
+    "contact": "uint8 [E, T] 1 where the robot touched an obstacle during the step starting at the index",
     "scene_id": "int64 [E] index into config.scenes",
     "surface_id": "int64 [E] index into config.ground_modifiers",
     "config_id": "int64 [E] index into config.configs",

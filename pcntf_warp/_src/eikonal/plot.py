@@ -12,17 +12,14 @@ from .solver import EikonalSolution
 def save_time_field_png(solution: EikonalSolution, dest, *, paths=(), title: str | None = None) -> None:
     """Write a PNG of ``solution.T`` [s] to ``dest`` (atomically), with the goals and optional ``paths``
     (sequences of ``[M, 2]`` world points) drawn on top."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..io import new_figure
 
     grid = solution.grid
     T = solution.T
     ny, nx = grid.shape
     x0, y0 = grid.origin
     extent = (x0, x0 + nx * grid.resolution, y0, y0 + ny * grid.resolution)
-    fig, ax = plt.subplots(figsize=(7, 7 * ny / max(nx, 1) + 0.5))
+    fig, ax = new_figure(figsize=(7, 7 * ny / max(nx, 1) + 0.5))
     shown = np.ma.masked_invalid(np.where(np.isfinite(T), T, np.nan))
     im = ax.imshow(shown, origin="lower", extent=extent, cmap="viridis", interpolation="nearest")
     walls = np.zeros((ny, nx, 4))

@@ -93,7 +93,11 @@ class Scene:
 
     def robot_for(self, episode: Episode) -> RobotSpec:
         """The robot with the episode's payload, if it sets one."""
-        return self.robot if episode.payload_mass is None else self.robot.with_(payload_mass=episode.payload_mass)
+        return robot_with_payload(self.robot, episode.payload_mass)
+
+
+def robot_with_payload(robot: RobotSpec, payload_mass: float | None) -> RobotSpec:
+    return robot if payload_mass is None else robot.with_(payload_mass=payload_mass)
 
 
 def load_scene(source, resolution: float | None = None, device: str = "cpu") -> Scene:
@@ -122,6 +126,13 @@ def load_scene(source, resolution: float | None = None, device: str = "cpu") -> 
     world = stage.GetPrimAtPath(schema.WORLD)
     if not world.IsValid():
         raise SceneError("the scene has no /World prim", path=path, prim=schema.WORLD)
+    from pxr import UsdGeom
+
+    if UsdGeom.GetStageUpAxis(stage) != UsdGeom.Tokens.z:
+        raise SceneError(f"the stage's upAxis is {UsdGeom.GetStageUpAxis(stage)!r}; pcntf scenes are Z up", path=path)
+    if abs(UsdGeom.GetStageMetersPerUnit(stage) - 1.0) > 1e-9:
+        raise SceneError(f"the stage's metersPerUnit is {UsdGeom.GetStageMetersPerUnit(stage)}; pcntf scenes are in "
+                         "metres (1.0)", path=path)
     if resolution is None:
         resolution = _read_float(world, schema.ATTR_RESOLUTION, path, default=schema.DEFAULT_RESOLUTION, positive=True)
     resolution = require_finite_nonnegative(resolution, "resolution", path=path, positive=True)
@@ -275,7 +286,7 @@ def _read_episodes(stage, path, grid: SceneGrid, robot: RobotSpec) -> tuple[Epis
         payload = None
         if prim.HasAttribute(schema.ATTR_PAYLOAD):
             payload = _read_float(prim, schema.ATTR_PAYLOAD, path)
-        ep_robot = robot if payload is None else robot.with_(payload_mass=payload)
+        ep_robot = robot_with_payload(robot, payload)
         _check_pose(grid, ep_robot, start[:2], path, str(prim.GetPath()), schema.ATTR_START, "episode start")
         _check_pose(grid, ep_robot, goal, path, str(prim.GetPath()), schema.ATTR_GOAL, "episode goal")
         episodes.append(Episode(prim.GetName(), start, goal, payload))

@@ -19,16 +19,14 @@ def scene_image(grid) -> np.ndarray:
 
 def plot_scene(scene, ax=None, episodes: bool = True, title: str | None = None):
     """Draw a loaded scene on a matplotlib axis (created if ``None``) and return the axis."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
+
+    from ..io import new_figure
 
     grid = scene.grid
     if ax is None:
         w, h = grid.size
-        _, ax = plt.subplots(figsize=(min(12, 2 + 0.6 * w), min(12, 1 + 0.6 * h)))
+        _, ax = new_figure(figsize=(min(12, 2 + 0.6 * w), min(12, 1 + 0.6 * h)))
     x0, y0 = grid.origin
     w, h = grid.size
     ax.imshow(scene_image(grid), origin="lower", extent=(x0, x0 + w, y0, y0 + h), interpolation="nearest")

@@ -85,9 +85,17 @@ class RobotSpec:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def braking_decel(self, friction: float) -> float:
-        """Deceleration [m/s^2] the robot can brake with on ground of the given friction coefficient."""
-        return min(self.traction_limited_accel, friction * GRAVITY)
+    @property
+    def reaction_time(self) -> float:
+        """Time [s] before a braking command takes hold: actuation delay plus motor time constant."""
+        return self.actuation_delay + self.motor_time_constant
+
+    def braking_decel(self, friction):
+        """Deceleration [m/s^2] the robot can brake with on ground of the given friction coefficient (a float or
+        a NumPy array)."""
+        import numpy as np
+
+        return np.minimum(self.traction_limited_accel, np.maximum(friction, 0.0) * GRAVITY)
 
 
 def usd_attribute_name(field_name: str) -> str:

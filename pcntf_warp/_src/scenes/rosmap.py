@@ -79,32 +79,33 @@ def read_rosmap(yaml_path) -> OccupancyMap:
     if mode != "trinary":
         raise MapError(f"{str(path)!r}: key 'mode' is {mode!r}; only 'trinary' is supported")
     image_path = path.parent / key("image", str)
-    pixels = _read_image(image_path)
+    pixels, transparent = _read_image(image_path)
     occ = pixels / 255.0 if negate else (255.0 - pixels) / 255.0
     cells = np.full(occ.shape, UNKNOWN, np.int8)
     cells[occ > occ_t] = OBSTACLE
     cells[occ < free_t] = FREE
+    cells[transparent] = UNKNOWN  # map_server: fully transparent pixels are unknown whatever their value
     return OccupancyMap(cells=cells[::-1].copy(), resolution=resolution, origin=(origin[0], origin[1]),
                         source=str(path))
 
 
-def _read_image(image_path: Path) -> np.ndarray:
+def _read_image(image_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Grey values ``[H, W]`` (the mean of the colour channels, as map_server takes them) and the mask of fully
+    transparent pixels."""
     from PIL import Image, UnidentifiedImageError
 
     if not image_path.is_file():
         raise MapError(f"{str(image_path)!r}: map image does not exist")
     try:
         with Image.open(image_path) as img:
-            img = img.convert("LA") if img.mode in ("LA", "RGBA", "PA") else img.convert("L")
-            pixels = np.asarray(img, dtype=np.float64)
+            has_alpha = img.mode in ("LA", "RGBA", "PA") or "transparency" in img.info
+            rgba = np.asarray(img.convert("RGBA"), dtype=np.float64)
     except (UnidentifiedImageError, OSError) as exc:
         raise MapError(f"{str(image_path)!r}: unreadable map image ({exc})") from None
-    if pixels.ndim == 3:  # luminance + alpha: fully transparent pixels are unknown (map_server convention)
-        lum, alpha = pixels[..., 0], pixels[..., 1]
-        pixels = np.where(alpha == 0, 205.0, lum)
-    if pixels.size == 0:
+    if rgba.size == 0:
         raise MapError(f"{str(image_path)!r}: map image is empty")
-    return pixels
+    transparent = (rgba[..., 3] == 0) if has_alpha else np.zeros(rgba.shape[:2], bool)
+    return rgba[..., :3].mean(axis=2), transparent
 
 
 def merge_rectangles(mask: np.ndarray) -> list[tuple[int, int, int, int]]:
@@ -155,7 +156,10 @@ def map_to_description(occ: OccupancyMap, ground: str = "tile", robot: RobotSpec
         from .suites import sample_episodes
 
         size = min(nx, ny) * res
-        sample_episodes(desc, np.random.default_rng(seed), episodes, min_distance=0.4 * size)
+        try:
+            sample_episodes(desc, np.random.default_rng(seed), episodes, min_distance=0.4 * size)
+        except ArgumentError as exc:
+            raise MapError(f"{occ.source!r}: cannot place {episodes} episodes ({exc})") from None
         desc.robot_pose = desc.episodes[0].start
     else:
         _free_robot_pose(desc, occ)

@@ -81,7 +81,7 @@ def add_furniture(desc: SceneDescription, rng, name: str, lo, hi, count: int, ke
     """Scatter ``count`` tables, cabinets and round items inside the box ``lo..hi``, away from ``keep_clear``
     points (doors) by 1.2 m."""
     placed = 0
-    for attempt in range(count * 20):
+    for _ in range(count * 20):
         if placed >= count:
             break
         round_item = rng.random() < 0.3
@@ -187,7 +187,7 @@ def _place_robot(desc: SceneDescription) -> None:
 
 
 def _rooms(desc: SceneDescription, rng, episodes: int) -> None:
-    cols, rows = int(rng.integers(2, 4)), int(rng.integers(2, 3))
+    cols, rows = int(rng.integers(2, 4)), 2
     cell_w, cell_h = rng.uniform(3.2, 4.5, cols), rng.uniform(3.2, 4.5, rows)
     width, height = float(cell_w.sum()), float(cell_h.sum())
     xs, ys = np.concatenate([[0], np.cumsum(cell_w)]), np.concatenate([[0], np.cumsum(cell_h)])

@@ -84,7 +84,7 @@ def rolling_torque(o: _Ops, w, r, c, v_roll):
 
 
 def wheel_balance(o: _Ops, u_x, u_y, w_ref, w_guess, r, gain, stall, no_load, c_roll, fmax, v_slip, v_roll, sharp):
-    """Quasi-static wheel (see ``kernels.rollout.wheel_balance``): ``(f_x, f_y, w, tau_roll, k_x, k_y, dw_du)``."""
+    """Quasi-static wheel (see ``kernels.rollout.wheel_pair_balance``): ``(f_x, f_y, w, tau_roll, k_x, k_y, dw_du)``."""
     xp = o.xp
     big_f = o.where(fmax > MIN_FRICTION_FORCE, fmax, MIN_FRICTION_FORCE + 0.0 * fmax)
     big_s = xp.sqrt(u_y * u_y + v_slip * v_slip)
@@ -142,9 +142,11 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
     """Roll out a batch on one world with array library ``xp`` (``numpy`` or ``torch``).
 
     ``grid_fields[ny, nx, 3]`` holds ``(sdf, mu, C_rr)``; other arguments as :func:`~.rollout.simulate` (``params``
-    ``[B, P]``). Returns ``(substates [B, T*S+1, 10], energy [B, T*S, 4], contact [B, T*S])``.
+    ``[B, P]``, ``prev_command [B, H, 2]``). Returns ``(substates [B, T*S+1, 10], energy [B, T*S, 4], contact [B, T*S])``.
     """
     o = _Ops(xp)
+    if prev_command.ndim == 2:  # a single command: one step of history
+        prev_command = prev_command[:, None]
     col = {name: params[:, i] for name, i in _P.items()}
     m, inertia, base, r = col["mass"], col["yaw_inertia"], col["wheel_base"], col["wheel_radius"]
     gain, stall, no_load = col["servo_gain"], col["max_wheel_torque"], col["motor_no_load_speed"]
@@ -159,7 +161,8 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
     for j in range(steps * config.substeps):
         x, y, psi, vx, vy, om, wl, wr, ref_l, ref_r = state
         ci = xp.floor((j * h - col["actuation_delay"]) / dt + 1e-4)
-        cmd = o.where((ci >= 0)[:, None], commands[rows, o.index(o.clip(ci, 0, steps - 1))], prev_command)
+        history = prev_command[rows, o.index(o.clip(prev_command.shape[1] + ci, 0, prev_command.shape[1] - 1))]
+        cmd = o.where((ci >= 0)[:, None], commands[rows, o.index(o.clip(ci, 0, steps - 1))], history)
         v_c = smooth_clamp(o, cmd[:, 0], col["max_speed"], sharp)
         w_c = smooth_clamp(o, cmd[:, 1], col["max_yaw_rate"], sharp)
         ref_l1 = ref_l + smooth_clamp(o, (v_c - hb * w_c) / r - ref_l, max_dref, sharp)

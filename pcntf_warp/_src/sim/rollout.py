@@ -142,6 +142,8 @@ class Rollout:
         energy: ``[B, T*S, 4]`` energy flows per substep [J] (``ENERGY_FIELDS``).
         contact: ``[B, T*S]`` 1 where the footprint touched an obstacle during the substep.
         substeps: ``S``.
+        params: ``[B, P]`` the parameter rows used.
+        dt: control period [s].
     """
 
     substates: object
@@ -149,6 +151,7 @@ class Rollout:
     contact: object
     substeps: int
     params: object = None
+    dt: float = 0.1  # control period [s]
 
     @property
     def states(self):
@@ -190,7 +193,9 @@ class Rollout:
 
 def _check_inputs(worlds: WorldStack, world, params, commands, prev_command, state0):
     b = commands.shape[0]
-    expect = {"world": (b,), "params": (b, PARAM_DIM), "prev_command": (b, 2), "state0": (b, STATE_DIM)}
+    history = prev_command.shape[1] if prev_command.ndim == 3 else -1
+    expect = {"world": (b,), "params": (b, PARAM_DIM), "prev_command": (b, max(history, 1), 2),
+              "state0": (b, STATE_DIM)}
     got = {"world": tuple(world.shape), "params": tuple(params.shape), "prev_command": tuple(prev_command.shape),
            "state0": tuple(state0.shape)}
     if commands.ndim != 3 or commands.shape[2] != 2 or commands.shape[1] < 1:
@@ -236,10 +241,11 @@ def _launch(worlds: WorldStack, config: SimConfig, world, params, commands, prev
 
 def _max_step_check(config: SimConfig, params: np.ndarray) -> None:
     # The contact projection cannot tunnel if one substep moves the centre less than the footprint radius.
-    reach = 1.5 * params[:, 5] * config.h
-    if np.any(reach >= params[:, 4]):
+    speed, radius = params[:, PARAM_FIELDS.index("max_speed")], params[:, PARAM_FIELDS.index("footprint_radius")]
+    reach = 1.5 * speed * config.h
+    if np.any(reach >= radius):
         raise ArgumentError(f"substep too long: 1.5 * max_speed * h = {reach.max():.3f} m reaches the footprint "
-                            f"radius {params[:, 4].min():.3f} m; raise SimConfig.substeps")
+                            f"radius {radius.min():.3f} m; raise SimConfig.substeps")
 
 
 class RolloutEngine:
@@ -253,19 +259,20 @@ class RolloutEngine:
     """
 
     def __init__(self, worlds: WorldStack, batch: int, steps: int, config: SimConfig = SimConfig(),
-                 threads: int | None = None, requires_grad: bool = False, capture: bool = False):
+                 threads: int | None = None, requires_grad: bool = False, capture: bool = False, history: int = 1):
         wp = init_warp()
         from kernels import rollout as k
 
-        if batch < 1 or steps < 1:
-            raise ArgumentError(f"RolloutEngine needs batch >= 1 and steps >= 1, got {batch}, {steps}")
+        if batch < 1 or steps < 1 or history < 1:
+            raise ArgumentError(f"RolloutEngine needs batch, steps and history >= 1, got {batch}, {steps}, {history}")
         self.worlds, self.batch, self.steps, self.config, self.threads = worlds, batch, steps, config, threads
+        self.history = history
         dev = worlds.device
         n = steps * config.substeps
         self._in = dict(world=wp.zeros(batch, dtype=int, device=dev),
                         params=wp.zeros((batch, PARAM_DIM), dtype=float, device=dev),
                         commands=wp.zeros((batch, steps), dtype=wp.vec2, device=dev),
-                        prev_command=wp.zeros(batch, dtype=wp.vec2, device=dev),
+                        prev_command=wp.zeros((batch, history), dtype=wp.vec2, device=dev),
                         state0=wp.zeros((batch, STATE_DIM), dtype=float, device=dev))
         self._out = (wp.zeros((batch, n + 1, STATE_DIM), dtype=float, device=dev),
                      wp.zeros((batch, n, 4), dtype=float, device=dev), wp.zeros((batch, n), dtype=float, device=dev))
@@ -281,20 +288,25 @@ class RolloutEngine:
         self._capture = capture and (threads == 1 or not dev.startswith("cpu"))
 
     def set_inputs(self, world=None, params=None, commands=None, prev_command=None, state0=None) -> None:
-        """Copy the given inputs (NumPy, broadcast to the batch) into the device buffers; others keep their value."""
+        """Copy the given inputs (NumPy, broadcast to the batch) into the device buffers; others keep their value.
+
+        ``prev_command`` is the command history ``[B, H, 2]`` before t = 0, oldest first (``H = history``); a single
+        command ``[2]`` or ``[B, 2]`` fills the whole history (the robot had been commanded it for a while).
+        """
         shapes = {"world": (self.batch,), "params": (self.batch, PARAM_DIM), "commands": (self.batch, self.steps, 2),
-                  "prev_command": (self.batch, 2), "state0": (self.batch, STATE_DIM)}
+                  "prev_command": (self.batch, self.history, 2), "state0": (self.batch, STATE_DIM)}
         given = dict(world=world, params=params, commands=commands, prev_command=prev_command, state0=state0)
         for name, value in given.items():
             if value is None:
                 continue
             arr = np.asarray(value, dtype=np.int32 if name == "world" else np.float32)
+            if name == "prev_command" and arr.ndim == 2:
+                arr = arr[:, None]
             try:
                 arr = np.broadcast_to(arr, shapes[name])
             except ValueError:
                 raise ArgumentError(f"{name} must broadcast to shape {list(shapes[name])}, got {list(arr.shape)}") from None
-            self._in[name].assign(np.ascontiguousarray(arr).reshape(self._in[name].shape + (() if name in (
-                "world", "params", "state0") else (2,))))
+            self._in[name].assign(np.ascontiguousarray(arr))
         _check_inputs(self.worlds, self._in["world"].numpy(), self._in["params"].numpy(),
                       self._in["commands"].numpy(), self._in["prev_command"].numpy(), self._in["state0"].numpy())
         _max_step_check(self.config, self._in["params"].numpy())
@@ -347,7 +359,7 @@ class RolloutEngine:
     def result(self) -> Rollout:
         """The last forward's outputs as a :class:`Rollout` of NumPy views."""
         return Rollout(self._out[0].numpy(), self._out[1].numpy(), self._out[2].numpy(), self.config.substeps,
-                       self._in["params"].numpy())
+                       self._in["params"].numpy(), self.config.dt)
 
 
 def simulate(worlds: WorldStack, world, params, commands, prev_command=None, state0=None,
@@ -359,19 +371,21 @@ def simulate(worlds: WorldStack, world, params, commands, prev_command=None, sta
         world: ``[B]`` world index of each rollout (or one index for all).
         params: ``[B, P]`` parameter rows (:func:`robot_params`), or ``[P]`` broadcast to all.
         commands: ``[B, T, 2]`` commands (v [m/s], omega [rad/s]) per control step.
-        prev_command: ``[B, 2]`` command in force before t = 0 (zeros by default).
+        prev_command: ``[B, H, 2]`` commands of the H control steps before t = 0, oldest first (what a delay
+            reaches back to), or ``[B, 2]`` / ``[2]`` for a constant past; zeros by default.
         state0: ``[B, 10]`` initial states (:func:`initial_state`), or ``[10]`` broadcast to all.
     """
     commands = np.asarray(commands, dtype=np.float32)
     if commands.ndim != 3 or commands.shape[2] != 2 or commands.shape[1] < 1 or commands.shape[0] < 1:
         raise ArgumentError(f"commands must have shape [B, T, 2] with B, T >= 1, got {list(commands.shape)}")
-    engine = RolloutEngine(worlds, commands.shape[0], commands.shape[1], config, threads)
+    history = np.asarray(prev_command).shape[1] if prev_command is not None and np.ndim(prev_command) == 3 else 1
+    engine = RolloutEngine(worlds, commands.shape[0], commands.shape[1], config, threads, history=history)
     engine.set_inputs(world=world, params=params, commands=commands,
                       prev_command=np.zeros(2, np.float32) if prev_command is None else prev_command,
                       state0=np.zeros(STATE_DIM, np.float32) if state0 is None else state0)
     engine.forward()
     r = engine.result
-    return Rollout(r.substates.copy(), r.energy.copy(), r.contact.copy(), r.substeps, r.params.copy())
+    return Rollout(r.substates.copy(), r.energy.copy(), r.contact.copy(), r.substeps, r.params.copy(), config.dt)
 
 
 class RolloutFunction:
@@ -443,14 +457,17 @@ def _warp_views(wp, inputs, world, outputs):
 def rollout_torch(worlds: WorldStack, world, params, commands, prev_command=None, state0=None,
                   config: SimConfig = SimConfig(), threads: int | None = None) -> Rollout:
     """Differentiable rollouts on torch tensors: gradients of the returned ``substates`` and ``energy`` flow to
-    ``params [B, P]``, ``commands [B, T, 2]``, ``prev_command [B, 2]`` and ``state0 [B, 8]``."""
+    ``params [B, P]``, ``commands [B, T, 2]``, ``prev_command [B, H, 2]`` (or ``[B, 2]``: one step of history)
+    and ``state0 [B, 10]``."""
     import torch
 
     wp = init_warp()
     b = commands.shape[0]
     dev = commands.device
     if prev_command is None:
-        prev_command = torch.zeros((b, 2), device=dev)
+        prev_command = torch.zeros((b, 1, 2), device=dev)
+    elif prev_command.ndim == 2:
+        prev_command = prev_command[:, None]
     if state0 is None:
         state0 = torch.zeros((b, STATE_DIM), device=dev)
     params = params.expand(b, PARAM_DIM) if params.ndim == 1 else params
@@ -464,4 +481,4 @@ def rollout_torch(worlds: WorldStack, world, params, commands, prev_command=None
     world_wp = wp.array(world_np, dtype=int, device=worlds.device)
     states, energy, contact = RolloutFunction.get().apply(params, commands, prev_command, state0, worlds, world_wp,
                                                           config, threads)
-    return Rollout(states, energy, contact, config.substeps, params)
+    return Rollout(states, energy, contact, config.substeps, params, config.dt)

@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import ArgumentError
 from ..runtime import init_warp, resolve_device, run_sharded
 from ..scenes.grid import UNKNOWN
+from ..scenes.loader import FOOTPRINT_BOX
 from .rollout import PARAM_FIELDS, Rollout
 
 IMU_FIELDS = ("imu_ax", "imu_ay", "imu_yaw_rate", "odom_v", "odom_omega")
@@ -66,8 +67,7 @@ class CameraConfig:
         return c
 
 
-def imu_odometry(rollout: Rollout, config: ImuConfig = ImuConfig(), seed: int = 0, dt: float = 0.1,
-                 device: str = "cpu") -> np.ndarray:
+def imu_odometry(rollout: Rollout, config: ImuConfig = ImuConfig(), seed: int = 0, device: str = "cpu") -> np.ndarray:
     """``[B, T+1, 5]`` IMU and odometry readings (``IMU_FIELDS``) at every control step of a NumPy rollout."""
     wp = init_warp()
     from kernels import sensors as k
@@ -78,7 +78,7 @@ def imu_odometry(rollout: Rollout, config: ImuConfig = ImuConfig(), seed: int = 
     p = np.asarray(rollout.params)
     out = wp.empty((b, steps, 5), dtype=float, device=device)
     wp.launch(k.imu_odometry, dim=(b, steps), device=device, inputs=[
-        wp.array(sub, dtype=float, device=device), rollout.substeps, dt / rollout.substeps,
+        wp.array(sub, dtype=float, device=device), rollout.substeps, rollout.dt / rollout.substeps,
         wp.array(p[:, PARAM_FIELDS.index("wheel_radius")].copy(), dtype=float, device=device),
         wp.array(p[:, PARAM_FIELDS.index("wheel_base")].copy(), dtype=float, device=device),
         wp.vec4(config.accel_noise, config.gyro_noise, config.odom_speed_noise, config.odom_yaw_noise), int(seed),
@@ -97,7 +97,7 @@ def obstacle_mesh(obstacles):
         height = float(obstacles.height[i])
         tf = trimesh.transformations.rotation_matrix(float(obstacles.yaw[i]), (0, 0, 1))
         tf[:3, 3] = (cx, cy, 0.5 * height)
-        if obstacles.kind[i] == 0:
+        if obstacles.kind[i] == FOOTPRINT_BOX:
             mesh = trimesh.creation.box(extents=(2 * obstacles.half[i, 0], 2 * obstacles.half[i, 1], height),
                                         transform=tf)
         else:
@@ -173,7 +173,7 @@ class SceneRenderer:
             wp.launch(k.render_rgbd, dim=(count, camera.height, camera.width), device=self.device, inputs=[
                 cam, poses_wp[first:first + count], world_wp[first:first + count], self.mesh_ids, self.face_color,
                 self.face_offset, self.grid_origin, self.grid_res, self.grid_nx, self.grid_ny, self.grid_offset,
-                self.ground_color, int(seed) + first, out[first:first + count]])
+                self.ground_color, int(seed), first, out[first:first + count]])
 
         run_sharded(launch, n, self.device, threads)
         return out.numpy()

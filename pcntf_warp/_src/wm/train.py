@@ -95,15 +95,10 @@ def _selectable(kind: str, val_logs: dict, tcfg: TrainConfig) -> bool:
 
 def plot_loss_curves(history: list[dict], dest, title: str = "") -> None:
     """Training / validation loss and their terms against the step, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..io import save_figure
+    from ..io import new_figure, save_figure
 
     steps = [h["step"] for h in history]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = new_figure(1, 3, figsize=(13, 3.6))
     for key, ax in zip(("loss", "pred", "decoder"), axes):
         ax.plot(steps, [h["train"].get(key, math.nan) for h in history], label="train")
         ax.plot(steps, [h["val"].get(key, math.nan) for h in history], label="val")
