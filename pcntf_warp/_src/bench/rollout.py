@@ -105,8 +105,11 @@ def run_benchmark(args) -> dict:
     repeats = args.repeats
     threads = default_threads()
     torch.set_num_threads(threads)
+    from ..sim.rollout import SimConfig
+
+    sim = SimConfig()
     report: dict = {"threads": threads, "torch_threads": torch.get_num_threads(), "dtype": "float32",
-                    "substeps": 4, "dt_s": 0.1}
+                    "substeps": sim.substeps, "dt_s": sim.dt}
 
     # planner-sized
     imp = _Implementations(*_workload(32, 8))
