@@ -36,6 +36,39 @@ def atomic_path(dest: str | os.PathLike, suffix: str | None = None):
         raise
 
 
+def claim_output(dest: str | os.PathLike, force: bool, what: str = "output") -> Path:
+    """Return ``dest`` as a Path, or raise :class:`ArgumentError` if it already exists and ``force`` is false.
+
+    The project's policy: an existing file or folder is never replaced without ``--force``; with it, the writer
+    still replaces it atomically.
+    """
+    from .errors import ArgumentError
+
+    dest = Path(dest)
+    if dest.exists() and not force:
+        kind = "folder" if dest.is_dir() else "file"
+        raise ArgumentError(f"{what} {str(dest)!r} exists ({kind}); pass --force to replace it")
+    return dest
+
+
+def remove_stale_temporaries(folder: str | os.PathLike, name: str) -> int:
+    """Delete temporary files that :func:`atomic_path` left for ``name`` in ``folder`` when a process was killed
+    (SIGKILL skips the clean-up); return how many were removed."""
+    removed = 0
+    folder = Path(folder)
+    if folder.is_dir():
+        for stale in folder.glob(f".{name}.*"):
+            with contextlib.suppress(OSError):
+                if stale.is_dir():
+                    import shutil
+
+                    shutil.rmtree(stale)
+                else:
+                    stale.unlink()
+                removed += 1
+    return removed
+
+
 def write_json(dest: str | os.PathLike, obj) -> None:
     """Write ``obj`` as indented JSON to ``dest`` atomically."""
     with atomic_path(dest) as tmp:

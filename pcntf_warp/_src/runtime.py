@@ -24,15 +24,25 @@ def init_warp():
     return wp
 
 
-def resolve_device(device) -> str:
-    """Normalise a device argument (``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a ``torch.device``) to a Warp device
-    name, raising :class:`ArgumentError` if the device does not exist on this machine."""
-    wp = init_warp()
+def parse_device(device) -> str:
+    """The one device syntax of the project, shared by Warp and torch: ``"cpu"``, ``"cuda"`` (= ``"cuda:0"``),
+    ``"cuda:N"`` with ``N >= 0``, or a ``torch.device``; returns the canonical name. Existence is not checked."""
     name = str(device) if device is not None else "cpu"
     if name == "cuda":
         name = "cuda:0"
-    if not (name == "cpu" or name.startswith("cuda:")):
-        raise ArgumentError(f"device must be 'cpu' or 'cuda:N', got {device!r}")
+    if name == "cpu":
+        return name
+    index = name[5:] if name.startswith("cuda:") else ""
+    if not (index.isdigit() and str(int(index)) == index):
+        raise ArgumentError(f"device must be 'cpu', 'cuda' or 'cuda:N' with N >= 0, got {device!r}")
+    return name
+
+
+def resolve_device(device) -> str:
+    """Normalise a device argument (see :func:`parse_device`) to a Warp device name, raising
+    :class:`ArgumentError` if the device does not exist on this machine."""
+    name = parse_device(device)
+    wp = init_warp()
     if name.startswith("cuda") and name not in {str(d) for d in wp.get_devices()}:
         raise ArgumentError(f"device {name!r} is not available here (Warp sees {[str(d) for d in wp.get_devices()]})")
     return name

@@ -21,6 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="pcntf",
         description="pcntf-warp: differentiable simulation, energy-structured world models and physics-conditioned "
         "neural time fields for robot navigation.",
+        epilog="--debug (anywhere on the line) prints the traceback of an unexpected error.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
@@ -48,12 +49,37 @@ def emit(result: dict, as_json: bool, human_lines=None) -> None:
         print(line)
 
 
+#: Exit statuses: bad input (argparse uses 2 too), an unexpected failure, and Ctrl-C (128 + SIGINT).
+EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 1, 130
+
+
 def main(argv=None) -> int:
+    """Run one ``pcntf`` command. Every failure ends in one line on stderr: bad input (exit 2) names the file,
+    prim, attribute or argument; anything unexpected (exit 1) is reported with a hint to rerun with ``--debug``,
+    which prints the traceback instead; Ctrl-C exits 130 after the command's outputs were rolled back."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
     _quiet_warp()
     parser = build_parser()
     args = parser.parse_args(argv)
+    name = args.command
     try:
         return int(args.func(args) or 0)
     except (PcntfError, OSError) as exc:  # bad input, or a file that cannot be read or written (named by OSError)
-        print(f"pcntf {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        if debug:
+            raise
+        print(f"pcntf {name}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"pcntf {name}: interrupted; partial outputs were removed", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # the last resort: one line, never a traceback unless asked for
+        if debug:
+            raise
+        detail = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"pcntf {name}: internal error: {type(exc).__name__}: {detail} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return EXIT_INTERNAL

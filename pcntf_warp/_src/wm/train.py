@@ -24,6 +24,7 @@ import torch
 
 from ..errors import ArgumentError
 from ..io import write_json
+from ..runtime import parse_device
 from .batch import WMBatch
 from .checkpoint import CHECKPOINT_NAME, save_checkpoint
 from .config import ELWMConfig, TrainConfig, preset
@@ -33,10 +34,8 @@ from .models import WorldModel, build_model
 
 def torch_device(name) -> torch.device:
     """``"cpu"``, ``"cuda"`` or ``"cuda:N"`` as a ``torch.device``, checked to exist here."""
-    s = str(name or "cpu")
-    if not (s == "cpu" or s == "cuda" or s.startswith("cuda:")):
-        raise ArgumentError(f"device must be 'cpu' or 'cuda:N', got {name!r}")
-    dev = torch.device("cuda:0" if s == "cuda" else s)
+    s = parse_device(name)
+    dev = torch.device(s)
     if dev.type == "cuda" and (not torch.cuda.is_available() or dev.index >= torch.cuda.device_count()):
         raise ArgumentError(f"device {s!r} is not available here")
     return dev
