@@ -13,8 +13,10 @@ Model, per substep of length ``h`` [s], SI units throughout:
    ``f = mu N s / sqrt(|s|^2 + v_slip^2)``, bounded by friction times normal load ``N = m g / 2``. The balance is
    solved for ``f_x`` in ``(-mu N, mu N)`` by bracketed Newton iterations: the wheel sticks when the motor is
    weaker than friction and spins (or locks) when it is stronger.
-5. Body: velocities ``q = (u_long, u_lat, omega)`` advance linearly-implicitly, ``(M + h sum A^T D A) dq = h G``,
-   with ``D`` each wheel's force stiffness (quasi-static longitudinal, tyre lateral), so stiff tyres are stable.
+5. Body: velocities ``q = (u_long, u_lat, omega)``, taken in the frame of the heading the substep ends in, advance
+   linearly-implicitly in ``(u_long, omega)``, ``(M + h sum A^T D A) dq = h G`` with ``D`` each wheel's
+   quasi-static longitudinal force stiffness, so stiff tyres are stable; the lateral velocity, which decouples,
+   takes a backward-Euler friction step solved exactly (it can stop a slide, never reverse it, for any friction).
    Pose follows with symplectic Euler.
 6. Obstacles: a footprint disc that penetrates (signed distance below the footprint radius) is pushed back along
    the distance gradient and loses its inward normal velocity (inelastic, frictionless wall). A substep moves the
@@ -51,6 +53,7 @@ P_DELAY = wp.constant(11)  # actuation delay [s]
 P_FRICTION_SCALE = wp.constant(12)  # multiplies the ground friction [-]
 P_ROLLING_SCALE = wp.constant(13)  # multiplies the ground rolling resistance [-]
 NEWTON_ITERATIONS = wp.constant(6)  # bracketed Newton iterations of each wheel's torque balance
+LATERAL_ITERATIONS = wp.constant(6)  # bracketed Newton iterations of the implicit lateral friction step
 MIN_FRICTION_FORCE = wp.constant(1.0e-3)  # [N] keeps the friction circle defined on frictionless ground
 
 @wp.struct
@@ -72,13 +75,13 @@ def smooth_clamp(x: float, limit: float, sharpness: float):
     ``limit -+ d`` (``d = limit / sharpness``), constant beyond. No transcendental functions, so it is cheap."""
     d = limit / sharpness
     a = wp.abs(x)
-    y = a
+    y = x  # the identity band returns x itself, so the derivative is 1 at x = 0 too
     if a >= limit + d:
-        y = limit
+        y = wp.sign(x) * limit
     elif a > limit - d:
         e = a - (limit - d)
-        y = a - e * e / (4.0 * d)
-    return wp.sign(x) * y
+        y = wp.sign(x) * (a - e * e / (4.0 * d))
+    return y
 
 
 @wp.func
@@ -210,16 +213,57 @@ def warm_start(u: wp.vec2, w_guess: float, r: float, big_f: float, big_s: float)
 
 @wp.func
 def wheel_solution(f: float, u: wp.vec2, big_f: float, big_s: float, r: float, g: float):
-    """At the solved longitudinal force ``f``: the tyre force ``(f, f_y)`` [N], the wheel speed [rad/s], the force
-    stiffness [N s/m] along and across the rolling direction, and ``dw_du`` [rad/m], how the balanced wheel speed
-    follows the contact's rolling speed."""
+    """At the solved longitudinal force ``f``: the tyre force ``(f, f_y)`` [N] at the start of the substep, the
+    wheel speed [rad/s], the longitudinal force stiffness [N s/m], ``c2 = s_x^2 + v_slip^2`` [m^2/s^2] (what the
+    lateral friction law sees of the longitudinal slip) and ``dw_du`` [rad/m], how the balanced wheel speed follows
+    the contact's rolling speed."""
     den = wp.sqrt(big_f * big_f - f * f)
     s_x = big_s * f / den
     ds_df = big_s * big_f * big_f / (den * den * den)
     rho = big_s * big_f / den  # |(s_x, s_y, v_slip)|
     k_x = g / (r * r + g * ds_df)
-    k_y = big_f * (rho * rho - u[1] * u[1]) / (rho * rho * rho)
-    return wp.vec2(f, -big_f * u[1] / rho), (u[0] + s_x) / r, wp.vec2(k_x, k_y), r / (r * r + g * ds_df)
+    c2 = rho * rho - u[1] * u[1]
+    return wp.vec2(f, -big_f * u[1] / rho), (u[0] + s_x) / r, k_x, c2, r / (r * r + g * ds_df)
+
+
+@wp.func
+def lateral_force(u: float, big_f: float, c2: float):
+    """Lateral tyre force [N] at lateral velocity ``u`` [m/s] on the friction circle of bound ``big_f`` [N], with
+    the longitudinal slip held at ``c2 = s_x^2 + v_slip^2``, and its slope d f / d u (< 0)."""
+    rho = wp.sqrt(u * u + c2)
+    return -big_f * u / rho, -big_f * c2 / (rho * rho * rho)
+
+
+@wp.func
+def lateral_step(u0: float, m: float, h: float, big_f: float, c2_l: float, c2_r: float):
+    """Backward-Euler lateral velocity [m/s] after a substep: the root of
+    ``g(u) = m (u - u0) - h (f_l(u) + f_r(u))``, with both tyres' forces evaluated at the end of the step.
+
+    ``g`` increases strictly and changes sign on ``[0, u0]``, so the root lies between zero and ``u0``: lateral
+    friction can stop a slide but never reverse it, for any friction and step (an explicit friction step reverses
+    the slide and oscillates once ``h mu g`` exceeds a few ``v_slip``). The secant start ``u0 / (1 + h sum F / (m
+    rho))`` already lies in the bracket; bracketed Newton iterations refine it, and as in the wheel balance the last
+    step is taken from a converged point, so gradients are those of the root. Returns ``u1`` and the two forces.
+    """
+    rho_l = wp.sqrt(u0 * u0 + c2_l)
+    rho_r = wp.sqrt(u0 * u0 + c2_r)
+    u = u0 / (1.0 + h * big_f * (1.0 / rho_l + 1.0 / rho_r) / m)
+    lo = wp.min(u0, 0.0)
+    hi = wp.max(u0, 0.0)
+    tol = 1.0e-6 * m * (wp.abs(u0) + 1.0e-3)
+    done = int(0)
+    for _it in range(LATERAL_ITERATIONS):
+        if done == 0:
+            f_l, df_l = lateral_force(u, big_f, c2_l)
+            f_r, df_r = lateral_force(u, big_f, c2_r)
+            chi = m * (u - u0) - h * (f_l + f_r)
+            dchi = m - h * (df_l + df_r)
+            u, lo, hi = bracketed_newton(u, lo, hi, chi, dchi)
+            if wp.abs(chi) < tol:
+                done = 1
+    f_l, _dl = lateral_force(u, big_f, c2_l)
+    f_r, _dr = lateral_force(u, big_f, c2_r)
+    return u, f_l, f_r
 
 
 @wp.func
@@ -237,7 +281,8 @@ def wheel_pair_balance(u_l: wp.vec2, u_r: wp.vec2, ref_l: float, ref_r: float, w
     evaluations on average; measured in float64 on random rollouts, the largest residual left is 6e-5 of ``r F``
     (99.9% of substeps below 7e-6). The two wheels iterate in step so that their independent work overlaps.
 
-    Returns, for the left then the right wheel: tyre force, wheel speed, rolling torque, stiffness, ``dw_du``.
+    Returns, for the left then the right wheel: tyre force, wheel speed, rolling torque, longitudinal stiffness,
+    ``c2`` (see :func:`wheel_solution`), ``dw_du``.
     """
     big_f = wp.max(fmax, MIN_FRICTION_FORCE)
     tol = 1.0e-4 * r * big_f
@@ -270,9 +315,9 @@ def wheel_pair_balance(u_l: wp.vec2, u_r: wp.vec2, ref_l: float, ref_r: float, w
             if wp.abs(chi) < tol:
                 done_r = 1
     # tr and g come from the last iterate: converged, so the same as at the solution
-    force_l, wl, k_l, dw_l = wheel_solution(f_l, u_l, big_f, s_l, r, g_l)
-    force_r, wr, k_r, dw_r = wheel_solution(f_r, u_r, big_f, s_r, r, g_r)
-    return force_l, wl, tr_l, k_l, dw_l, force_r, wr, tr_r, k_r, dw_r
+    force_l, wl, k_l, c2_l, dw_l = wheel_solution(f_l, u_l, big_f, s_l, r, g_l)
+    force_r, wr, k_r, c2_r, dw_r = wheel_solution(f_r, u_r, big_f, s_r, r, g_r)
+    return force_l, wl, tr_l, k_l, c2_l, dw_l, force_r, wr, tr_r, k_r, c2_r, dw_r
 
 
 @wp.kernel
@@ -358,21 +403,24 @@ def rollout(
         g, _grad = ground_sample(ground, off, nx, ny, origin, res, wp.vec2(x, y))
         fmax = wp.max(g[1], 0.0) * params[b, P_FRICTION_SCALE] * normal
         c_roll = wp.max(g[2], 0.0) * params[b, P_ROLLING_SCALE] * normal
-        c = wp.cos(psi)
-        s = wp.sin(psi)
+        # the tyres act in the frame of the heading the substep ends in (explicit in omega), so the stored
+        # velocity's lateral component is the slip the tyres left, not the frame's rotation over the substep
+        c = wp.cos(psi + h * om)
+        s = wp.sin(psi + h * om)
         q = wp.vec3(c * vx + s * vy, -s * vx + c * vy, om)  # (u_long, u_lat, omega)
-        f_l, w_l, tr_l, k_l, dw_l, f_r, w_r, tr_r, k_r, dw_r = wheel_pair_balance(
+        f_l, w_l, tr_l, k_l, c2_l, dw_l, f_r, w_r, tr_r, k_r, c2_r, dw_r = wheel_pair_balance(
             contact_velocity(q, hb_l), contact_velocity(q, hb_r), ref_l1, ref_r1, wl, wr, r, gain, stall, no_load,
             c_roll, fmax, settings.slip_velocity, settings.rolling_velocity, sharp)
 
-        # 5. linearly implicit body step: (M + h sum A^T diag(k) A) dq = h sum A^T f, whose lateral row decouples
+        # 5. linearly implicit body step in (u_long, omega): (M + h sum A^T k A) dq = h sum A^T f; the lateral row
+        # decouples and takes the backward-Euler friction step (sign-preserving for any friction)
         rhs = (body_force(f_l, hb_l) + body_force(f_r, hb_r)) * h
-        k00 = m + h * (k_l[0] + k_r[0])
-        k02 = h * (hb_l * k_l[0] + hb_r * k_r[0])
-        k22 = inertia + h * (hb_l * hb_l * k_l[0] + hb_r * hb_r * k_r[0])
+        k00 = m + h * (k_l + k_r)
+        k02 = h * (hb_l * k_l + hb_r * k_r)
+        k22 = inertia + h * (hb_l * hb_l * k_l + hb_r * hb_r * k_r)
         det = k00 * k22 - k02 * k02
-        dq = wp.vec3((k22 * rhs[0] - k02 * rhs[2]) / det, rhs[1] / (m + h * (k_l[1] + k_r[1])),
-                     (k00 * rhs[2] - k02 * rhs[0]) / det)
+        u_lat1, fy_l, fy_r = lateral_step(q[1], m, h, wp.max(fmax, MIN_FRICTION_FORCE), c2_l, c2_r)
+        dq = wp.vec3((k22 * rhs[0] - k02 * rhs[2]) / det, u_lat1 - q[1], (k00 * rhs[2] - k02 * rhs[0]) / det)
         q1 = q + dq
 
         # wheel speeds follow the contact speeds through the step (linearised balance)
@@ -382,8 +430,8 @@ def rollout(
         wmr = 0.5 * (w_r + wr1)
 
         # energy flows of the forces actually applied during the substep, at mid-step speeds
-        fu_l = f_l - wp.cw_mul(k_l, contact_velocity(dq, hb_l))
-        fu_r = f_r - wp.cw_mul(k_r, contact_velocity(dq, hb_r))
+        fu_l = wp.vec2(f_l[0] - k_l * contact_velocity(dq, hb_l)[0], fy_l)
+        fu_r = wp.vec2(f_r[0] - k_r * contact_velocity(dq, hb_r)[0], fy_r)
         qm = q + 0.5 * dq
         rolling = -h * (tr_l * wml + tr_r * wmr)
         work = h * ((r * fu_l[0] - tr_l) * wml + (r * fu_r[0] - tr_r) * wmr)

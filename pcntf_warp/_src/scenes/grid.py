@@ -26,6 +26,11 @@ OBSTACLE = 1
 UNKNOWN = -1
 
 
+#: The largest ground friction coefficient accepted (after any per-rollout scale): the simulator is tested stable
+#: on [0, MAX_FRICTION]; real wheel-ground pairs stay below about 1.5.
+MAX_FRICTION = 3.0
+
+
 @dataclass(frozen=True)
 class Material:
     """A ground material: what a terrain patch is made of.

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import SceneError, require_finite_nonnegative
 from . import schema
 from .authoring import Episode
-from .grid import FREE, OBSTACLE, UNKNOWN, Material, SceneGrid
+from .grid import FREE, MAX_FRICTION, OBSTACLE, UNKNOWN, Material, SceneGrid
 from .robot import ROBOT_ATTRIBUTES, RobotSpec
 
 FOOTPRINT_BOX, FOOTPRINT_DISC = 0, 1
@@ -248,6 +248,9 @@ def _read_materials(stage, path) -> dict[str, Material]:
             continue
         where = dict(path=path, prim=str(prim.GetPath()))
         friction = _read_float(prim, "physics:dynamicFriction", path)
+        if friction > MAX_FRICTION:
+            raise SceneError(f"friction must lie in [0, {MAX_FRICTION}], got {friction}",
+                             attribute="physics:dynamicFriction", **where)
         crr = _read_float(prim, schema.ATTR_ROLLING_RESISTANCE, path)
         color_attr = prim.GetAttribute(schema.ATTR_DISPLAY_COLOR)
         color = tuple(float(c) for c in color_attr.Get()) if color_attr and color_attr.HasAuthoredValue() else (0.5,) * 3

@@ -14,6 +14,7 @@ from .rollout import PARAM_FIELDS, STATE_DIM, SimConfig
 
 _P = {name: i for i, name in enumerate(PARAM_FIELDS)}
 NEWTON_ITERATIONS = 6
+LATERAL_ITERATIONS = 6
 MIN_FRICTION_FORCE = 1e-3
 
 
@@ -45,8 +46,9 @@ def smooth_clamp(o: _Ops, x, limit, sharpness):
     d = limit / sharpness
     a = abs(x)
     e = a - (limit - d)
-    y = o.where(a >= limit + d, limit + 0.0 * a, o.where(a > limit - d, a - e * e / (4.0 * d), a))
-    return o.xp.sign(x) * y
+    sign = o.xp.sign(x)
+    # the identity band returns x itself: sign(x) * |x| would have derivative 0 at x = 0 under autograd
+    return o.where(a >= limit + d, sign * limit, o.where(a > limit - d, sign * (a - e * e / (4.0 * d)), x))
 
 
 def smooth_clamp_grad(o: _Ops, x, limit, sharpness):
@@ -84,7 +86,7 @@ def rolling_torque(o: _Ops, w, r, c, v_roll):
 
 
 def wheel_balance(o: _Ops, u_x, u_y, w_ref, w_guess, r, gain, stall, no_load, c_roll, fmax, v_slip, v_roll, sharp):
-    """Quasi-static wheel (see ``kernels.rollout.wheel_pair_balance``): ``(f_x, f_y, w, tau_roll, k_x, k_y, dw_du)``."""
+    """Quasi-static wheel (see ``kernels.rollout.wheel_pair_balance``): ``(f_x, f_y, w, tau_roll, k_x, c2, dw_du)``."""
     xp = o.xp
     big_f = o.where(fmax > MIN_FRICTION_FORCE, fmax, MIN_FRICTION_FORCE + 0.0 * fmax)
     big_s = xp.sqrt(u_y * u_y + v_slip * v_slip)
@@ -115,8 +117,34 @@ def wheel_balance(o: _Ops, u_x, u_y, w_ref, w_guess, r, gain, stall, no_load, c_
     ds_df = big_s * big_f * big_f / den**3
     rho = big_s * big_f / den
     k_x = g / (r * r + g * ds_df)
-    k_y = big_f * (rho * rho - u_y * u_y) / rho**3
-    return f, -big_f * u_y / rho, w, tr, k_x, k_y, r / (r * r + g * ds_df)
+    return f, -big_f * u_y / rho, w, tr, k_x, rho * rho - u_y * u_y, r / (r * r + g * ds_df)
+
+
+def lateral_force(o: _Ops, u, big_f, c2):
+    rho = o.xp.sqrt(u * u + c2)
+    return -big_f * u / rho, -big_f * c2 / rho**3
+
+
+def lateral_step(o: _Ops, u0, m, h, big_f, c2_l, c2_r):
+    """Backward-Euler lateral friction step (see ``kernels.rollout.lateral_step``): ``(u1, f_left, f_right)``."""
+    xp = o.xp
+    u = u0 / (1.0 + h * big_f * (1.0 / xp.sqrt(u0 * u0 + c2_l) + 1.0 / xp.sqrt(u0 * u0 + c2_r)) / m)
+    zero = 0.0 * u0
+    lo, hi = xp.minimum(u0, zero), xp.maximum(u0, zero)
+    tol = 1e-6 * m * (abs(u0) + 1e-3)
+    done = xp.zeros_like(u0) > 1
+    for _ in range(LATERAL_ITERATIONS):
+        f_l, df_l = lateral_force(o, u, big_f, c2_l)
+        f_r, df_r = lateral_force(o, u, big_f, c2_r)
+        chi = m * (u - u0) - h * (f_l + f_r)
+        dchi = m - h * (df_l + df_r)
+        hi = o.where(done | (chi <= 0), hi, u)
+        lo = o.where(done | (chi > 0), lo, u)
+        step = u - chi / dchi
+        step = o.where((step < lo) | (step > hi), 0.5 * (lo + hi), step)
+        u = o.where(done, u, step)
+        done = done | (abs(chi) < tol)
+    return u, lateral_force(o, u, big_f, c2_l)[0], lateral_force(o, u, big_f, c2_r)[0]
 
 
 def ground_sample(o: _Ops, grid_fields, origin, res, p_x, p_y):
@@ -171,25 +199,26 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
         g, _, _ = ground_sample(o, grid_fields, origin, res, x, y)
         fmax = xp.maximum(g[:, 1], 0.0 * g[:, 1]) * col["friction_scale"] * normal
         c_roll = xp.maximum(g[:, 2], 0.0 * g[:, 2]) * col["rolling_scale"] * normal
-        c, s = xp.cos(psi), xp.sin(psi)
+        c, s = xp.cos(psi + h * om), xp.sin(psi + h * om)  # the frame the substep ends in
         q = [c * vx + s * vy, -s * vx + c * vy, om]
         wheels = []
         for sign, w_prev, ref in ((-1.0, wl, ref_l1), (1.0, wr, ref_r1)):
             arm = sign * hb  # rolling speed of this wheel: u_long + arm * omega
-            fx, fy, w, tr, kx, ky, dw = wheel_balance(o, q[0] + arm * q[2], q[1], ref, w_prev, r, gain, stall,
+            fx, fy, w, tr, kx, c2, dw = wheel_balance(o, q[0] + arm * q[2], q[1], ref, w_prev, r, gain, stall,
                                                       no_load, c_roll, fmax, config.slip_velocity,
                                                       config.rolling_velocity, sharp)
-            wheels.append(dict(arm=arm, fx=fx, fy=fy, w=w, tr=tr, kx=kx, ky=ky, dw=dw))
-        # (M + h sum A^T diag(k) A) dq = h sum A^T f, in closed form
+            wheels.append(dict(arm=arm, fx=fx, fy=fy, w=w, tr=tr, kx=kx, c2=c2, dw=dw))
+        # (M + h sum A^T diag(k) A) dq = h sum A^T f in (u_long, omega), in closed form; lateral: backward Euler
         k00 = m + h * sum(wd["kx"] for wd in wheels)
-        k11 = m + h * sum(wd["ky"] for wd in wheels)
         k02 = h * sum(wd["arm"] * wd["kx"] for wd in wheels)
         k22 = inertia + h * sum(wd["arm"] ** 2 * wd["kx"] for wd in wheels)
         rhs0 = h * sum(wd["fx"] for wd in wheels)
-        rhs1 = h * sum(wd["fy"] for wd in wheels)
         rhs2 = h * sum(wd["arm"] * wd["fx"] for wd in wheels)
         det = k00 * k22 - k02 * k02
-        dq = [(k22 * rhs0 - k02 * rhs2) / det, rhs1 / k11, (k00 * rhs2 - k02 * rhs0) / det]
+        big_f = o.where(fmax > MIN_FRICTION_FORCE, fmax, MIN_FRICTION_FORCE + 0.0 * fmax)
+        u_lat1, wheels[0]["fuy"], wheels[1]["fuy"] = lateral_step(o, q[1], m, h, big_f, wheels[0]["c2"],
+                                                                  wheels[1]["c2"])
+        dq = [(k22 * rhs0 - k02 * rhs2) / det, u_lat1 - q[1], (k00 * rhs2 - k02 * rhs0) / det]
 
         work = slip = rolling = 0.0
         for wd in wheels:
@@ -197,7 +226,7 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
             wd["w1"] = wd["w"] + wd["dw"] * du_x  # the balanced wheel speed follows the contact speed
             wm = 0.5 * (wd["w"] + wd["w1"])
             fux = wd["fx"] - wd["kx"] * du_x
-            fuy = wd["fy"] - wd["ky"] * dq[1]
+            fuy = wd["fuy"]
             umx = q[0] + 0.5 * dq[0] + wd["arm"] * (q[2] + 0.5 * dq[2])
             umy = q[1] + 0.5 * dq[1]
             rolling = rolling - h * wd["tr"] * wm

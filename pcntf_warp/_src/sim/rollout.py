@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import ArgumentError
 from ..runtime import init_warp, resolve_device, run_sharded
-from ..scenes.grid import SceneGrid
+from ..scenes.grid import MAX_FRICTION, SceneGrid
 from ..scenes.robot import GRAVITY, RobotSpec
 
 STATE_FIELDS = ("x", "y", "psi", "vx", "vy", "omega", "w_left", "w_right", "ref_left", "ref_right")
@@ -86,6 +86,11 @@ class WorldStack:
         if not grids:
             raise ArgumentError("WorldStack needs at least one SceneGrid")
         self.grids, self.device = grids, resolve_device(device)
+        #: ``[W]`` the largest ground friction of each world [-]
+        self.max_friction = np.array([float(np.max(g.friction, initial=0.0)) for g in grids])
+        for i, mu in enumerate(self.max_friction):
+            if not (np.isfinite(mu) and mu <= MAX_FRICTION):
+                raise ArgumentError(f"grid {i}: ground friction must lie in [0, {MAX_FRICTION}], got {mu}")
         fields = [np.stack([g.sdf, g.friction, g.rolling_resistance], axis=-1).reshape(-1, 3) for g in grids]
         offsets = np.cumsum([0] + [len(f) for f in fields[:-1]])
         self.ground = wp.array(np.concatenate(fields).astype(np.float32), dtype=wp.vec3, device=self.device)
@@ -203,17 +208,32 @@ def _check_inputs(worlds: WorldStack, world, params, commands, prev_command, sta
     for name, shape in expect.items():
         if got[name] != shape:
             raise ArgumentError(f"{name} must have shape {list(shape)}, got {list(got[name])}")
-    w = np.asarray(world.cpu() if hasattr(world, "cpu") else world)
+    w = np.broadcast_to(_numpy(world), (b,))
     if w.size and (w.min() < 0 or w.max() >= len(worlds)):
         raise ArgumentError(f"world indices must lie in [0, {len(worlds) - 1}], got range [{w.min()}, {w.max()}]")
-    p = np.asarray(params.detach().cpu() if hasattr(params, "detach") else params)
-    if not np.all(np.isfinite(p)):
-        raise ArgumentError("params must be finite")
+    for name, value in (("params", params), ("commands", commands), ("prev_command", prev_command),
+                        ("state0", state0)):
+        a = _numpy(value)
+        finite = np.isfinite(a).reshape(a.shape[0], -1).all(axis=1)
+        if not finite.all():
+            bad = np.flatnonzero(~finite)
+            raise ArgumentError(f"{name} must be finite; non-finite values in rollout(s) {bad[:8].tolist()}"
+                                f"{' ...' if len(bad) > 8 else ''}")
+    p = _numpy(params)
+    friction = p[:, PARAM_FIELDS.index("friction_scale")] * worlds.max_friction[w.astype(np.int64)]
+    if np.any(friction > MAX_FRICTION):
+        bad = np.flatnonzero(friction > MAX_FRICTION)
+        raise ArgumentError(f"friction_scale times the ground's largest friction must be <= {MAX_FRICTION}, got "
+                            f"{friction[bad[0]]:.3g} in rollout {int(bad[0])}")
     positive = [i for i, f in enumerate(PARAM_FIELDS) if f not in NONNEGATIVE_PARAMS]
     if np.any(p[:, positive] <= 0) or np.any(p < 0):
         bad = sorted({PARAM_FIELDS[j] for j in np.argwhere((p <= 0) & np.isin(np.arange(PARAM_DIM), positive)
                                                             | (p < 0))[:, 1]})
         raise ArgumentError(f"params must be positive (delay and scales may be zero); bad columns: {bad}")
+
+
+def _numpy(a) -> np.ndarray:
+    return np.asarray(a.detach().cpu() if hasattr(a, "detach") else a)
 
 
 def _launch(worlds: WorldStack, config: SimConfig, world, params, commands, prev_command, state0, out, adj=None,
