@@ -14,8 +14,9 @@ Training and evaluation::
     tables = wm.evaluate_world_models(elwm, generic, {"heldout_regime": b1, "heldout_scene": b2})
 """
 
+from ._src.errors import CheckpointError, DatasetError
 from ._src.wm.batch import META_FIELDS, PROPRIO_FIELDS, WMBatch
-from ._src.wm.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from ._src.wm.checkpoint import check_compatible, check_state_dict, load_checkpoint, read_checkpoint, save_checkpoint
 from ._src.wm.config import ELWMConfig, TrainConfig, default_config, quick_config
 from ._src.wm.decoders import Motion, compose_increments, motion_targets, relative_pose
 from ._src.wm.evaluate import (
@@ -34,6 +35,8 @@ from ._src.wm.synthetic import synthetic_windows
 from ._src.wm.train import TrainResult, train_from_root, train_world_model
 
 __all__ = [
+    "CheckpointError",
+    "DatasetError",
     "ELWM",
     "ELWMConfig",
     "GenericWM",
@@ -48,6 +51,8 @@ __all__ = [
     "WMBatch",
     "WorldModel",
     "build_model",
+    "check_compatible",
+    "check_state_dict",
     "check_targets",
     "compose_increments",
     "default_config",

@@ -56,3 +56,11 @@ def require_finite_nonnegative(value: float, what: str, *, path=None, prim=None,
         bound = "> 0" if positive else ">= 0"
         raise SceneError(f"{what} must be {bound}, got {v}", path=path, prim=prim, attribute=attribute)
     return v
+
+
+class CheckpointError(PcntfError, ValueError):
+    """A world-model checkpoint cannot be read, is corrupted, or does not hold what was asked for."""
+
+
+class DatasetError(PcntfError, ValueError):
+    """A dataset folder, its manifest or one of its shards is missing, corrupted or inconsistent."""

@@ -2,19 +2,26 @@
 
 from __future__ import annotations
 
+from .args import add_force, seed
+
 
 def register(sub) -> None:
     p = sub.add_parser("data", help="simulate and inspect world-model datasets",
                        description="Interaction datasets: RGB-D + inertial histories with the future to predict, "
                        "split by scene, surface and robot configuration (see pcntf_warp/_src/data/store.py).")
     ds = p.add_subparsers(dest="data_command", metavar="ACTION", required=True)
-    g = ds.add_parser("generate", help="simulate a dataset", description="Simulate a dataset into a folder.")
+    g = ds.add_parser("generate", help="simulate a dataset",
+                      description="Simulate a dataset into a folder. The dataset is built in a temporary sibling "
+                      "folder and swapped in only when complete; an existing dataset is replaced only with --force.")
     g.add_argument("--out", required=True, help="dataset folder (created)")
     g.add_argument("--quick", action="store_true", help="tiny dataset for smoke tests")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=seed, default=0, help="dataset seed, an integer in [0, 2**32) (default 0)")
+    add_force(g)
     g.add_argument("--json", action="store_true", help="print the manifest as JSON")
     g.set_defaults(func=_generate)
-    i = ds.add_parser("info", help="summarise a dataset", description="Summarise a dataset folder.")
+    i = ds.add_parser("info", help="summarise a dataset",
+                      description="Summarise a dataset folder; every shard is checked against the manifest "
+                      "(readable, dtypes, shapes, finite values).")
     i.add_argument("root", help="dataset folder")
     i.add_argument("--json", action="store_true", help="machine-readable output")
     i.set_defaults(func=_info)
@@ -27,7 +34,7 @@ def _generate(args) -> int:
     from . import emit
 
     config = DatasetConfig.quick() if args.quick else DatasetConfig()
-    manifest = generate_dataset(args.out, replace(config, seed=args.seed), progress=not args.json)
+    manifest = generate_dataset(args.out, replace(config, seed=args.seed), progress=not args.json, force=args.force)
     emit(manifest, args.json, lambda m: [f"wrote {args.out}: " + ", ".join(f"{k} {v} episodes"
                                                                            for k, v in m["episodes"].items())])
     return 0

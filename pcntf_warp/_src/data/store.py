@@ -25,37 +25,54 @@ config_id       int64 [E]                   index of the robot configuration
 episode_seed    int64 [E]                   the episode's seed
 ==============  ==========================  ==========================================================
 
-Everything is written to temporary files and renamed, manifest last, so an interrupted run leaves no dataset that
-looks complete.
+A dataset is built in a temporary sibling folder and renamed into place only when complete
+(:func:`~.outputs.atomic_folder`), so an interrupted or killed run leaves the old dataset (or none), never a mix;
+an existing dataset is replaced only with ``force`` (``--force``). Every shard is checked against the manifest when
+it is read (:func:`load_episodes`): the zip's CRC, each array's dtype and shape, finite values in every float
+array, ids inside the manifest's tables; a failure raises :class:`~pcntf_warp._src.errors.DatasetError` naming the
+shard and the array.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import ArgumentError
+from ..errors import ArgumentError, DatasetError
 from ..io import atomic_path, write_json
-from ..sim.rollout import SimConfig
 from .generate import SPLITS, DatasetConfig, config_json, plan_episodes, scene_specs, simulate_episodes
+from .outputs import atomic_folder
 
 FORMAT_VERSION = 1
 
+#: Files of which an existing folder must hold at least one to be replaced by a new dataset.
+DATASET_MARKERS = ("manifest.json", "scenes", *(f"{s}.npz" for s in SPLITS))
 
-def generate_dataset(root, config: DatasetConfig = DatasetConfig(), progress: bool = True) -> dict:
-    """Simulate every split of ``config`` and write the dataset to ``root``; return the manifest."""
+
+def generate_dataset(root, config: DatasetConfig = DatasetConfig(), progress: bool = True,
+                     force: bool = False) -> dict:
+    """Simulate every split of ``config`` and write the dataset to ``root``; return the manifest.
+
+    An existing, non-empty ``root`` is replaced (atomically) only when ``force`` is true; the new dataset is built
+    beside it and swapped in whole at the end.
+    """
+    with atomic_folder(root, force, "dataset folder", DATASET_MARKERS) as tmp:
+        manifest = _write_dataset(tmp, config, progress)
+    return manifest
+
+
+def _write_dataset(root: Path, config: DatasetConfig, progress: bool) -> dict:
     from tqdm import tqdm
 
-    from ..scenes.loader import load_scene
     from ..scenes.authoring import write_scene
+    from ..scenes.loader import load_scene
     from ..scenes.suites import generate
+    from ..sim.rollout import SimConfig
 
-    root = Path(root)
     (root / "scenes").mkdir(parents=True, exist_ok=True)
-    # the manifest is written last: remove an old one first so an interrupted run never looks complete
-    (root / "manifest.json").unlink(missing_ok=True)
     scenes = []
     for suite, seed in tqdm(scene_specs(config), desc="scenes", disable=not progress):
         path = root / "scenes" / f"{suite}_{seed}.usda"
@@ -73,34 +90,120 @@ def generate_dataset(root, config: DatasetConfig = DatasetConfig(), progress: bo
         counts[split] = len(episodes)
     manifest = {"format_version": FORMAT_VERSION, "config": config_json(config), "episodes": counts,
                 "dt": SimConfig().dt, "fields": _FIELDS}
-    write_json(root / "manifest.json", manifest)
+    write_json(root / "manifest.json", manifest)  # last: a folder with a manifest is complete
     return manifest
 
 
 def load_manifest(root) -> dict:
+    """The manifest of the dataset at ``root``, checked for the keys the loaders use."""
     path = Path(root) / "manifest.json"
     if not path.is_file():
         raise ArgumentError(f"{str(root)!r} is not a dataset folder (no manifest.json); run `pcntf data generate`")
     try:
         manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ArgumentError(f"{str(path)!r} is not valid JSON ({exc}); regenerate the dataset") from None
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{str(path)!r}: expected a JSON object, got {type(manifest).__name__}")
     if manifest.get("format_version") != FORMAT_VERSION:
         raise ArgumentError(f"{str(path)!r}: dataset format {manifest.get('format_version')} is not "
                             f"{FORMAT_VERSION}; regenerate it")
+    _check_manifest(manifest, path)
     return manifest
 
 
+def _check_manifest(m: dict, path: Path) -> None:
+    def bad(key, expected):
+        raise DatasetError(f"{str(path)!r}: key {key!r} must be {expected}; regenerate the dataset")
+
+    episodes = m.get("episodes")
+    if not isinstance(episodes, dict) or not episodes or not set(episodes) <= set(SPLITS):
+        bad("episodes", f"an object with split names among {list(SPLITS)}")
+    for split, count in episodes.items():
+        if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+            bad(f"episodes.{split}", "an integer >= 1")
+    cfg = m.get("config")
+    if not isinstance(cfg, dict):
+        bad("config", "an object")
+    for key in ("steps", "camera_width", "camera_height"):
+        v = cfg.get(key)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            bad(f"config.{key}", "an integer >= 1")
+    for key in ("scenes", "configs", "ground_modifiers"):
+        if not isinstance(cfg.get(key), list) or not cfg[key]:
+            bad(f"config.{key}", "a non-empty list")
+    dt = m.get("dt")
+    if not isinstance(dt, (int, float)) or isinstance(dt, bool) or not math.isfinite(dt) or dt <= 0:
+        bad("dt", "a finite number > 0")
+
+
+def shard_layout(manifest: dict, split: str) -> dict:
+    """``{field: (dtype, shape)}`` every array of the split's shard must have, from the manifest."""
+    cfg = manifest["config"]
+    E, T = manifest["episodes"][split], cfg["steps"]
+    H, W = cfg["camera_height"], cfg["camera_width"]
+    f32, i64, u8 = np.dtype(np.float32), np.dtype(np.int64), np.dtype(np.uint8)
+    return {
+        "rgb": (u8, (E, T, 3, H, W)), "depth": (np.dtype(np.float16), (E, T, H, W)), "proprio": (f32, (E, T, 7)),
+        "actions": (f32, (E, T, 2)), "meta": (f32, (E, 8)), "pose": (f32, (E, T, 3)), "twist": (f32, (E, T, 2)),
+        "progress": (f32, (E, T)), "energy": (f32, (E, T, 4)), "contact": (u8, (E, T)), "scene_id": (i64, (E,)),
+        "surface_id": (i64, (E,)), "config_id": (i64, (E,)), "episode_seed": (i64, (E,)),
+    }
+
+
 def load_episodes(root, split: str) -> dict:
-    """All arrays of one split (see the module docstring)."""
+    """All arrays of one split (see the module docstring), checked against the manifest.
+
+    Raises :class:`DatasetError` naming the shard and the array when the file is not a readable ``.npz`` (a
+    truncated file, a flipped bit caught by the zip CRC), an array is missing or has the wrong dtype or shape, a
+    float array holds NaN or infinity, or an id is outside the manifest's tables.
+    """
     if split not in SPLITS:
         raise ArgumentError(f"unknown split {split!r}; choose one of {SPLITS}")
-    load_manifest(root)
+    manifest = load_manifest(root)
     path = Path(root) / f"{split}.npz"
+    if split not in manifest["episodes"]:
+        raise DatasetError(f"{str(Path(root) / 'manifest.json')!r} lists no split {split!r}; regenerate the dataset")
     if not path.is_file():
         raise ArgumentError(f"{str(path)!r} is missing from the dataset; regenerate it")
-    with np.load(path) as data:
-        return {k: data[k] for k in data.files}
+    layout = shard_layout(manifest, split)
+    where = f"dataset shard {str(path)!r}"
+    out = {}
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as exc:  # zipfile.BadZipFile, ValueError, EOFError, OSError ...
+        raise DatasetError(f"{where} cannot be read as .npz ({_why(exc)}); regenerate the dataset") from None
+    with data:
+        if not hasattr(data, "files"):
+            raise DatasetError(f"{where} is a single array, not an .npz archive; regenerate the dataset")
+        for name, (dtype, shape) in layout.items():
+            if name not in data.files:
+                raise DatasetError(f"{where} has no array {name!r}; regenerate the dataset")
+            try:
+                a = data[name]
+            except Exception as exc:  # a bad CRC-32, a truncated member, a corrupted .npy header
+                raise DatasetError(f"{where}: array {name!r} cannot be read ({_why(exc)}); regenerate the dataset"
+                                   ) from None
+            if a.dtype != dtype or a.shape != shape:
+                raise DatasetError(f"{where}: array {name!r} is {a.dtype} {list(a.shape)}, expected {dtype} "
+                                   f"{list(shape)} from the manifest; regenerate the dataset")
+            if a.dtype.kind == "f" and not np.isfinite(a).all():
+                bad = np.argwhere(~np.isfinite(a))[0].tolist()
+                raise DatasetError(f"{where}: array {name!r} holds non-finite values (first at index {bad}); "
+                                   "regenerate the dataset")
+            out[name] = a
+    cfg = manifest["config"]
+    for name, table in (("scene_id", "scenes"), ("config_id", "configs"), ("surface_id", "ground_modifiers")):
+        ids = out[name]
+        if ids.size and (ids.min() < 0 or ids.max() >= len(cfg[table])):
+            raise DatasetError(f"{where}: array {name!r} holds ids outside [0, {len(cfg[table])}) "
+                               f"(manifest config.{table}); regenerate the dataset")
+    return out
+
+
+def _why(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 class WindowDataset:

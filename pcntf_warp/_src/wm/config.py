@@ -5,12 +5,14 @@ encoder, control encoder and decoders and replaces only the transition), :class:
 the optimiser. Both are plain dataclasses so that checkpoints can store them with :func:`dataclasses.asdict`
 and rebuild them with :func:`config_from_dict`.
 
-Presets: ``quick`` trains in seconds (tests, smoke runs); ``default`` trains on 2 CPU cores in at most 20
-minutes (``TrainConfig.max_minutes`` is a hard wall-clock guard on top of the step count).
+Presets: ``quick`` trains in seconds (tests, smoke runs); ``default`` takes about 10 minutes on 2 CPU cores.
+Training is bounded by its step count only, so a run is reproducible on a loaded machine; a wall-clock limit is
+opt-in (``TrainConfig.max_minutes``, ``--max-minutes``) and a run it cuts is marked ``truncated_by_time_limit``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 
 from ..errors import ArgumentError
@@ -112,7 +114,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     threads: int = 0  # torch intra-op threads; 0 = leave torch's default
-    max_minutes: float = 20.0  # wall-clock guard; training stops (and keeps its best checkpoint) past it
+    max_minutes: float | None = None  # opt-in wall-clock limit; a run it cuts is marked truncated_by_time_limit
     progress: bool = True  # tqdm progress bar
 
     def validate(self) -> "TrainConfig":
@@ -120,6 +122,11 @@ class TrainConfig:
             raise ArgumentError(f"steps >= 1 and batch_size >= 2 are required, got {self.steps}, {self.batch_size}")
         if self.lr <= 0 or self.eval_every < 1 or self.val_windows < 2:
             raise ArgumentError("lr > 0, eval_every >= 1 and val_windows >= 2 are required")
+        if self.max_minutes is not None and not (isinstance(self.max_minutes, (int, float))
+                                                 and math.isfinite(self.max_minutes) and self.max_minutes > 0):
+            raise ArgumentError(f"max_minutes must be None or a finite number > 0, got {self.max_minutes!r}")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**32):
+            raise ArgumentError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
         return self
 
 
@@ -136,14 +143,13 @@ def quick_config() -> tuple[ELWMConfig, TrainConfig]:
         fp_max_iters=20,
     )
     train = TrainConfig(
-        steps=60, batch_size=16, warmup_steps=5, eval_every=20, val_windows=64, sig_slices=64, max_minutes=5.0,
-        progress=False,
+        steps=60, batch_size=16, warmup_steps=5, eval_every=20, val_windows=64, sig_slices=64, progress=False,
     )
     return model, train
 
 
 def default_config() -> tuple[ELWMConfig, TrainConfig]:
-    """The configuration that trains on 2 CPU cores in at most 20 minutes."""
+    """The default configuration (about 10 minutes of training on 2 CPU cores, bounded by steps only)."""
     return ELWMConfig(), TrainConfig()
 
 

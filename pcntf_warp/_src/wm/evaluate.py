@@ -29,6 +29,7 @@ from dataclasses import fields
 
 import torch
 
+from ..errors import CheckpointError
 from .batch import WMBatch
 from .decoders import motion_targets
 from .losses import latent_mse, rollout_energy_stats
@@ -177,18 +178,39 @@ def evaluate_world_models(elwm: WorldModel, generic: WorldModel, splits: dict[st
 
 
 def evaluate_from_dirs(elwm_dir, generic_dir, root, loader=None, splits=SPLITS, device="cpu", seed: int = 0,
-                       batch_size: int = 256) -> dict:
+                       batch_size: int = 256, labels: tuple[str, str] = ("ELWM", "generic")) -> dict:
     """Load both checkpoints (files or training folders) and evaluate them on ``splits`` of the dataset at
-    ``root`` (``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_windows``)."""
-    from .checkpoint import load_checkpoint
+    ``root`` (``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_windows``).
+
+    Raises :class:`~pcntf_warp._src.errors.CheckpointError` (naming the argument by ``labels``) when a checkpoint
+    is corrupted or of the wrong kind (the two swapped), when both name the same checkpoint, and when a model does not fit the dataset's windows. Each model's metrics carry ``truncated_by_time_limit``
+    (from its checkpoint: ``--max-minutes`` ended its training early) and ``trained_steps``.
+    """
+    from .checkpoint import check_compatible, read_checkpoint, resolve_checkpoint, load_checkpoint
     from .train import torch_device
 
     if loader is None:
         from ..data import load_windows as loader
     dev = torch_device(device)
-    elwm, generic = load_checkpoint(elwm_dir, dev), load_checkpoint(generic_dir, dev)
+    paths = (resolve_checkpoint(elwm_dir), resolve_checkpoint(generic_dir))
+    if paths[0].resolve() == paths[1].resolve():
+        raise CheckpointError(f"{labels[0]} and {labels[1]} name the same checkpoint {str(paths[0])!r}; give the "
+                              "two trained models")
+    elwm = load_checkpoint(paths[0], dev, expect="elwm", label=labels[0])
+    generic = load_checkpoint(paths[1], dev, expect="generic", label=labels[1])
+    raw = [read_checkpoint(p) for p in paths]
     data = {s: loader(root, s) for s in splits}
-    return evaluate_world_models(elwm, generic, data, seed=seed, batch_size=batch_size, device=dev)
+    for (label, path), model in zip(zip(labels, paths), (elwm, generic)):
+        for s, batch in data.items():
+            check_compatible(model, batch, f"{label} checkpoint {str(path)!r}", f"split {s!r} of {str(root)!r}")
+    results = evaluate_world_models(elwm, generic, data, seed=seed, batch_size=batch_size, device=dev)
+    info = {name: {"truncated_by_time_limit": bool(r.get("truncated_by_time_limit", False)),
+                   "trained_steps": int(r.get("steps_run", r["step"]))} for name, r in zip(("elwm", "generic"), raw)}
+    info["random_init"] = {"truncated_by_time_limit": False, "trained_steps": 0}
+    for models in results.values():
+        for name, metrics in models.items():
+            metrics.update(info[name])
+    return results
 
 
 def _fmt(v, spec=".3f") -> str:

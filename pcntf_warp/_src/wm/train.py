@@ -9,6 +9,14 @@ Outputs in ``out_dir``:
   (prediction, SIGReg, decoder, rollout energy residual, dissipation sign, target energy / momentum residuals);
 - ``loss_curves.png``; ``config.json``: model kind, both configurations and the selection.
 
+The folder is built in a temporary sibling and swapped in whole when training ends
+(:func:`~pcntf_warp._src.data.outputs.atomic_folder`): an interrupted run (Ctrl-C, an error) leaves the old folder
+as it was and no temporary behind; an existing folder is replaced only with ``force`` (``--force``).
+
+Training is bounded by ``TrainConfig.steps``. ``TrainConfig.max_minutes`` (default ``None``) is an opt-in
+wall-clock limit; when it ends a run early, :class:`TrainResult`, every ``history.json`` record, ``config.json``
+and both checkpoints carry ``truncated_by_time_limit: true`` (and ``steps_run`` < ``steps_planned``).
+
 Determinism: parameters from ``torch.manual_seed(seed)``; minibatches and SIGReg directions from their own
 seeded ``torch.Generator``; the validation SIGReg uses the same directions at every evaluation.
 """
@@ -49,6 +57,9 @@ class TrainResult:
     best_val: dict = field(default_factory=dict)
     out_dir: Path | None = None
     elapsed_s: float = 0.0
+    steps_run: int = 0  # optimisation steps taken (skipped non-finite steps included)
+    steps_planned: int = 0  # TrainConfig.steps
+    truncated_by_time_limit: bool = False  # TrainConfig.max_minutes ended the run before steps_planned
 
 
 def _lr_at(step: int, tcfg: TrainConfig) -> float:
@@ -130,13 +141,29 @@ def adapt_config(mcfg: ELWMConfig, batch: WMBatch) -> ELWMConfig:
     ).validate()
 
 
+#: Files of which an existing folder must hold at least one to be replaced by a new training folder.
+TRAINING_MARKERS = (CHECKPOINT_NAME, "last.pt", "history.json", "config.json", "loss_curves.png")
+
+
 def train_world_model(kind: str, train: WMBatch, val: WMBatch, out_dir=None, model_cfg: ELWMConfig | None = None,
-                      train_cfg: TrainConfig | None = None) -> TrainResult:
+                      train_cfg: TrainConfig | None = None, force: bool = False) -> TrainResult:
     """Train an ``"elwm"`` or ``"generic"`` world model on ``train``, select on ``val``, write ``out_dir``.
 
     The data-dependent sizes of ``model_cfg`` are taken from ``train`` (:func:`adapt_config`); the horizon is
-    capped by the windows'. ``out_dir=None`` trains without writing anything.
+    capped by the windows'. ``out_dir=None`` trains without writing anything. An existing, non-empty ``out_dir``
+    is replaced only when ``force`` is true, and only once training has finished.
     """
+    if out_dir is None:
+        return _train(kind, train, val, None, model_cfg, train_cfg)
+    from ..data.outputs import atomic_folder
+
+    with atomic_folder(out_dir, force, "training folder", TRAINING_MARKERS) as tmp:
+        result = _train(kind, train, val, tmp, model_cfg, train_cfg)
+    result.out_dir = Path(out_dir)
+    return result
+
+
+def _train(kind, train, val, out, model_cfg, train_cfg) -> TrainResult:
     mcfg = (model_cfg or ELWMConfig()).validate()
     tcfg = (train_cfg or TrainConfig()).validate()
     device = torch_device(tcfg.device)
@@ -145,7 +172,8 @@ def train_world_model(kind: str, train: WMBatch, val: WMBatch, out_dir=None, mod
     mcfg = adapt_config(mcfg, train)
     if len(train) < tcfg.batch_size:
         raise ArgumentError(f"training split has {len(train)} windows, fewer than batch_size={tcfg.batch_size}")
-    out = Path(out_dir) if out_dir is not None else None
+    if len(val) < 1:
+        raise ArgumentError("validation split has no windows")
 
     torch.manual_seed(tcfg.seed)
     model = build_model(kind, mcfg)
@@ -162,6 +190,7 @@ def train_world_model(kind: str, train: WMBatch, val: WMBatch, out_dir=None, mod
     order, pos = torch.randperm(len(train), generator=batch_gen), 0
     start = time.monotonic()
     skipped = 0
+    truncated = False
     bar = None
     if tcfg.progress:
         from tqdm.auto import tqdm
@@ -172,7 +201,7 @@ def train_world_model(kind: str, train: WMBatch, val: WMBatch, out_dir=None, mod
         nonlocal best, best_any
         v = validate(model, val_sub, tcfg, device)
         rec = {"step": step, "time_s": time.monotonic() - start, "train": _mean_logs(window_logs) if window_logs
-               else {}, "val": v, "skipped_steps": skipped}
+               else {}, "val": v, "skipped_steps": skipped, "truncated_by_time_limit": truncated}
         history.append(rec)
         window_logs.clear()
         snap = lambda: {k: t.detach().clone() for k, t in model.state_dict().items()}  # noqa: E731
@@ -208,45 +237,59 @@ def train_world_model(kind: str, train: WMBatch, val: WMBatch, out_dir=None, mod
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{res.logs['loss']:.4f}")
-        out_of_time = time.monotonic() - start > 60.0 * tcfg.max_minutes
-        if step % tcfg.eval_every == 0 or step == tcfg.steps or out_of_time:
+        truncated = (tcfg.max_minutes is not None and step < tcfg.steps
+                     and time.monotonic() - start > 60.0 * tcfg.max_minutes)
+        if step % tcfg.eval_every == 0 or step == tcfg.steps or truncated:
             evaluate(step)
-        if out_of_time:
+        if truncated:
             break
     if bar is not None:
         bar.close()
 
     elapsed = time.monotonic() - start
+    run_info = {"steps_run": step, "truncated_by_time_limit": truncated}
     if out is not None:
-        save_checkpoint(out / "last.pt", model, tcfg, step, history[-1]["val"])
+        save_checkpoint(out / "last.pt", model, tcfg, step, history[-1]["val"], **run_info)
     chosen = best if best[2] is not None else best_any
     note = "selected" if best[2] is not None else "no evaluation met the energy-residual bound; lowest val loss"
     model.load_state_dict(chosen[2])
     model.eval()
     best_val = next(h["val"] for h in history if h["step"] == chosen[1])
     if out is not None:
-        save_checkpoint(out / CHECKPOINT_NAME, model, tcfg, chosen[1], best_val)
+        save_checkpoint(out / CHECKPOINT_NAME, model, tcfg, chosen[1], best_val, **run_info)
         write_json(out / "config.json", {
             "model": kind, "config": asdict(mcfg), "train_config": asdict(tcfg), "params": model.num_parameters(),
-            "selected_step": chosen[1], "selection": note, "steps_run": step, "elapsed_s": elapsed,
+            "selected_step": chosen[1], "selection": note, "steps_run": step, "steps_planned": tcfg.steps,
+            "truncated_by_time_limit": truncated, "elapsed_s": elapsed,
         })
     return TrainResult(model=model, history=history, best_step=chosen[1], best_val=best_val, out_dir=out,
-                       elapsed_s=elapsed)
+                       elapsed_s=elapsed, steps_run=step, steps_planned=tcfg.steps, truncated_by_time_limit=truncated)
 
 
 def train_from_root(kind: str, root, out_dir, quick: bool = False, loader=None, device: str | None = None,
-                    **overrides) -> TrainResult:
+                    force: bool = False, **overrides) -> TrainResult:
     """Train on the ``train`` / ``val`` splits of the dataset at ``root`` with the quick or default preset.
 
     ``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_windows``; ``overrides`` replace
-    fields of the :class:`TrainConfig` preset (e.g. ``steps=100``).
+    fields of the :class:`TrainConfig` preset (e.g. ``steps=100``). ``force`` lets an existing ``out_dir`` be
+    replaced; it is checked before the data are loaded.
     """
     if loader is None:
         from ..data import load_windows as loader
     mcfg, tcfg = preset(quick)
     if device is not None:
         overrides["device"] = device
-    tcfg = replace(tcfg, **overrides)
+    tcfg = replace(tcfg, **overrides).validate()
+    build_model(kind, mcfg)  # an unknown kind fails before the data are loaded
+    if out_dir is not None:
+        check_training_folder(out_dir, force)
     train = loader(root, "train")
     val = loader(root, "val")
-    return train_world_model(kind, train, val, out_dir, mcfg, tcfg)
+    return train_world_model(kind, train, val, out_dir, mcfg, tcfg, force=force)
+
+
+def check_training_folder(out_dir, force: bool) -> None:
+    """Raise :class:`ArgumentError` now if ``out_dir`` could not be replaced at the end of training."""
+    from ..data.outputs import claim_folder
+
+    claim_folder(out_dir, force, "training folder", TRAINING_MARKERS)
