@@ -28,7 +28,7 @@ clean:
 
 # Regenerate the committed example scenes in scenes/ (deterministic by seed).
 scenes: $(STAMP)
-	.venv/bin/pcntf scene generate --suite rooms --seed 0 --out scenes/rooms_0.usda
-	.venv/bin/pcntf scene generate --suite heldout --seed 0 --out scenes/heldout_0.usda
-	.venv/bin/pcntf scene generate --suite terrain --seed 0 --out scenes/terrain_0.usda
-	.venv/bin/pcntf scene import-rosmap ../shared/maps/lse_arena.yaml --episodes 4 --out scenes/lse_arena.usda
+	.venv/bin/pcntf scene generate --suite rooms --seed 0 --out scenes/rooms_0.usda --force
+	.venv/bin/pcntf scene generate --suite heldout --seed 0 --out scenes/heldout_0.usda --force
+	.venv/bin/pcntf scene generate --suite terrain --seed 0 --out scenes/terrain_0.usda --force
+	.venv/bin/pcntf scene import-rosmap ../shared/maps/lse_arena.yaml --episodes 4 --out scenes/lse_arena.usda --force

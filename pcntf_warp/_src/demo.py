@@ -101,6 +101,9 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
         from .errors import ArgumentError
 
         raise ArgumentError(f"steps must be >= 1, got {config.steps}")
+    from .runtime import resolve_device
+
+    device = resolve_device(device)  # before anything is written
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if scene_path is None:

@@ -36,6 +36,14 @@ def atomic_path(dest: str | os.PathLike, suffix: str | None = None):
         raise
 
 
+@contextlib.contextmanager
+def atomic_paths(*dests: str | os.PathLike | None):
+    """:func:`atomic_path` for several outputs of one command (``None`` entries are passed through): every
+    destination is renamed into place only after all were written, so a failure in the last leaves none."""
+    with contextlib.ExitStack() as stack:
+        yield [None if d is None else stack.enter_context(atomic_path(d)) for d in dests]
+
+
 def claim_output(dest: str | os.PathLike, force: bool, what: str = "output") -> Path:
     """Return ``dest`` as a Path, or raise :class:`ArgumentError` if it already exists and ``force`` is false.
 

@@ -14,13 +14,40 @@ from functools import lru_cache
 from .errors import ArgumentError
 
 
+#: What Warp's native library prints on every start on a machine without an NVIDIA driver (not a problem here:
+#: CPU devices work and CUDA devices are reported missing when asked for).
+_NO_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"
+
+
 @lru_cache(maxsize=1)
 def init_warp():
-    """Import and initialise Warp once, quietly; return the module."""
+    """Import and initialise Warp once, quietly; return the module.
+
+    The native library writes a notice straight to file descriptor 2 when no CUDA driver exists, which would
+    break the one-line error contract of the command line; that notice alone is filtered out, anything else
+    the initialisation prints is passed on.
+    """
+    import tempfile
+
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
-    wp.init()
+    with tempfile.TemporaryFile() as captured:
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr to protect
+            wp.init()
+            return wp
+        try:
+            os.dup2(captured.fileno(), 2)
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        other = [line for line in captured.read().splitlines(keepends=True) if _NO_DRIVER_NOTICE not in line]
+    if other:
+        os.write(2, b"".join(other))
     return wp
 
 

@@ -32,9 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _quiet_warp() -> None:
     """Silence Warp's start-up and module-load messages before anything (Newton included) initialises it, so that
     ``--json`` output is pure JSON."""
-    import warp as wp
+    from ..runtime import init_warp
 
-    wp.config.log_level = wp.LOG_WARNING
+    init_warp()
 
 
 def emit(result: dict, as_json: bool, human_lines=None) -> None:

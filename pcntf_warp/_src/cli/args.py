@@ -46,6 +46,31 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
+def output_file(*suffixes: str):
+    """An output path type that accepts only the given suffixes (case-insensitive), e.g. ``output_file(".png")``."""
+
+    def check(text: str) -> str:
+        from pathlib import Path
+
+        if Path(text).suffix.lower() not in suffixes:
+            raise argparse.ArgumentTypeError(f"{text!r} must end in {' or '.join(suffixes)}")
+        return text
+
+    check.__name__ = "path"
+    return check
+
+
+def device(text: str) -> str:
+    """A device name, ``cpu``, ``cuda`` or ``cuda:N`` (existence is checked where it is used)."""
+    from ..errors import ArgumentError
+    from ..runtime import parse_device
+
+    try:
+        return parse_device(text)
+    except ArgumentError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_force(parser: argparse.ArgumentParser) -> None:
     """``--force``: replace an existing output (atomically) instead of refusing to."""
     parser.add_argument("--force", action="store_true", help="replace the output if it already exists")

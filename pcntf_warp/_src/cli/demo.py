@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .args import device, positive_int, seed
+
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="run the main job on the default scene (rollouts, PNG, USD, JSON)",
@@ -9,9 +11,9 @@ def register(sub) -> None:
                        "different payloads and grounds, and write rollouts.png, rollouts.usda and summary.json.")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--scene", default=None, help="use this USD scene instead of generating the default one")
-    p.add_argument("--seed", type=int, default=0, help="seed of the default scene")
-    p.add_argument("--steps", type=int, default=120, help="control steps of 0.1 s (default 120)")
-    p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the default scene")
+    p.add_argument("--steps", type=positive_int, default=120, help="control steps of 0.1 s (default 120)")
+    p.add_argument("--device", type=device, default="cpu", help="Warp device: cpu or cuda:N")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from .args import device, output_file, positive_float, positive_int
+
 SPEEDS = ("unit", "geo", "eff")
 
 
@@ -20,14 +22,15 @@ def register(sub) -> None:
     p.add_argument("scene", help="scene file (.usda / .usd)")
     p.add_argument("--goal", type=float, nargs=2, required=True, metavar=("X", "Y"), help="goal point [m]")
     p.add_argument("--speed", choices=SPEEDS, default="unit", help="speed model (default: unit)")
-    p.add_argument("--out", required=True, help="output .npy for T [s]")
-    p.add_argument("--png", default=None, help="also write a picture of T")
+    p.add_argument("--out", type=output_file(".npy"), required=True, help="output .npy for T [s]")
+    p.add_argument("--png", type=output_file(".png"), default=None, help="also write a picture of T")
     p.add_argument("--query", type=float, nargs="+", default=None, metavar="XY",
                    help="world points X1 Y1 [X2 Y2 ...] [m] whose T goes into the JSON as 'query'")
-    p.add_argument("--resolution", type=float, default=None, help="grid cell size [m] (default: the scene's)")
+    p.add_argument("--resolution", type=positive_float, default=None,
+                   help="grid cell size [m] (default: the scene's)")
     p.add_argument("--order", type=int, choices=(1, 2), default=2, help="upwind order (default: 2)")
-    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
-    p.add_argument("--device", default="cpu", help="Warp device, 'cpu' or 'cuda:N' (default: cpu)")
+    p.add_argument("--threads", type=positive_int, default=None, help="CPU threads (default: all cores)")
+    p.add_argument("--device", type=device, default="cpu", help="Warp device, 'cpu' or 'cuda:N' (default: cpu)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run)
 
@@ -61,22 +64,21 @@ def run(args) -> int:
     from ..eikonal.query import sample_time
     from ..eikonal.solver import EikonalConfig, solve_eikonal
     from ..errors import ArgumentError
-    from ..io import save_npy
+    from ..io import atomic_paths
     from . import emit
 
     if args.query is not None and len(args.query) % 2:
         raise ArgumentError(f"--query takes pairs X Y, got {len(args.query)} numbers")
-    if args.threads is not None and args.threads < 1:
-        raise ArgumentError(f"--threads must be >= 1, got {args.threads}")
     scene = load_scene(args.scene, resolution=args.resolution)
     speed = _speed_grid(args.speed, scene)
     config = EikonalConfig(order=args.order, threads=args.threads)
     sol = solve_eikonal(scene.grid, tuple(args.goal), speed, config=config, device=args.device)
     T = sol.T
-    save_npy(args.out, T)
-    if args.png:
-        title = f"T [s] to goal ({args.goal[0]:g}, {args.goal[1]:g}), speed={args.speed}"
-        save_time_field_png(sol, args.png, title=title)
+    with atomic_paths(args.out, args.png) as (npy_tmp, png_tmp):  # both or neither
+        np.save(npy_tmp, T)
+        if png_tmp is not None:
+            title = f"T [s] to goal ({args.goal[0]:g}, {args.goal[1]:g}), speed={args.speed}"
+            save_time_field_png(sol, png_tmp, title=title)
 
     reachable = np.isfinite(T)
     result = {

@@ -34,8 +34,8 @@ def generate(suite: str, seed: int, episodes: int = 8, robot: RobotSpec | None =
     """Generate scene ``seed`` of ``suite`` (``rooms``, ``heldout`` or ``terrain``) with ``episodes`` queries."""
     if suite not in SUITES:
         raise ArgumentError(f"unknown suite {suite!r}; choose one of {sorted(SUITES)}")
-    if episodes < 0:
-        raise ArgumentError(f"episodes must be >= 0, got {episodes}")
+    if not 0 <= episodes <= MAX_EPISODES:
+        raise ArgumentError(f"episodes must lie in [0, {MAX_EPISODES}] per scene, got {episodes}")
     rng = np.random.default_rng([int(seed), _SUITE_SALT[suite]])
     desc = SceneDescription(robot=robot or RobotSpec(), suite=suite, seed=int(seed))
     SUITES[suite](desc, rng, episodes)
@@ -142,10 +142,16 @@ def reachable_components(grid, clearance: float) -> np.ndarray:
         labels = best
 
 
+#: The most navigation queries a scene file carries; benchmarks draw more episodes from a scene's free space.
+MAX_EPISODES = 1000
+
+
 def sample_episodes(desc: SceneDescription, rng, count: int, min_distance: float = 3.0, payloads=(None,),
                     start_region=None, goal_region=None) -> None:
     """Add ``count`` episodes with start and goal in the same reachable component, ``min_distance`` [m] apart,
     each with a payload drawn from ``payloads``; optional regions ``(lo, hi)`` restrict starts and goals."""
+    if not 0 <= count <= MAX_EPISODES:
+        raise ArgumentError(f"episodes must lie in [0, {MAX_EPISODES}] per scene, got {count}")
     grid = description_grid(desc)
     clearance = desc.robot.footprint_radius + 0.1
     labels = reachable_components(grid, clearance)
