@@ -135,25 +135,26 @@ def build_stage(desc: SceneDescription):
         materials[m.name] = mat
 
     UsdGeom.Scope.Define(stage, schema.TERRAIN)
-    for patch in desc.terrain:
-        gprim = _define_shape(stage, f"{schema.TERRAIN}/{patch.name}", patch.shape, -schema.TERRAIN_THICKNESS, 0.0)
-        UsdPhysics.CollisionAPI.Apply(gprim.GetPrim())
-        binding = UsdShade.MaterialBindingAPI.Apply(gprim.GetPrim())
-        binding.Bind(materials[patch.material], UsdShade.Tokens.weakerThanDescendants, "physics")
-        binding.Bind(materials[patch.material])
-        gprim.CreateDisplayColorAttr([Gf.Vec3f(*desc.materials[patch.material].color)])
-
     UsdGeom.Scope.Define(stage, schema.OBSTACLES)
-    for ob in desc.obstacles:
-        gprim = _define_shape(stage, f"{schema.OBSTACLES}/{ob.name}", ob.shape, 0.0, ob.height)
-        UsdPhysics.CollisionAPI.Apply(gprim.GetPrim())
-        gprim.CreateDisplayColorAttr([Gf.Vec3f(*ob.color)])
-
     if desc.unknown:
         UsdGeom.Scope.Define(stage, schema.UNKNOWN)
-    for i, box in enumerate(desc.unknown):
-        gprim = _define_shape(stage, f"{schema.UNKNOWN}/u_{i:04d}", box, -schema.TERRAIN_THICKNESS, 0.0)
-        gprim.CreateDisplayColorAttr([Gf.Vec3f(0.1, 0.1, 0.1)])
+    layer = stage.GetRootLayer()
+    # Thousands of prims (imported maps): author them as specs in one change block, not one Define at a time.
+    with Sdf.ChangeBlock():
+        for patch in desc.terrain:
+            spec = _shape_spec(layer, f"{schema.TERRAIN}/{patch.name}", patch.shape, -schema.TERRAIN_THICKNESS, 0.0,
+                               desc.materials[patch.material].color, ["PhysicsCollisionAPI", "MaterialBindingAPI"])
+            target = materials[patch.material].GetPath()
+            rel = Sdf.RelationshipSpec(spec, "material:binding", False)
+            rel.targetPathList.explicitItems = [target]
+            rel = Sdf.RelationshipSpec(spec, "material:binding:physics", False)
+            rel.targetPathList.explicitItems = [target]
+            rel.SetInfo("bindMaterialAs", UsdShade.Tokens.weakerThanDescendants)
+        for ob in desc.obstacles:
+            _shape_spec(layer, f"{schema.OBSTACLES}/{ob.name}", ob.shape, 0.0, ob.height, ob.color,
+                        ["PhysicsCollisionAPI"])
+        for i, box in enumerate(desc.unknown):
+            _shape_spec(layer, f"{schema.UNKNOWN}/u_{i:04d}", box, -schema.TERRAIN_THICKNESS, 0.0, (0.1, 0.1, 0.1), [])
 
     robot = UsdGeom.Xform.Define(stage, schema.ROBOT)
     x, y, yaw = desc.robot_pose
@@ -189,24 +190,38 @@ def write_scene(desc: SceneDescription, path) -> None:
             raise ArgumentError(f"USD could not export the scene to {str(path)!r}")
 
 
-def _define_shape(stage, path: str, shape: Box | Disc, z0: float, z1: float):
-    """A Cube (box) or Cylinder (disc) prim spanning ``z0..z1`` [m] over the given footprint."""
-    from pxr import Gf, UsdGeom
+def _shape_spec(layer, path: str, shape: Box | Disc, z0: float, z1: float, color, schemas: list[str]):
+    """Author (as an Sdf prim spec) a Cube (box) or Cylinder (disc) spanning ``z0..z1`` [m] over the footprint,
+    with the same attributes and values that ``UsdGeom`` and ``XformCommonAPI`` would write."""
+    from pxr import Gf, Sdf, Vt
+
+    spec = Sdf.CreatePrimInLayer(layer, path)
+    spec.specifier = Sdf.SpecifierDef
+    if schemas:
+        spec.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=schemas))
+    names = Sdf.ValueTypeNames
+
+    def attr(name, type_name, value, uniform=False):
+        a = Sdf.AttributeSpec(spec, name, type_name, Sdf.VariabilityUniform if uniform else Sdf.VariabilityVarying)
+        a.default = value
 
     if isinstance(shape, Box):
-        gprim = UsdGeom.Cube.Define(stage, path)
-        gprim.CreateSizeAttr(1.0)
-        api = UsdGeom.XformCommonAPI(gprim)
-        api.SetTranslate(Gf.Vec3d(shape.center[0], shape.center[1], 0.5 * (z0 + z1)))
-        api.SetRotate(Gf.Vec3f(0.0, 0.0, math.degrees(shape.yaw)))
-        api.SetScale(Gf.Vec3f(shape.size[0], shape.size[1], z1 - z0))
-        return gprim
-    gprim = UsdGeom.Cylinder.Define(stage, path)
-    gprim.CreateRadiusAttr(shape.radius)
-    gprim.CreateHeightAttr(z1 - z0)
-    gprim.CreateAxisAttr(UsdGeom.Tokens.z)
-    UsdGeom.XformCommonAPI(gprim).SetTranslate(Gf.Vec3d(shape.center[0], shape.center[1], 0.5 * (z0 + z1)))
-    return gprim
+        spec.typeName = "Cube"
+        attr("size", names.Double, 1.0)
+        attr("xformOp:translate", names.Double3, Gf.Vec3d(shape.center[0], shape.center[1], 0.5 * (z0 + z1)))
+        attr("xformOp:rotateXYZ", names.Float3, Gf.Vec3f(0.0, 0.0, math.degrees(shape.yaw)))
+        attr("xformOp:scale", names.Float3, Gf.Vec3f(shape.size[0], shape.size[1], z1 - z0))
+        order = ["xformOp:translate", "xformOp:rotateXYZ", "xformOp:scale"]
+    else:
+        spec.typeName = "Cylinder"
+        attr("radius", names.Double, float(shape.radius))
+        attr("height", names.Double, float(z1 - z0))
+        attr("axis", names.Token, "Z", uniform=True)
+        attr("xformOp:translate", names.Double3, Gf.Vec3d(shape.center[0], shape.center[1], 0.5 * (z0 + z1)))
+        order = ["xformOp:translate"]
+    attr("xformOpOrder", names.TokenArray, Vt.TokenArray(order), uniform=True)
+    attr("primvars:displayColor", names.Color3fArray, Vt.Vec3fArray([Gf.Vec3f(*color)]))
+    return spec
 
 
 def _check_description(desc: SceneDescription) -> None:

@@ -158,54 +158,190 @@ def load_scene(source, resolution: float | None = None, device: str = "cpu") -> 
     )
 
 
+#: The largest grid :func:`rasterize` builds [cells] (about 1.6 GB of grids at 25 B/cell); a larger extent or a
+#: finer resolution is refused with a :class:`SceneError` naming both, instead of exhausting memory.
+MAX_GRID_CELLS = 64 * 1024 * 1024
+#: Side of the square raster tiles [cells] of the binned kernels (see ``kernels.raster``).
+RASTER_TILE = 8
+#: Refuse footprint sets whose bounds register in more tile bins than this (heavily overlapping huge shapes).
+MAX_BIN_ENTRIES = 1 << 27
+
+
+def grid_shape(lo, hi, resolution: float, what: str = "the scene", path=None) -> tuple[np.ndarray, int, int]:
+    """Origin ``[2]`` [m] and cell counts ``(nx, ny)`` of the grid covering ``lo..hi`` [m] at ``resolution`` [m];
+    raises :class:`SceneError` when it would exceed :data:`MAX_GRID_CELLS`."""
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    origin = np.round(lo, 6)  # the grid starts at the lower-left corner (a map's origin, for imports)
+    with np.errstate(over="ignore", invalid="ignore"):
+        counts = np.maximum(1, np.ceil((hi - origin) / resolution - 1e-6))
+    if not np.all(np.isfinite(counts)) or float(counts[0]) * float(counts[1]) > MAX_GRID_CELLS:
+        ext = hi.astype(np.float64) - origin
+        raise SceneError(f"{what} spans {ext[0]:.6g} x {ext[1]:.6g} m; at resolution {resolution:.6g} m that is "
+                         f"{counts[0]:.6g} x {counts[1]:.6g} = {float(counts[0]) * float(counts[1]):.4g} cells, more "
+                         f"than the limit of {MAX_GRID_CELLS} cells (MAX_GRID_CELLS): use a coarser resolution",
+                         path=path)
+    return origin, int(counts[0]), int(counts[1])
+
+
 def rasterize(obstacles: Footprints, terrain: Footprints, unknown: Footprints, materials: tuple[Material, ...],
-              resolution: float, device: str = "cpu") -> SceneGrid:
+              resolution: float, device: str = "cpu", reference: bool = False, path=None) -> SceneGrid:
     """Rasterise footprints into a :class:`SceneGrid` whose extent covers all of them.
 
     A cell is an obstacle when an obstacle footprint comes within half a cell of its centre (so walls thinner than
     a cell still block), unknown when no terrain patch covers its centre or an unknown region does, else free.
     Terrain patches paint in order: the last patch covering a cell centre gives its ground coefficients.
+
+    The binned kernels (cost linear in the cells) give the same grids as the ``reference`` kernels (cost cells x
+    footprints) to the bit. Raises :class:`SceneError` (naming ``path``) when the grid would exceed
+    :data:`MAX_GRID_CELLS`.
     """
-    from kernels import raster
-
-    from ..runtime import init_warp
-
-    wp = init_warp()
     groups = [g for g in (obstacles, terrain, unknown) if len(g)]
     lo = np.min([g.bounds()[0] for g in groups], axis=0)
     hi = np.max([g.bounds()[1] for g in groups], axis=0)
-    origin = np.round(lo, 6)  # the grid starts at the scenes' lower-left corner (a map's origin, for imports)
-    nx, ny = (int(v) for v in np.maximum(1, np.ceil((hi - origin) / resolution - 1e-6)))
-    o = wp.vec2(float(origin[0]), float(origin[1]))
+    origin, nx, ny = grid_shape(lo, hi, resolution, path=path)
+    raster = Raster(origin, float(resolution), nx, ny, device, reference)
     far = float(np.hypot(nx, ny) * resolution + 1.0)
-
-    def arrays(fp: Footprints):
-        return [wp.array(fp.kind, dtype=int, device=device), wp.array(fp.center, dtype=wp.vec2, device=device),
-                wp.array(fp.yaw, dtype=float, device=device), wp.array(fp.half, dtype=wp.vec2, device=device)]
-
-    def sdf_of(fp: Footprints) -> np.ndarray:
-        out = wp.empty((ny, nx), dtype=float, device=device)
-        wp.launch(raster.union_sdf, dim=(ny, nx), device=device, inputs=[o, float(resolution), *arrays(fp), far, out])
-        return out.numpy()
-
-    sdf = sdf_of(obstacles) if len(obstacles) else np.full((ny, nx), far, np.float32)
-    label, mu, crr = (wp.empty((ny, nx), dtype=t, device=device) for t in (int, float, float))
-    wp.launch(raster.paint_layers, dim=(ny, nx), device=device, inputs=[
-        o, float(resolution), *arrays(terrain), wp.array(terrain.material, dtype=int, device=device),
-        wp.array(terrain.friction, dtype=float, device=device),
-        wp.array(terrain.rolling_resistance, dtype=float, device=device), label, mu, crr])
-    label = label.numpy()
+    sdf = raster.sdf(obstacles, far) if len(obstacles) else np.full((ny, nx), far, np.float32)
+    label, mu, crr = raster.paint(terrain)
     occupancy = np.full((ny, nx), FREE, np.int8)
     occupancy[label < 0] = UNKNOWN
     if len(unknown):
-        occupancy[sdf_of(unknown) <= 0.0] = UNKNOWN
+        occupancy[raster.sdf(unknown, far, inside_only=True) <= 0.0] = UNKNOWN
     # a footprint merely touching the cell's edge (to float round-off) does not occupy it
     occupancy[sdf < (0.5 - 1e-3) * resolution] = OBSTACLE
     return SceneGrid(
         origin=(float(origin[0]), float(origin[1])), resolution=float(resolution), occupancy=occupancy,
-        sdf=sdf.astype(np.float32), friction=mu.numpy(), rolling_resistance=crr.numpy(),
+        sdf=sdf.astype(np.float32, copy=False), friction=mu, rolling_resistance=crr,
         material=label.astype(np.int16), materials=materials,
     )
+
+
+class Raster:
+    """Runs the raster kernels of ``kernels.raster`` on one grid: ``nx`` x ``ny`` cells of ``res`` [m] from
+    ``origin`` [m]. ``visits`` accumulates the footprint-cell evaluations of the binned signed-distance kernel."""
+
+    def __init__(self, origin, res: float, nx: int, ny: int, device: str = "cpu", reference: bool = False,
+                 threads: int | None = None):
+        from kernels import raster as K
+
+        from ..runtime import init_warp
+
+        self.wp, self.K = init_warp(), K
+        self.wp.load_module(K, device=device)
+        self.origin, self.res, self.nx, self.ny = np.asarray(origin, np.float64), float(res), int(nx), int(ny)
+        self.device, self.reference, self.threads = device, reference, threads
+        self.tile = RASTER_TILE
+        self.tiles_x, self.tiles_y = -(-self.nx // self.tile), -(-self.ny // self.tile)
+        self.visits = 0
+        self.o = self.wp.vec2(float(self.origin[0]), float(self.origin[1]))
+
+    def _arrays(self, fp: Footprints):
+        wp, dev = self.wp, self.device
+        return [wp.array(fp.kind, dtype=int, device=dev), wp.array(fp.center, dtype=wp.vec2, device=dev),
+                wp.array(fp.yaw, dtype=float, device=dev), wp.array(fp.half, dtype=wp.vec2, device=dev)]
+
+    def _bins(self, fp: Footprints):
+        """CSR of the tiles each footprint's bounds overlap (items ascending per tile), the padded bounds [m] and
+        the first tile ``(tx, ty)`` of each footprint."""
+        size = self.tile * self.res
+        c, s = np.abs(np.cos(fp.yaw.astype(np.float64))), np.abs(np.sin(fp.yaw.astype(np.float64)))
+        half = fp.half.astype(np.float64)
+        disc = fp.kind == FOOTPRINT_DISC
+        ex = np.where(disc, half[:, 0], c * half[:, 0] + s * half[:, 1])
+        ey = np.where(disc, half[:, 0], s * half[:, 0] + c * half[:, 1])
+        centre = fp.center.astype(np.float64)
+        pad = 1e-3 * self.res + 4e-7 * (np.abs(centre) + np.abs(np.stack([ex, ey], 1))).max(axis=1, keepdims=True)
+        lo = centre - np.stack([ex, ey], 1) - pad
+        hi = centre + np.stack([ex, ey], 1) + pad
+        tmax = np.array([self.tiles_x - 1, self.tiles_y - 1])
+        b0 = np.clip(np.floor((lo - self.origin) / size), 0, tmax).astype(np.int64)
+        b1 = np.clip(np.floor((hi - self.origin) / size), 0, tmax).astype(np.int64)
+        w = b1[:, 0] - b0[:, 0] + 1
+        counts = w * (b1[:, 1] - b0[:, 1] + 1)
+        total = int(counts.sum())
+        if total > MAX_BIN_ENTRIES:
+            raise SceneError(f"{len(fp)} footprints overlap {total} raster tiles in all (limit {MAX_BIN_ENTRIES}): "
+                             "the shapes are too large or overlap too much for this resolution")
+        owner = np.repeat(np.arange(len(fp), dtype=np.int64), counts)
+        local = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
+        ww = w[owner]
+        bins = (b0[owner, 1] + local // ww) * self.tiles_x + b0[owner, 0] + local % ww
+        order = np.argsort(bins, kind="stable")
+        items = owner[order].astype(np.int32)
+        start = np.zeros(self.tiles_x * self.tiles_y + 1, np.int64)
+        np.cumsum(np.bincount(bins, minlength=self.tiles_x * self.tiles_y), out=start[1:])
+        return start.astype(np.int32), items, lo.astype(np.float32), hi.astype(np.float32), b0.astype(np.int32)
+
+    def _sharded(self, kernel, inputs):
+        from ..runtime import run_sharded
+
+        n = self.tiles_x * self.tiles_y
+
+        def launch(start, count):
+            self.wp.launch(kernel, dim=count, inputs=[start, *inputs], device=self.device)
+
+        run_sharded(launch, n, self.device, self.threads)
+
+    def sdf(self, fp: Footprints, empty_value: float, inside_only: bool = False) -> np.ndarray:
+        """Signed distance ``[ny, nx]`` [m] of the cell centres to the union of ``fp`` (``empty_value`` where there
+        is none); with ``inside_only``, exact only where it is <= 0 (positive elsewhere)."""
+        wp, K, dev = self.wp, self.K, self.device
+        out = wp.empty((self.ny, self.nx), dtype=float, device=dev)
+        if self.reference:
+            wp.launch(K.union_sdf, dim=(self.ny, self.nx), device=dev,
+                      inputs=[self.o, self.res, *self._arrays(fp), empty_value, out])
+            self.visits += self.nx * self.ny * len(fp)
+            return out.numpy()
+        start, items, lo, hi, first = self._bins(fp)
+        arrays = self._arrays(fp)
+        d_start, d_items = wp.array(start, dtype=int, device=dev), wp.array(items, dtype=int, device=dev)
+        n = self.tiles_x * self.tiles_y
+        size = self.tile * self.res
+        margin = 1e-2 * self.res + 1e-6 * float(np.abs(self.origin).max() + max(self.nx, self.ny) * self.res)
+        if inside_only:
+            reach = np.full(n, margin, np.float32)
+        else:
+            bound = wp.empty(n, dtype=float, device=dev)
+            seed = wp.empty(n, dtype=int, device=dev)
+            best = wp.empty(n, dtype=float, device=dev)
+            wp.launch(K.tile_centre_bounds, dim=n, device=dev, inputs=[
+                self.o, self.res, self.tile, self.tiles_x, *arrays, d_start, d_items, bound, seed])
+            wp.launch(K.propagate_bounds, dim=1, device=dev, inputs=[
+                self.tiles_x, self.tiles_y, size, bound, seed, best])
+            b = best.numpy().astype(np.float64)
+            # from the tile's centre to its farthest cell centre, plus round-off
+            reach = np.where(b < 1e29, b * (1 + 1e-5) + (self.tile - 1) * self.res * 0.7072 + margin, 1e30)
+        counts = np.diff(start)
+        next_bin = np.full((self.tiles_y, self.tiles_x + 1), self.tiles_x, np.int32)
+        nonempty = (counts.reshape(self.tiles_y, self.tiles_x) > 0)
+        idx = np.where(nonempty, np.arange(self.tiles_x)[None, :], self.tiles_x)
+        next_bin[:, :-1] = np.minimum.accumulate(idx[:, ::-1], axis=1)[:, ::-1]
+        visits = wp.empty(n, dtype=int, device=dev)
+        self._sharded(K.union_sdf_binned, [
+            self.o, self.res, self.tile, self.tiles_x, self.tiles_y, *arrays,
+            wp.array(lo, dtype=wp.vec2, device=dev), wp.array(hi, dtype=wp.vec2, device=dev),
+            wp.array(first, dtype=wp.vec2i, device=dev), d_start, d_items,
+            wp.array(next_bin, dtype=int, device=dev), wp.array(reach.astype(np.float32), dtype=float, device=dev),
+            float(empty_value), out, visits])
+        self.visits += int(visits.numpy().astype(np.int64).sum())
+        return out.numpy()
+
+    def paint(self, terrain: Footprints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Painter's algorithm over the terrain patches: ``(material label, friction, rolling resistance)``."""
+        wp, K, dev = self.wp, self.K, self.device
+        label, mu, crr = (wp.empty((self.ny, self.nx), dtype=t, device=dev) for t in (int, float, float))
+        coeffs = [wp.array(terrain.material, dtype=int, device=dev), wp.array(terrain.friction, dtype=float, device=dev),
+                  wp.array(terrain.rolling_resistance, dtype=float, device=dev)]
+        if self.reference:
+            wp.launch(K.paint_layers, dim=(self.ny, self.nx), device=dev,
+                      inputs=[self.o, self.res, *self._arrays(terrain), *coeffs, label, mu, crr])
+        else:
+            start, items, *_ = self._bins(terrain)
+            self._sharded(K.paint_layers_binned, [
+                self.o, self.res, self.tile, self.tiles_x, *self._arrays(terrain),
+                wp.array(start, dtype=int, device=dev), wp.array(items, dtype=int, device=dev), *coeffs,
+                label, mu, crr])
+        return label.numpy(), mu.numpy(), crr.numpy()
 
 
 # --- reading the stage -------------------------------------------------------------------------------------------
