@@ -112,7 +112,7 @@ class SceneGrid:
     def sample(self, name: str, xy) -> np.ndarray:
         """Bilinearly interpolate grid ``name`` (``"sdf"``, ``"friction"``, ...) at world points ``xy[..., 2]``,
         clamping to the border cells outside the grid."""
-        arr = np.asarray(getattr(self, name), dtype=np.float64)
+        arr = getattr(self, name)  # gathered cells are widened to float64 below, never the whole grid
         c = self.world_to_cell(xy) - 0.5
         ny, nx = arr.shape
         fx = np.clip(c[..., 0], 0.0, nx - 1.0)
@@ -121,11 +121,14 @@ class SceneGrid:
         y0 = np.minimum(np.floor(fy).astype(np.int64), ny - 2 if ny > 1 else 0)
         x1, y1 = np.minimum(x0 + 1, nx - 1), np.minimum(y0 + 1, ny - 1)
         tx, ty = fx - x0, fy - y0
+        def at(iy, ix):
+            return np.asarray(arr[iy, ix], dtype=np.float64)
+
         return (
-            arr[y0, x0] * (1 - tx) * (1 - ty)
-            + arr[y0, x1] * tx * (1 - ty)
-            + arr[y1, x0] * (1 - tx) * ty
-            + arr[y1, x1] * tx * ty
+            at(y0, x0) * (1 - tx) * (1 - ty)
+            + at(y0, x1) * tx * (1 - ty)
+            + at(y1, x0) * (1 - tx) * ty
+            + at(y1, x1) * tx * ty
         )
 
     def to_json(self) -> dict:

@@ -138,12 +138,13 @@ def load_scene(source, resolution: float | None = None, device: str = "cpu") -> 
     resolution = require_finite_nonnegative(resolution, "resolution", path=path, positive=True)
 
     materials = _read_materials(stage, path)
+    _check_transforms(stage, path)
     robot, robot_pose = _read_robot(stage, path)
     model = _newton_model(stage, materials, path)
     obstacles, terrain, unknown = _footprints(stage, model, path)
     if len(terrain) == 0:
         raise SceneError(f"the scene has no terrain patches under {schema.TERRAIN}", path=path, prim=schema.TERRAIN)
-    grid = rasterize(obstacles, terrain, unknown, tuple(materials.values()), resolution, device)
+    grid = rasterize(obstacles, terrain, unknown, tuple(materials.values()), resolution, device, path=path)
     _check_pose(grid, robot, robot_pose[:2], path, schema.ROBOT, "xformOp:translate", "robot start")
     episodes = _read_episodes(stage, path, grid, robot)
 
@@ -397,6 +398,41 @@ def _read_materials(stage, path) -> dict[str, Material]:
     if not materials:
         raise SceneError("no prim with PhysicsMaterialAPI found", path=path, prim=schema.MATERIALS)
     return materials
+
+
+#: Shape attributes whose values must be finite (Newton turns them into extents).
+_SHAPE_ATTRIBUTES = ("size", "radius", "height")
+
+
+def _check_transforms(stage, path) -> None:
+    """Every transform op and shape extent on the stage must hold finite numbers: a NaN or infinite rotation,
+    scale or translation would otherwise fail deep inside Newton or poison the raster."""
+    from pxr import UsdGeom
+
+    def finite(value) -> bool:
+        if value is None:
+            return True
+        if isinstance(value, (int, float)):
+            return math.isfinite(value)
+        try:
+            return all(finite(v) for v in value)
+        except TypeError:
+            return True  # not numeric (a token)
+
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdGeom.Xformable):
+            continue
+        for op in UsdGeom.Xformable(prim).GetOrderedXformOps():
+            value = op.Get()
+            if not finite(value):
+                raise SceneError(f"transform op holds a non-finite value {value}", path=path, prim=str(prim.GetPath()),
+                                 attribute=op.GetOpName())
+        if prim.IsA(UsdGeom.Gprim):
+            for name in _SHAPE_ATTRIBUTES:
+                attr = prim.GetAttribute(name)
+                if attr and attr.HasAuthoredValue() and not finite(attr.Get()):
+                    raise SceneError(f"must be finite, got {attr.Get()}", path=path, prim=str(prim.GetPath()),
+                                     attribute=name)
 
 
 def _read_robot(stage, path) -> tuple[RobotSpec, tuple[float, float, float]]:
