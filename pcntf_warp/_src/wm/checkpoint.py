@@ -33,6 +33,7 @@ from .models import build_model
 FORMAT = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 KINDS = ("elwm", "generic")
+_ARTICLE = {"elwm": "an ELWM", "generic": "a generic"}
 
 
 def content_hash(payload: dict) -> str:
@@ -120,8 +121,8 @@ def load_checkpoint(path, device="cpu", expect: str | None = None, label: str | 
     p = resolve_checkpoint(path)
     where = f"{label + ' ' if label else ''}checkpoint {os.fspath(p)!r}"
     if expect is not None and data["model"] != expect:
-        raise CheckpointError(f"{where} holds a {data['model']} world model, expected {expect}"
-                              + (" (are --elwm and --generic swapped?)" if label else ""))
+        raise CheckpointError(f"{where} holds {_ARTICLE[data['model']]} world model, expected "
+                              f"{_ARTICLE[expect]} one" + (" (are --elwm and --generic swapped?)" if label else ""))
     model = _build(data, where)
     check_state_dict(model, data["state_dict"], where)
     model.load_state_dict(data["state_dict"])
