@@ -7,6 +7,7 @@ import importlib
 BENCHMARKS = {
     "rollout": "differentiable rollouts: Warp vs NumPy (forward) and torch autograd (forward+backward)",
     "eikonal": "grid Eikonal solver vs scikit-fmm",
+    "scene": "map import and scene load at 500^2..4000^2 cells vs the quadratic reference rasteriser",
 }
 
 
