@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -142,3 +144,16 @@ def test_merge_rectangles_stops_at_the_limit(rng):
     for x0, y0, x1, y1 in rects:
         covered[y0:y1, x0:x1] += 1
     np.testing.assert_array_equal(covered, mask.astype(int))
+
+
+@pytest.mark.parametrize("name", ["rooms_0", "heldout_0", "terrain_0", "lse_arena"])
+def test_committed_scenes_load_as_the_reference_rasterises_them(name):
+    from pxr import Usd
+
+    from pcntf_warp._src.scenes import loader
+
+    path = str(Path(__file__).resolve().parents[1] / "scenes" / f"{name}.usda")
+    scene = loader.load_scene(path)
+    obstacles, terrain, unknown = loader._footprints(Usd.Stage.Open(path), scene.model, path)
+    _assert_same(scene.grid, rasterize(obstacles, terrain, unknown, scene.grid.materials, scene.grid.resolution,
+                                       reference=True))
