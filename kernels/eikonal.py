@@ -51,7 +51,7 @@ INV_SQRT2 = wp.constant(0.70710678118654752)
 
 
 @wp.func
-def upwind_axis(T: wp.array(dtype=wp.float32), k: int, step: int, order: int):
+def upwind_axis(T: wp.array[wp.float32], k: int, step: int, order: int):
     """Upwind data of cell ``k`` along the axis whose neighbours are ``k -/+ step``.
 
     Returns ``(alpha, b, k1, k2, second)``: the stencil coefficient [-], the upwind value ``b`` [s], the flat
@@ -126,8 +126,8 @@ def solve_local(ax: float, bx: float, ay: float, by: float, c: float):
 
 
 @wp.func
-def corner_time(T: wp.array(dtype=wp.float32), cost: wp.array(dtype=wp.float32),
-                corners: wp.array2d(dtype=wp.int32), q: int):
+def corner_time(T: wp.array[wp.float32], cost: wp.array[wp.float32],
+                corners: wp.array2d[wp.int32], q: int):
     """Arrival time [s] at the convex obstacle corner ``q`` (a grid vertex with one blocked cell of four).
 
     ``corners[q]`` holds the padded indices of its two side cells and of the diagonal cell, which sit at
@@ -148,9 +148,9 @@ def corner_time(T: wp.array(dtype=wp.float32), cost: wp.array(dtype=wp.float32),
 
 
 @wp.func
-def local_update(T: wp.array(dtype=wp.float32), cost: wp.array(dtype=wp.float32), k: int, stride: int, c: float,
-                 order: int, fan: wp.array(dtype=wp.int32), fan_corner: wp.array(dtype=wp.int32),
-                 fan_dist: wp.array(dtype=wp.float32), corners: wp.array2d(dtype=wp.int32)):
+def local_update(T: wp.array[wp.float32], cost: wp.array[wp.float32], k: int, stride: int, c: float,
+                 order: int, fan: wp.array[wp.int32], fan_corner: wp.array[wp.int32],
+                 fan_dist: wp.array[wp.float32], corners: wp.array2d[wp.int32]):
     """New value of cell ``k`` (crossing time ``c`` [s]) from its current neighbours.
 
     The Godunov update, or, for a cell in the fan of a convex obstacle corner, the straight path from the
@@ -198,7 +198,7 @@ def sweep_flips(s: int, flip_x0: int, flip_y0: int, x_first: int):
 
 
 @wp.func
-def wake_neighbour(wake: wp.array2d(dtype=wp.float32), tx: int, ty: int, tiles_x: int, tiles_y: int, d: int,
+def wake_neighbour(wake: wp.array2d[wp.float32], tx: int, ty: int, tiles_x: int, tiles_y: int, d: int,
                    t: float):
     """Wake the tile in direction ``d`` of tile ``(tx, ty)`` for a new value ``t`` [s] it may read."""
     nbx = tx + DIR_DX[d]
@@ -212,17 +212,17 @@ def wake_neighbour(wake: wp.array2d(dtype=wp.float32), tx: int, ty: int, tiles_x
 
 @wp.kernel
 def sweep_tiles(
-    T: wp.array(dtype=wp.float32),
-    cost: wp.array(dtype=wp.float32),
-    fan: wp.array(dtype=wp.int32),
-    fan_corner: wp.array(dtype=wp.int32),
-    fan_dist: wp.array(dtype=wp.float32),
-    corners: wp.array2d(dtype=wp.int32),
-    corner_wake: wp.array(dtype=wp.uint8),
-    tiles: wp.array(dtype=wp.int32),
+    T: wp.array[wp.float32],
+    cost: wp.array[wp.float32],
+    fan: wp.array[wp.int32],
+    fan_corner: wp.array[wp.int32],
+    fan_dist: wp.array[wp.float32],
+    corners: wp.array2d[wp.int32],
+    corner_wake: wp.array[wp.uint8],
+    tiles: wp.array[wp.int32],
     offset: int,
-    wake: wp.array2d(dtype=wp.float32),
-    sweeps: wp.array(dtype=wp.int32),
+    wake: wp.array2d[wp.float32],
+    sweeps: wp.array[wp.int32],
     nx: int,
     ny: int,
     stride: int,
@@ -346,18 +346,18 @@ def sweep_tiles(
 
 @wp.kernel
 def adjoint_sweep(
-    T: wp.array(dtype=wp.float32),
-    cost: wp.array(dtype=wp.float32),
-    fan: wp.array(dtype=wp.int32),
-    fan_corner: wp.array(dtype=wp.int32),
-    fan_dist: wp.array(dtype=wp.float32),
-    corners: wp.array2d(dtype=wp.int32),
-    order_desc: wp.array(dtype=wp.int32),
+    T: wp.array[wp.float32],
+    cost: wp.array[wp.float32],
+    fan: wp.array[wp.int32],
+    fan_corner: wp.array[wp.int32],
+    fan_dist: wp.array[wp.float32],
+    corners: wp.array2d[wp.int32],
+    order_desc: wp.array[wp.int32],
     stride: int,
     h: float,
     order: int,
-    lam: wp.array(dtype=wp.float64),
-    grad_speed: wp.array(dtype=wp.float64),
+    lam: wp.array[wp.float64],
+    grad_speed: wp.array[wp.float64],
 ):
     """Reverse-mode sweep of the converged upwind system, launched with ``dim = 1``.
 
@@ -427,7 +427,7 @@ def adjoint_sweep(
 
 
 @wp.func
-def bilinear_corners(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2, h: float, nx: int, ny: int,
+def bilinear_corners(T: wp.array[wp.float32], p: wp.vec2, origin: wp.vec2, h: float, nx: int, ny: int,
                      stride: int):
     """Bilinear stencil of world point ``p`` [m]: ``(k00, tx, ty, inside)``.
 
@@ -458,7 +458,7 @@ def bilinear_corners(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2,
 
 
 @wp.func
-def extrapolated(T: wp.array(dtype=wp.float32), k_near: int, k_far: int, weight: float, out: wp.array(dtype=wp.float64),
+def extrapolated(T: wp.array[wp.float32], k_near: int, k_far: int, weight: float, out: wp.array[wp.float64],
                  splat: int):
     """Linear extrapolation ``2 T[near] - T[far]`` one cell past ``near`` (``T[near]`` alone if ``far`` is not
     reached); with ``splat``, adds ``weight`` times its derivative to ``out`` instead of reading it."""
@@ -475,8 +475,8 @@ def extrapolated(T: wp.array(dtype=wp.float32), k_near: int, k_far: int, weight:
 
 
 @wp.func
-def corner_value(T: wp.array(dtype=wp.float32), k00: int, c: int, stride: int, weight: float,
-                 out: wp.array(dtype=wp.float64), splat: int):
+def corner_value(T: wp.array[wp.float32], k00: int, c: int, stride: int, weight: float,
+                 out: wp.array[wp.float64], splat: int):
     """Value of corner ``c`` (bit 0: +x, bit 1: +y) of the bilinear stencil at ``k00``.
 
     A reached corner gives its own ``T``. An unreached one (obstacle, unknown, outside) is extrapolated from
@@ -528,8 +528,8 @@ def bilinear_weight(c: int, tx: float, ty: float):
 
 
 @wp.func
-def sample_bilinear(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2, h: float, nx: int, ny: int,
-                    stride: int, sink: wp.array(dtype=wp.float64)):
+def sample_bilinear(T: wp.array[wp.float32], p: wp.vec2, origin: wp.vec2, h: float, nx: int, ny: int,
+                    stride: int, sink: wp.array[wp.float64]):
     """``(T(p), grad T(p))``: the bilinear interpolant of the stencil's corner values (:func:`corner_value`)
     and its exact gradient [s/m]. ``(inf, 0)`` where ``bilinear_corners`` says the point is not inside a
     reached cell. ``sink`` is any float64 array (:func:`corner_value` only writes to it when splatting)."""
@@ -548,16 +548,16 @@ def sample_bilinear(T: wp.array(dtype=wp.float32), p: wp.vec2, origin: wp.vec2, 
 
 @wp.kernel
 def sample_points(
-    T: wp.array(dtype=wp.float32),
-    points: wp.array(dtype=wp.vec2),
+    T: wp.array[wp.float32],
+    points: wp.array[wp.vec2],
     origin: wp.vec2,
     h: float,
     nx: int,
     ny: int,
     stride: int,
-    sink: wp.array(dtype=wp.float64),
-    out_t: wp.array(dtype=wp.float32),
-    out_grad: wp.array(dtype=wp.vec2),
+    sink: wp.array[wp.float64],
+    out_t: wp.array[wp.float32],
+    out_grad: wp.array[wp.vec2],
 ):
     """Batched ``T`` [s] and ``grad T`` [s/m] at world points [m] (see :func:`sample_bilinear`)."""
     i = wp.tid()
@@ -568,15 +568,15 @@ def sample_points(
 
 @wp.kernel
 def splat_points(
-    T: wp.array(dtype=wp.float32),
-    points: wp.array(dtype=wp.vec2),
-    weights: wp.array(dtype=wp.float64),
+    T: wp.array[wp.float32],
+    points: wp.array[wp.vec2],
+    weights: wp.array[wp.float64],
     origin: wp.vec2,
     h: float,
     nx: int,
     ny: int,
     stride: int,
-    out: wp.array(dtype=wp.float64),
+    out: wp.array[wp.float64],
 ):
     """Transpose of :func:`sample_points` for the values: ``out[k] += weights[i] * dT(points[i]) / dT[k]``."""
     i = wp.tid()
@@ -589,9 +589,9 @@ def splat_points(
 
 @wp.kernel
 def trace_paths(
-    T: wp.array(dtype=wp.float32),
-    starts: wp.array(dtype=wp.vec2),
-    goals: wp.array(dtype=wp.vec2),
+    T: wp.array[wp.float32],
+    starts: wp.array[wp.vec2],
+    goals: wp.array[wp.vec2],
     origin: wp.vec2,
     h: float,
     nx: int,
@@ -599,10 +599,10 @@ def trace_paths(
     stride: int,
     step: float,
     max_steps: int,
-    sink: wp.array(dtype=wp.float64),
-    out_points: wp.array2d(dtype=wp.vec2),
-    out_count: wp.array(dtype=wp.int32),
-    out_reached: wp.array(dtype=wp.int32),
+    sink: wp.array[wp.float64],
+    out_points: wp.array2d[wp.vec2],
+    out_count: wp.array[wp.int32],
+    out_reached: wp.array[wp.int32],
 ):
     """Follow ``-grad T`` from each start with steps of ``step`` [m] until within one step of a goal.
 

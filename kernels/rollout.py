@@ -28,30 +28,31 @@ actuator work ``h sum tau_m w`` (``tau_m = r f_used_x - tau_roll`` is the torque
 rolling dissipation ``-h sum tau_roll w``, slip dissipation ``h sum f_used . s_mid`` and contact dissipation, so
 ``dKE = W_act - D_slip - D_roll - D_contact`` to round-off.
 
-Layouts: ``state[10] = (x, y, psi, vx, vy, omega, w_left, w_right, ref_left, ref_right)`` with world-frame velocity
-``(vx, vy)`` [m/s] and the wheel speeds of the last substep; ``params[P]`` columns are the ``P_*`` constants;
-ground fields per cell are ``(sdf [m], mu, C_rr)``.
+Layouts (declared in ``kernels.layout``): ``state[STATE_DIM]`` = ``STATE_FIELDS`` with world-frame velocity
+``(vx, vy)`` [m/s] and the wheel speeds of the last substep; ``params[PARAM_DIM]`` = ``PARAM_FIELDS``, read through
+the ``P_*`` constants; ground fields per cell ``GROUND_FIELDS`` = ``(sdf [m], mu, C_rr)``; worlds packed as
+``layout.Grids``.
 """
 
 import warp as wp
 
-STATE_DIM = wp.constant(10)
-PARAM_DIM = wp.constant(14)
+from .layout import (G_FRICTION, G_ROLLING, G_SDF, PARAM_DIM, STATE_DIM, Grids, GroundSample,  # noqa: F401
+                     param_index)
 
-P_MASS = wp.constant(0)  # total mass [kg]
-P_INERTIA = wp.constant(1)  # yaw inertia [kg m^2]
-P_WHEEL_BASE = wp.constant(2)  # [m]
-P_WHEEL_RADIUS = wp.constant(3)  # [m]
-P_FOOTPRINT = wp.constant(4)  # footprint radius [m]
-P_MAX_SPEED = wp.constant(5)  # [m/s]
-P_MAX_YAW_RATE = wp.constant(6)  # [rad/s]
-P_MAX_ACCEL = wp.constant(7)  # [m/s^2]
-P_MAX_TORQUE = wp.constant(8)  # stall torque per motor [N m]
-P_NO_LOAD_SPEED = wp.constant(9)  # rim speed of zero driving torque [m/s]
-P_SERVO_GAIN = wp.constant(10)  # [N m s/rad]
-P_DELAY = wp.constant(11)  # actuation delay [s]
-P_FRICTION_SCALE = wp.constant(12)  # multiplies the ground friction [-]
-P_ROLLING_SCALE = wp.constant(13)  # multiplies the ground rolling resistance [-]
+P_MASS = param_index("mass")
+P_INERTIA = param_index("yaw_inertia")
+P_WHEEL_BASE = param_index("wheel_base")
+P_WHEEL_RADIUS = param_index("wheel_radius")
+P_FOOTPRINT = param_index("footprint_radius")
+P_MAX_SPEED = param_index("max_speed")
+P_MAX_YAW_RATE = param_index("max_yaw_rate")
+P_MAX_ACCEL = param_index("max_accel")
+P_MAX_TORQUE = param_index("max_wheel_torque")
+P_NO_LOAD_SPEED = param_index("motor_no_load_speed")
+P_SERVO_GAIN = param_index("servo_gain")
+P_DELAY = param_index("actuation_delay")
+P_FRICTION_SCALE = param_index("friction_scale")
+P_ROLLING_SCALE = param_index("rolling_scale")
 NEWTON_ITERATIONS = wp.constant(6)  # bracketed Newton iterations of each wheel's torque balance
 LATERAL_ITERATIONS = wp.constant(6)  # bracketed Newton iterations of the implicit lateral friction step
 MIN_FRICTION_FORCE = wp.constant(1.0e-3)  # [N] keeps the friction circle defined on frictionless ground
@@ -116,10 +117,14 @@ def smooth_positive(z: float, d: float):
 
 
 @wp.func
-def ground_sample(fields: wp.array(dtype=wp.vec3), offset: int, nx: int, ny: int, origin: wp.vec2, res: float,
-                  p: wp.vec2):
-    """Bilinear sample of the ground fields ``(sdf, mu, C_rr)`` at world point ``p`` [m] (clamped to the border)
-    and the gradient of the sdf [-]."""
+def ground_sample(grids: Grids, ground: wp.array[GroundSample], w: int, p: wp.vec2):
+    """Bilinear sample of world ``w``'s ground fields (``GROUND_FIELDS``) at point ``p`` [m] (clamped to the
+    border) and the gradient of the signed distance [-]."""
+    nx = grids.nx[w]
+    ny = grids.ny[w]
+    res = grids.resolution[w]
+    origin = grids.origin[w]
+    offset = grids.offset[w]
     fx = wp.clamp((p[0] - origin[0]) / res - 0.5, 0.0, float(nx - 1))
     fy = wp.clamp((p[1] - origin[1]) / res - 0.5, 0.0, float(ny - 1))
     x0 = wp.min(int(wp.floor(fx)), wp.max(nx - 2, 0))
@@ -128,13 +133,13 @@ def ground_sample(fields: wp.array(dtype=wp.vec3), offset: int, nx: int, ny: int
     y1 = wp.min(y0 + 1, ny - 1)
     tx = fx - float(x0)
     ty = fy - float(y0)
-    f00 = fields[offset + y0 * nx + x0]
-    f10 = fields[offset + y0 * nx + x1]
-    f01 = fields[offset + y1 * nx + x0]
-    f11 = fields[offset + y1 * nx + x1]
+    f00 = ground[offset + y0 * nx + x0]
+    f10 = ground[offset + y0 * nx + x1]
+    f01 = ground[offset + y1 * nx + x0]
+    f11 = ground[offset + y1 * nx + x1]
     value = (f00 * (1.0 - tx) + f10 * tx) * (1.0 - ty) + (f01 * (1.0 - tx) + f11 * tx) * ty
-    dsdx = ((f10[0] - f00[0]) * (1.0 - ty) + (f11[0] - f01[0]) * ty) / res
-    dsdy = ((f01[0] - f00[0]) * (1.0 - tx) + (f11[0] - f10[0]) * tx) / res
+    dsdx = ((f10[G_SDF] - f00[G_SDF]) * (1.0 - ty) + (f11[G_SDF] - f01[G_SDF]) * ty) / res
+    dsdy = ((f01[G_SDF] - f00[G_SDF]) * (1.0 - tx) + (f11[G_SDF] - f10[G_SDF]) * tx) / res
     return value, wp.vec2(dsdx, dsdy)
 
 
@@ -323,21 +328,17 @@ def wheel_pair_balance(u_l: wp.vec2, u_r: wp.vec2, ref_l: float, ref_r: float, w
 @wp.kernel
 def rollout(
     settings: SimSettings,
-    world: wp.array(dtype=int),
-    grid_origin: wp.array(dtype=wp.vec2),
-    grid_res: wp.array(dtype=float),
-    grid_nx: wp.array(dtype=int),
-    grid_ny: wp.array(dtype=int),
-    grid_offset: wp.array(dtype=int),
-    ground: wp.array(dtype=wp.vec3),
-    params: wp.array2d(dtype=float),
-    commands: wp.array2d(dtype=wp.vec2),
-    prev_commands: wp.array2d(dtype=wp.vec2),
-    state0: wp.array2d(dtype=float),
+    world: wp.array[int],
+    grids: Grids,
+    ground: wp.array[GroundSample],
+    params: wp.array2d[float],
+    commands: wp.array2d[wp.vec2],
+    prev_commands: wp.array2d[wp.vec2],
+    state0: wp.array2d[float],
     first: int,
-    states: wp.array3d(dtype=float),
-    energy: wp.array3d(dtype=float),
-    contact: wp.array2d(dtype=float),
+    states: wp.array3d[float],
+    energy: wp.array3d[float],
+    contact: wp.array2d[float],
 ):
     """Roll out rollout ``first + tid`` for ``steps * substeps`` substeps.
 
@@ -349,11 +350,6 @@ def rollout(
     """
     b = wp.tid() + first
     w = world[b]
-    origin = grid_origin[w]
-    res = grid_res[w]
-    nx = grid_nx[w]
-    ny = grid_ny[w]
-    off = grid_offset[w]
 
     m = params[b, P_MASS]
     inertia = params[b, P_INERTIA]
@@ -400,9 +396,9 @@ def rollout(
         ref_r1 = ref_r + smooth_clamp((v_c + 0.5 * base * w_c) / r - ref_r, max_dref, sharp)
 
         # 3-4. ground, then each quasi-static wheel's tyre force at the start of the substep
-        g, _grad = ground_sample(ground, off, nx, ny, origin, res, wp.vec2(x, y))
-        fmax = wp.max(g[1], 0.0) * params[b, P_FRICTION_SCALE] * normal
-        c_roll = wp.max(g[2], 0.0) * params[b, P_ROLLING_SCALE] * normal
+        g, _grad = ground_sample(grids, ground, w, wp.vec2(x, y))
+        fmax = wp.max(g[G_FRICTION], 0.0) * params[b, P_FRICTION_SCALE] * normal
+        c_roll = wp.max(g[G_ROLLING], 0.0) * params[b, P_ROLLING_SCALE] * normal
         # the tyres act in the frame of the heading the substep ends in (explicit in omega), so the stored
         # velocity's lateral component is the slip the tyres left, not the frame's rotation over the substep
         c = wp.cos(psi + h * om)
@@ -447,8 +443,8 @@ def rollout(
         psi1 = psi + h * om1
 
         # 6. obstacle contact
-        g1, grad1 = ground_sample(ground, off, nx, ny, origin, res, wp.vec2(x1, y1))
-        gap = g1[0] - footprint
+        g1, grad1 = ground_sample(grids, ground, w, wp.vec2(x1, y1))
+        gap = g1[G_SDF] - footprint
         touched = float(0.0)
         lost = float(0.0)
         if gap < 0.0:

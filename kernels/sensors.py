@@ -5,17 +5,19 @@ All noise is Gaussian, drawn from Warp's counter-based generator seeded per call
 
 import warp as wp
 
+from .layout import Grids, cell_of
+
 
 @wp.kernel
 def imu_odometry(
-    substates: wp.array3d(dtype=float),
+    substates: wp.array3d[float],
     substeps: int,
     h: float,
-    wheel_radius: wp.array(dtype=float),
-    wheel_base: wp.array(dtype=float),
+    wheel_radius: wp.array[float],
+    wheel_base: wp.array[float],
     noise: wp.vec4,
     seed: int,
-    out: wp.array3d(dtype=float),
+    out: wp.array3d[float],
 ):
     """IMU and odometry at control step ``k`` of rollout ``b`` (``tid = (b, k)``), from the rollout kernel's
     ``substates[B, T*S+1, 10]``.
@@ -64,20 +66,16 @@ class Camera:
 @wp.kernel
 def render_rgbd(
     camera: Camera,
-    poses: wp.array(dtype=wp.vec3),
-    world: wp.array(dtype=int),
-    meshes: wp.array(dtype=wp.uint64),
-    face_color: wp.array(dtype=wp.vec3),
-    face_offset: wp.array(dtype=int),
-    grid_origin: wp.array(dtype=wp.vec2),
-    grid_res: wp.array(dtype=float),
-    grid_nx: wp.array(dtype=int),
-    grid_ny: wp.array(dtype=int),
-    grid_offset: wp.array(dtype=int),
-    ground_color: wp.array(dtype=wp.vec3),
+    poses: wp.array[wp.vec3],
+    world: wp.array[int],
+    meshes: wp.array[wp.uint64],
+    face_color: wp.array[wp.vec3],
+    face_offset: wp.array[int],
+    grids: Grids,
+    ground_color: wp.array[wp.vec3],
     seed: int,
     frame_offset: int,
-    out: wp.array4d(dtype=float),
+    out: wp.array4d[float],
 ):
     """Render pixel ``(v, u)`` of frame ``f`` (``tid = (f, v, u)``) from robot pose ``poses[f] = (x, y, psi)``.
 
@@ -108,16 +106,10 @@ def render_rgbd(
     if ray[2] < -1.0e-6:
         t = -origin[2] / ray[2]
         if t < best_t:
-            p = origin + ray * t
-            nx = grid_nx[w]
-            ny = grid_ny[w]
-            res = grid_res[w]
-            go = grid_origin[w]
-            ix = int(wp.floor((p[0] - go[0]) / res))
-            iy = int(wp.floor((p[1] - go[1]) / res))
-            if ix >= 0 and ix < nx and iy >= 0 and iy < ny:
+            cell = cell_of(grids, w, wp.vec2(origin[0] + ray[0] * t, origin[1] + ray[1] * t))
+            if cell >= 0:
                 best_t = t
-                color = ground_color[grid_offset[w] + iy * nx + ix]
+                color = ground_color[cell]
                 hit = 1
     query = wp.mesh_query_ray(meshes[w], origin, ray, best_t)
     if query.result:

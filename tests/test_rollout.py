@@ -298,7 +298,7 @@ def test_reference_mirrors_the_kernel_constants():
     from kernels import rollout as k
 
     from pcntf_warp._src.sim import reference
-    from pcntf_warp._src.sim.rollout import PARAM_DIM, STATE_DIM
+    from kernels.layout import PARAM_DIM, STATE_DIM
 
     assert reference.NEWTON_ITERATIONS == k.NEWTON_ITERATIONS
     assert reference.MIN_FRICTION_FORCE == pytest.approx(k.MIN_FRICTION_FORCE)

@@ -51,8 +51,8 @@ def pursuit_command(path: np.ndarray, arc: np.ndarray, pose, robot, speed: float
 
 def track_paths(worlds, world, params, paths, starts, robot, steps: int, speed: float, sim):
     """Drive every robot closed-loop along its path with :func:`pursuit_command`, one control step at a time;
-    returns the :class:`~.sim.rollout.Rollout` of all steps."""
-    from .sim.rollout import PARAM_FIELDS, Rollout, RolloutEngine, initial_state
+    returns the :class:`~.sim.result.Rollout` of all steps."""
+    from ..sim import PARAM_FIELDS, Rollout, RolloutEngine, initial_state
 
     n = len(paths)
     arcs = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]) for p in paths]
@@ -94,7 +94,7 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
     from .scenes.authoring import write_scene
     from .scenes.loader import load_scene
     from .scenes.suites import generate
-    from .sim.rollout import SimConfig, WorldStack, robot_params
+    from ..sim import SimConfig, WorldStack, robot_params
     from .sim.usd_export import write_rollouts_usd
 
     if config.steps < 1:

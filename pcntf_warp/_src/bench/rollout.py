@@ -21,7 +21,7 @@ def add_arguments(parser) -> None:
 def _workload(batch: int, steps: int, seed: int = 0):
     """A rooms scene, and ``batch`` random command sequences from free starts (NumPy float32)."""
     from ..scenes.suites import description_grid, generate
-    from ..sim.rollout import initial_state, robot_params
+    from ...sim import initial_state, robot_params
 
     desc = generate("rooms", 0, episodes=1)
     grid = description_grid(desc)
@@ -42,7 +42,7 @@ class _Implementations:
     def __init__(self, grid, params, commands, prev, state0, threads=None):
         import torch
 
-        from ..sim.rollout import RolloutEngine, SimConfig, WorldStack
+        from ...sim import RolloutEngine, SimConfig, WorldStack
 
         self.config = SimConfig()
         self.batch, self.steps = commands.shape[:2]
@@ -105,7 +105,7 @@ def run_benchmark(args) -> dict:
     repeats = args.repeats
     threads = default_threads()
     torch.set_num_threads(threads)
-    from ..sim.rollout import SimConfig
+    from ...sim import SimConfig
 
     sim = SimConfig()
     report: dict = {"threads": threads, "torch_threads": torch.get_num_threads(), "dtype": "float32",

@@ -192,7 +192,7 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
     The policy's randomness comes from each episode's seed, the sensor noise from seeds of the split, so no two
     splits share noise and an episode does not depend on which others share its batch.
     """
-    from ..sim.rollout import Rollout, RolloutEngine, SimConfig, WorldStack, initial_state
+    from ...sim import Rollout, RolloutEngine, SimConfig, WorldStack, initial_state
     from ..sim.sensors import CameraConfig, ImuConfig, SceneRenderer, imu_odometry
     from ..wm.batch import META_FIELDS
 
@@ -278,7 +278,7 @@ def _robot(plan: EpisodePlan, base, config: DatasetConfig):
 
 
 def _params(plan: EpisodePlan, base, config: DatasetConfig) -> np.ndarray:
-    from ..sim.rollout import robot_params
+    from ...sim import robot_params
 
     mu, crr = config.ground_modifiers[plan.surface_id]
     return robot_params(_robot(plan, base, config), friction_scale=mu, rolling_scale=crr)

@@ -70,7 +70,7 @@ def _write_dataset(root: Path, config: DatasetConfig, progress: bool) -> dict:
     from ..scenes.authoring import write_scene
     from ..scenes.loader import load_scene
     from ..scenes.suites import generate
-    from ..sim.rollout import SimConfig
+    from ..sim.config import SimConfig
 
     (root / "scenes").mkdir(parents=True, exist_ok=True)
     scenes = []

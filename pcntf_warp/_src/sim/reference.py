@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rollout import PARAM_FIELDS, STATE_DIM, SimConfig
+from kernels.layout import PARAM_FIELDS, STATE_DIM
+
+from .config import SimConfig
 
 _P = {name: i for i, name in enumerate(PARAM_FIELDS)}
 NEWTON_ITERATIONS = 6

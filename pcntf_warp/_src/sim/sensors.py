@@ -16,7 +16,10 @@ from ..errors import ArgumentError
 from ..runtime import init_warp, resolve_device, run_sharded
 from ..scenes.grid import UNKNOWN
 from ..scenes.loader import FOOTPRINT_BOX
-from .rollout import PARAM_FIELDS, Rollout
+from kernels.layout import PARAM_FIELDS
+
+from .result import Rollout
+from .worlds import pack_cells, pack_grids
 
 IMU_FIELDS = ("imu_ax", "imu_ay", "imu_yaw_rate", "odom_v", "odom_omega")
 UNKNOWN_COLOR = (0.05, 0.05, 0.05)
@@ -129,7 +132,7 @@ class SceneRenderer:
         wp = init_warp()
         self.device = resolve_device(device)
         scenes = list(scenes) if isinstance(scenes, (list, tuple)) else [scenes]
-        self.meshes, face_colors, face_offsets, colors = [], [], [], []
+        self.meshes, face_colors, face_offsets = [], [], []
         for scene in scenes:
             verts, faces, fcol = scene.cache.get("obstacle_mesh") or obstacle_mesh(scene.obstacles)
             scene.cache["obstacle_mesh"] = (verts, faces, fcol)
@@ -137,19 +140,13 @@ class SceneRenderer:
                                        indices=wp.array(faces.reshape(-1), dtype=int, device=self.device)))
             face_offsets.append(sum(len(c) for c in face_colors))
             face_colors.append(fcol)
-            colors.append(ground_colors(scene.grid).reshape(-1, 3))
         grids = [s.grid for s in scenes]
         d = self.device
         self.mesh_ids = wp.array(np.array([m.id for m in self.meshes], np.uint64), dtype=wp.uint64, device=d)
         self.face_color = wp.array(np.concatenate(face_colors), dtype=wp.vec3, device=d)
         self.face_offset = wp.array(np.array(face_offsets, np.int32), dtype=int, device=d)
-        self.grid_origin = wp.array(np.array([g.origin for g in grids], np.float32), dtype=wp.vec2, device=d)
-        self.grid_res = wp.array(np.array([g.resolution for g in grids], np.float32), dtype=float, device=d)
-        self.grid_nx = wp.array(np.array([g.shape[1] for g in grids], np.int32), dtype=int, device=d)
-        self.grid_ny = wp.array(np.array([g.shape[0] for g in grids], np.int32), dtype=int, device=d)
-        self.grid_offset = wp.array(np.cumsum([0] + [g.shape[0] * g.shape[1] for g in grids[:-1]]).astype(np.int32),
-                                    dtype=int, device=d)
-        self.ground_color = wp.array(np.concatenate(colors), dtype=wp.vec3, device=d)
+        self.grids = pack_grids(grids, d)
+        self.ground_color = pack_cells(grids, ground_colors, wp.vec3, d)
         self.n_worlds = len(scenes)
 
     def render(self, poses, world=0, camera: CameraConfig = CameraConfig(), seed: int = 0,
@@ -172,8 +169,7 @@ class SceneRenderer:
         def launch(first, count):
             wp.launch(k.render_rgbd, dim=(count, camera.height, camera.width), device=self.device, inputs=[
                 cam, poses_wp[first:first + count], world_wp[first:first + count], self.mesh_ids, self.face_color,
-                self.face_offset, self.grid_origin, self.grid_res, self.grid_nx, self.grid_ny, self.grid_offset,
-                self.ground_color, int(seed), first, out[first:first + count]])
+                self.face_offset, self.grids, self.ground_color, int(seed), first, out[first:first + count]])
 
         run_sharded(launch, n, self.device, threads)
         return out.numpy()

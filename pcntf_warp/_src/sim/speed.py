@@ -24,7 +24,7 @@ import numpy as np
 from ..errors import ArgumentError
 from ..scenes.grid import FREE
 from ..scenes.robot import GRAVITY, RobotSpec
-from .rollout import SimConfig
+from .config import SimConfig
 
 
 def effective_speed_grid(grid, robot: RobotSpec, floor: float | None = None, friction_scale: float = 1.0,
