@@ -7,14 +7,16 @@ Two implementations of the same results:
 
 - the *reference* kernels :func:`union_sdf` and :func:`paint_layers` loop every cell over every footprint
   (cost cells x footprints), kept as the ground truth of the tests and benchmarks;
-- the *binned* kernels work on square tiles of ``tile`` x ``tile`` cells, one thread per tile. Footprints are
-  registered in every tile their axis-aligned bounds overlap (a CSR list built by the caller), and a tile only
-  evaluates the footprints whose bounds come within an upper bound ``U`` of the tile's largest distance
-  (:func:`tile_centre_bounds` then :func:`propagate_bounds`), each exactly as the reference does, so the values are the
-  same floats wherever the nearest footprint is within ``U`` of the cell (everywhere, for the signed distance).
-  The cost grows with the cells plus the footprints near each tile, not cells x footprints.
+- the *binned* kernels run one thread per square tile of ``tile`` x ``tile`` cells. The caller registers each
+  footprint in every tile its axis-aligned bounds overlap (a CSR list); :func:`tile_centre_bounds` and
+  :func:`propagate_bounds` give each tile an upper bound [m] of the distance from its cells to the nearest
+  footprint, and :func:`union_sdf_binned` evaluates, exactly as the reference does, only the footprints whose
+  bounds come within that bound, so it returns the reference's floats at every cell; :func:`paint_layers_binned`
+  needs only the footprints registered in the tile itself. The cost grows with the cells plus the footprints near
+  each tile, not with cells x footprints. They take ``tile_offset`` so that a launch may cover a contiguous shard
+  of the tiles (one per CPU thread).
 
-Binned kernels take ``tile_offset`` so that a launch may cover a contiguous shard of the tiles (CPU threads).
+:func:`merge_rectangles` covers the cells of an occupancy map with rectangles (map cells to boxes).
 """
 
 import warp as wp

@@ -4,6 +4,8 @@ The map is a synthetic office floor (:func:`office_map`), a ROS ``map_server`` P
 cells: a building of rooms (walls 0.15 m thick on a jittered 5-8 m grid, one 0.9 m door per wall segment, some
 walls left out for open-plan areas), desks and shelves, a few round tables (staircased in the image, as in real
 maps), unknown space around the building and in a few closed rooms. It is a pure function of ``n`` and the seed.
+``--map arena`` instead tiles the real map ``shared/maps/lse_arena`` (80 x 60 cells) over ``n x n`` cells: about
+five times more boxes per area than the office, which is what Newton's per-shape import cost (about 1 ms) feels.
 
 Per size the benchmark times, each as the median of ``repeats`` runs in this process (Warp kernels compiled once
 beforehand):
@@ -38,13 +40,17 @@ FREE_PIXEL, OCCUPIED_PIXEL, UNKNOWN_PIXEL = 254, 0, 205
 
 def add_arguments(parser) -> None:
     """Options of ``pcntf bench scene``."""
-    parser.add_argument("--sizes", type=int, nargs="+", default=[500, 1000, 2000, 4000],
+    from ..cli.args import positive_int, seed
+
+    parser.add_argument("--sizes", type=positive_int, nargs="+", default=[500, 1000, 2000, 4000],
                         help="map sizes n (n x n cells at 0.05 m; default: 500 1000 2000 4000)")
-    parser.add_argument("--repeats", type=int, default=1, help="timed runs per size (median reported; default 1)")
+    parser.add_argument("--repeats", type=positive_int, default=1, help="timed runs per size (median reported; default 1)")
     parser.add_argument("--reference-max", type=int, default=1000,
                         help="largest n at which the quadratic reference rasteriser also runs (default 1000)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the office generator")
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    parser.add_argument("--seed", type=seed, default=0, help="seed of the office generator")
+    parser.add_argument("--map", choices=["office", "arena"], default="office",
+                        help="synthetic office (default) or the real lse_arena map tiled")
+    parser.add_argument("--threads", type=positive_int, default=None, help="CPU threads (default: all cores)")
 
 
 def office_map(n: int, seed: int = 0) -> np.ndarray:
@@ -109,14 +115,33 @@ def office_map(n: int, seed: int = 0) -> np.ndarray:
     return px
 
 
-def write_office_map(folder, n: int, seed: int = 0) -> Path:
-    """Write :func:`office_map` as ``office_<n>.pgm`` + ``office_<n>.yaml`` into ``folder``; return the YAML."""
+#: The real map that ``--map arena`` tiles.
+ARENA = Path(__file__).resolve().parents[3].parent / "shared" / "maps" / "lse_arena.pgm"
+
+
+def arena_map(n: int) -> np.ndarray:
+    """Pixels ``[n, n]`` of the real map ``lse_arena`` tiled (and cropped) over ``n x n`` cells."""
+    from PIL import Image
+
+    from ..errors import ArgumentError
+
+    if not ARENA.is_file():
+        raise ArgumentError(f"--map arena needs the real map {str(ARENA)!r}, which is not present")
+    with Image.open(ARENA) as img:
+        tile = np.asarray(img.convert("L"))
+    reps = (-(-n // tile.shape[0]), -(-n // tile.shape[1]))
+    return np.ascontiguousarray(np.tile(tile, reps)[:n, :n])
+
+
+def write_office_map(folder, n: int, seed: int = 0, kind: str = "office") -> Path:
+    """Write :func:`office_map` (or, with ``kind="arena"``, :func:`arena_map`) as ``<kind>_<n>.pgm`` +
+    ``<kind>_<n>.yaml`` into ``folder``; return the YAML."""
     from PIL import Image
 
     folder = Path(folder)
-    Image.fromarray(office_map(n, seed)).save(folder / f"office_{n}.pgm")
-    yaml = folder / f"office_{n}.yaml"
-    yaml.write_text(f"image: office_{n}.pgm\nresolution: {RESOLUTION}\norigin: [0.0, 0.0, 0.0]\nnegate: 0\n"
+    Image.fromarray(office_map(n, seed) if kind == "office" else arena_map(n)).save(folder / f"{kind}_{n}.pgm")
+    yaml = folder / f"{kind}_{n}.yaml"
+    yaml.write_text(f"image: {kind}_{n}.pgm\nresolution: {RESOLUTION}\norigin: [0.0, 0.0, 0.0]\nnegate: 0\n"
                     "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
     return yaml
 
@@ -162,16 +187,17 @@ def run_benchmark(args) -> dict:
         os.environ["PCNTF_THREADS"] = str(args.threads)
     threads = default_threads()
     init_warp()
+    described = "synthetic office (office_map)" if args.map == "office" else "lse_arena tiled (arena_map)"
     report: dict = {"machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-                    "threads": threads, "resolution_m": RESOLUTION, "map": "synthetic office (office_map)",
+                    "threads": threads, "resolution_m": RESOLUTION, "map": described,
                     "repeats": args.repeats, "sizes": {}}
     with tempfile.TemporaryDirectory(prefix="pcntf-bench-scene-") as tmp:
         tmp = Path(tmp)
         warm = write_office_map(tmp, 300, args.seed)  # compiles every kernel once, outside the timings
         _import(warm, tmp / "warm.usda")
         for n in args.sizes:
-            yaml = write_office_map(tmp, n, args.seed)
-            usda = tmp / f"office_{n}.usda"
+            yaml = write_office_map(tmp, n, args.seed, args.map)
+            usda = tmp / f"{args.map}_{n}.usda"
             import_s, desc = _median(lambda: _import(yaml, usda), args.repeats)
             load_s, scene = _median(lambda: load_scene(usda), args.repeats)
             row: dict = {"cells": n * n, "size_m": n * RESOLUTION, "obstacle_boxes": len(desc.obstacles),

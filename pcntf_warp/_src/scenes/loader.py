@@ -165,7 +165,7 @@ MAX_GRID_CELLS = 64 * 1024 * 1024
 #: Side of the square raster tiles [cells] of the binned kernels (see ``kernels.raster``).
 RASTER_TILE = 8
 #: Refuse footprint sets whose bounds register in more tile bins than this (heavily overlapping huge shapes).
-MAX_BIN_ENTRIES = 1 << 27
+MAX_BIN_ENTRIES = 1 << 25
 
 
 def grid_shape(lo, hi, resolution: float, what: str = "the scene", path=None) -> tuple[np.ndarray, int, int]:
@@ -331,7 +331,8 @@ class Raster:
         """Painter's algorithm over the terrain patches: ``(material label, friction, rolling resistance)``."""
         wp, K, dev = self.wp, self.K, self.device
         label, mu, crr = (wp.empty((self.ny, self.nx), dtype=t, device=dev) for t in (int, float, float))
-        coeffs = [wp.array(terrain.material, dtype=int, device=dev), wp.array(terrain.friction, dtype=float, device=dev),
+        coeffs = [wp.array(terrain.material, dtype=int, device=dev),
+                  wp.array(terrain.friction, dtype=float, device=dev),
                   wp.array(terrain.rolling_resistance, dtype=float, device=dev)]
         if self.reference:
             wp.launch(K.paint_layers, dim=(self.ny, self.nx), device=dev,
