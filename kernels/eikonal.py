@@ -50,6 +50,33 @@ DIR_OPPOSITE = wp.constant(vec8i(1, 0, 3, 2, 7, 6, 5, 4))
 INV_SQRT2 = wp.constant(0.70710678118654752)
 
 
+@wp.struct
+class CornerFans:
+    """Convex obstacle corners and the cells that may take the straight path from them (built on the host by
+    ``pcntf_warp._src.eikonal.corners``; indices are padded flat cells)."""
+
+    fan: wp.array[wp.int32]  # per cell: (first entry << 4) | entry count, or -1 outside every fan
+    fan_corner: wp.array[wp.int32]  # per entry: its corner
+    fan_dist: wp.array[wp.float32]  # per entry: distance from the corner [cells]
+    corners: wp.array2d[wp.int32]  # per corner: its two side cells and its diagonal cell
+    corner_wake: wp.array[wp.uint8]  # per cell: bit d set where the tile in direction d reads it through a fan
+
+
+@wp.struct
+class TileSweep:
+    """The tiling and the stopping rule of :func:`sweep_tiles`."""
+
+    nx: int  # grid cells along x
+    ny: int
+    stride: int  # padded row length
+    tile: int  # tile side [cells]
+    tiles_x: int
+    tiles_y: int
+    order: int  # upwind order, 1 or 2
+    tol: float  # a change below tol * cost does not count [-]
+    max_sweeps: int  # sweeps per visit before the tile re-queues itself
+
+
 @wp.func
 def upwind_axis(T: wp.array[wp.float32], k: int, step: int, order: int):
     """Upwind data of cell ``k`` along the axis whose neighbours are ``k -/+ step``.
@@ -149,8 +176,7 @@ def corner_time(T: wp.array[wp.float32], cost: wp.array[wp.float32],
 
 @wp.func
 def local_update(T: wp.array[wp.float32], cost: wp.array[wp.float32], k: int, stride: int, c: float,
-                 order: int, fan: wp.array[wp.int32], fan_corner: wp.array[wp.int32],
-                 fan_dist: wp.array[wp.float32], corners: wp.array2d[wp.int32]):
+                 order: int, fans: CornerFans):
     """New value of cell ``k`` (crossing time ``c`` [s]) from its current neighbours.
 
     The Godunov update, or, for a cell in the fan of a convex obstacle corner, the straight path from the
@@ -162,12 +188,12 @@ def local_update(T: wp.array[wp.float32], cost: wp.array[wp.float32], k: int, st
     ay, by, ky1, ky2, sy = upwind_axis(T, k, stride, order)
     t, use_x, use_y = solve_local(ax, bx, ay, by, c)
     best = int(-1)
-    f = fan[k]
+    f = fans.fan[k]
     if f >= 0:
         start = f >> 4
         for e in range(start, start + (f & 15)):
-            tc, k_side, k_diag, use_side, use_diag, c_rot = corner_time(T, cost, corners, fan_corner[e])
-            via = tc + fan_dist[e] * c
+            tc, k_side, k_diag, use_side, use_diag, c_rot = corner_time(T, cost, fans.corners, fans.fan_corner[e])
+            via = tc + fans.fan_dist[e] * c
             if via < t:
                 t = via
                 best = e
@@ -210,58 +236,10 @@ def wake_neighbour(wake: wp.array2d[wp.float32], tx: int, ty: int, tiles_x: int,
         wake[slot, nb] = wp.min(wake[slot, nb], t)
 
 
-@wp.kernel
-def sweep_tiles(
-    T: wp.array[wp.float32],
-    cost: wp.array[wp.float32],
-    fan: wp.array[wp.int32],
-    fan_corner: wp.array[wp.int32],
-    fan_dist: wp.array[wp.float32],
-    corners: wp.array2d[wp.int32],
-    corner_wake: wp.array[wp.uint8],
-    tiles: wp.array[wp.int32],
-    offset: int,
-    wake: wp.array2d[wp.float32],
-    sweeps: wp.array[wp.int32],
-    nx: int,
-    ny: int,
-    stride: int,
-    tile: int,
-    tiles_x: int,
-    tiles_y: int,
-    order: int,
-    tol: float,
-    max_sweeps: int,
-):
-    """Gauss-Seidel fast sweeping inside each listed tile, one tile per thread.
-
-    Tile ``tiles[offset + tid]`` covers ``tile x tile`` cells. The thread sweeps it in alternating orders
-    until one whole sweep changes no cell by more than ``tol * cost`` (the tile is then at the fixed point of
-    the scheme given its neighbours), or ``max_sweeps`` sweeps were made (the tile wakes itself again).
-
-    ``wake[:, tile]`` (``WAKE_SLOTS`` per tile, ``inf`` = no reason) says why and from when a tile is pending:
-    slot 0 is set by the tile itself, slot ``1 + d`` by its neighbour in direction ``d``, each holding the
-    earliest new value [s] that the writer produced for it. A tile wakes a neighbour when it lowered a cell
-    that the neighbour reads below the value of the neighbour's cell across the shared side (so the new value
-    can be upwind there), or a corner cell (``corner_wake`` holds, per cell, the directions of the tiles whose
-    cells read it through a corner fan). The scheduler uses the times to process tiles roughly in the order
-    the front reaches them. The first sweep of a visit goes in the direction the information came from.
-
-    Callers must list tiles of one colour of a 2 x 2 colouring per launch: such tiles are two tiles apart and
-    share no stencil (tiles are larger than the corner fans), and every wake slot has a single writer, so
-    concurrent launches are race-free and the result does not depend on the thread count. ``sweeps[tile]``
-    counts the sweeps made (for the solver's statistics).
-    """
-    tid = wp.tid()
-    t_id = tiles[offset + tid]
-    ty = t_id // tiles_x
-    tx = t_id - ty * tiles_x
-    x0 = tx * tile
-    y0 = ty * tile
-    wx = wp.min(x0 + tile, nx) - x0
-    wy = wp.min(y0 + tile, ny) - y0
-    band = order  # how far from a side a cell is still read by the neighbouring tile's stencil
-
+@wp.func
+def visit_directions(wake: wp.array2d[wp.float32], t_id: int):
+    """Where the new information of a tile visit comes from, read from (and clearing) the tile's wake slots:
+    ``(flip_x0, flip_y0, x_first)`` for :func:`sweep_flips`."""
     from_xmin = int(0)
     from_xmax = int(0)
     from_ymin = int(0)
@@ -288,54 +266,112 @@ def sweep_tiles(
     x_first = int(0)
     if (from_xmin + from_xmax) > 0 and (from_ymin + from_ymax) == 0:
         x_first = 1
+    return flip_x0, flip_y0, x_first
 
+
+@wp.func
+def wake_readers(T: wp.array[wp.float32], fans: CornerFans, wake: wp.array2d[wp.float32], sw: TileSweep,
+                 k: int, i: int, j: int, wx: int, wy: int, tx: int, ty: int, t: float):
+    """After cell ``k`` (tile-local ``(i, j)`` in a ``wx x wy`` tile ``(tx, ty)``) was lowered to ``t`` [s], wake
+    the neighbouring tiles that read it: across a side only if ``t`` can be upwind for the cell across it, and
+    every tile that reads it through a corner fan."""
+    band = sw.order  # how far from a side a cell is still read by the neighbouring tile's stencil
+    if i < band:
+        if t < T[k - i - 1]:
+            wake_neighbour(wake, tx, ty, sw.tiles_x, sw.tiles_y, 0, t)
+    if i >= wx - band:
+        if t < T[k + wx - i]:
+            wake_neighbour(wake, tx, ty, sw.tiles_x, sw.tiles_y, 1, t)
+    if j < band:
+        if t < T[k - (j + 1) * sw.stride]:
+            wake_neighbour(wake, tx, ty, sw.tiles_x, sw.tiles_y, 2, t)
+    if j >= wy - band:
+        if t < T[k + (wy - j) * sw.stride]:
+            wake_neighbour(wake, tx, ty, sw.tiles_x, sw.tiles_y, 3, t)
+    cw = int(fans.corner_wake[k])
+    if cw != 0:
+        for d in range(8):
+            if (cw >> d) & 1 != 0:
+                wake_neighbour(wake, tx, ty, sw.tiles_x, sw.tiles_y, d, t)
+
+
+@wp.func
+def sweep_tile_once(T: wp.array[wp.float32], cost: wp.array[wp.float32], fans: CornerFans,
+                    wake: wp.array2d[wp.float32], sw: TileSweep, tx: int, ty: int, flip_x: int, flip_y: int):
+    """One Gauss-Seidel sweep of tile ``(tx, ty)`` in direction ``(flip_x, flip_y)``; returns whether a cell
+    changed by more than ``tol * cost`` and the earliest such new value [s]."""
+    x0 = tx * sw.tile
+    y0 = ty * sw.tile
+    wx = wp.min(x0 + sw.tile, sw.nx) - x0
+    wy = wp.min(y0 + sw.tile, sw.ny) - y0
+    changed = int(0)
+    t_last = float(wp.inf)
+    # Anti-diagonal order: the cells of one diagonal do not depend on each other, so the CPU can overlap their
+    # updates; the result is identical to a row-by-row sweep in the same direction.
+    for dd in range(wx + wy - 1):
+        for ii in range(wp.max(0, dd - wy + 1), wp.min(dd, wx - 1) + 1):
+            i = ii
+            if flip_x == 1:
+                i = wx - 1 - ii
+            j = dd - ii
+            if flip_y == 1:
+                j = wy - 1 - j
+            k = (y0 + j + PAD) * sw.stride + x0 + PAD + i
+            c = cost[k]
+            if c > 0.0 and c < wp.inf:
+                t, e = local_update(T, cost, k, sw.stride, c, sw.order, fans)
+                old = T[k]
+                if t != old:
+                    T[k] = t
+                    if wp.abs(old - t) > sw.tol * c:
+                        changed = 1
+                        t_last = wp.min(t_last, t)
+                        wake_readers(T, fans, wake, sw, k, i, j, wx, wy, tx, ty, t)
+    return changed, t_last
+
+
+@wp.kernel
+def sweep_tiles(
+    T: wp.array[wp.float32],
+    cost: wp.array[wp.float32],
+    fans: CornerFans,
+    tiles: wp.array[wp.int32],
+    offset: int,
+    wake: wp.array2d[wp.float32],
+    sweeps: wp.array[wp.int32],
+    sw: TileSweep,
+):
+    """Gauss-Seidel fast sweeping inside each listed tile, one tile per thread.
+
+    Tile ``tiles[offset + tid]`` covers ``tile x tile`` cells. The thread sweeps it in alternating orders
+    until one whole sweep changes no cell by more than ``tol * cost`` (the tile is then at the fixed point of
+    the scheme given its neighbours), or ``max_sweeps`` sweeps were made (the tile wakes itself again).
+
+    ``wake[:, tile]`` (``WAKE_SLOTS`` per tile, ``inf`` = no reason) says why and from when a tile is pending:
+    slot 0 is set by the tile itself, slot ``1 + d`` by its neighbour in direction ``d``, each holding the
+    earliest new value [s] that the writer produced for it. A tile wakes a neighbour when it lowered a cell
+    that the neighbour reads below the value of the neighbour's cell across the shared side (so the new value
+    can be upwind there), or a corner cell (``corner_wake`` holds, per cell, the directions of the tiles whose
+    cells read it through a corner fan). The scheduler uses the times to process tiles roughly in the order
+    the front reaches them. The first sweep of a visit goes in the direction the information came from.
+
+    Callers must list tiles of one colour of a 2 x 2 colouring per launch: such tiles are two tiles apart and
+    share no stencil (tiles are larger than the corner fans), and every wake slot has a single writer, so
+    concurrent launches are race-free and the result does not depend on the thread count. ``sweeps[tile]``
+    counts the sweeps made (for the solver's statistics).
+    """
+    tid = wp.tid()
+    t_id = tiles[offset + tid]
+    ty = t_id // sw.tiles_x
+    tx = t_id - ty * sw.tiles_x
+    flip_x0, flip_y0, x_first = visit_directions(wake, t_id)
     converged = int(0)
     t_last = float(wp.inf)  # earliest value changed in the last sweep
-    inf = float(wp.inf)
     done = int(0)
-    for s in range(max_sweeps):
+    for s in range(sw.max_sweeps):
         flip_x, flip_y = sweep_flips(s, flip_x0, flip_y0, x_first)
-        changed = int(0)
-        t_last = inf
         done += 1
-        # Anti-diagonal order: the cells of one diagonal do not depend on each other, so the CPU can overlap
-        # their updates; the result is identical to a row-by-row sweep in the same direction.
-        for dd in range(wx + wy - 1):
-            for ii in range(wp.max(0, dd - wy + 1), wp.min(dd, wx - 1) + 1):
-                i = ii
-                if flip_x == 1:
-                    i = wx - 1 - ii
-                j = dd - ii
-                if flip_y == 1:
-                    j = wy - 1 - j
-                k = (y0 + j + PAD) * stride + x0 + PAD + i
-                c = cost[k]
-                if c > 0.0 and c < wp.inf:
-                    t, e = local_update(T, cost, k, stride, c, order, fan, fan_corner, fan_dist, corners)
-                    old = T[k]
-                    if t != old:
-                        T[k] = t
-                        if wp.abs(old - t) > tol * c:
-                            changed = 1
-                            t_last = wp.min(t_last, t)
-                            # Wake a neighbour only if this value can be upwind for the cell across the side.
-                            if i < band:
-                                if t < T[k - i - 1]:
-                                    wake_neighbour(wake, tx, ty, tiles_x, tiles_y, 0, t)
-                            if i >= wx - band:
-                                if t < T[k + wx - i]:
-                                    wake_neighbour(wake, tx, ty, tiles_x, tiles_y, 1, t)
-                            if j < band:
-                                if t < T[k - (j + 1) * stride]:
-                                    wake_neighbour(wake, tx, ty, tiles_x, tiles_y, 2, t)
-                            if j >= wy - band:
-                                if t < T[k + (wy - j) * stride]:
-                                    wake_neighbour(wake, tx, ty, tiles_x, tiles_y, 3, t)
-                            cw = int(corner_wake[k])
-                            if cw != 0:
-                                for d in range(8):
-                                    if (cw >> d) & 1 != 0:
-                                        wake_neighbour(wake, tx, ty, tiles_x, tiles_y, d, t)
+        changed, t_last = sweep_tile_once(T, cost, fans, wake, sw, tx, ty, flip_x, flip_y)
         if changed == 0:
             converged = 1
             break
@@ -348,10 +384,7 @@ def sweep_tiles(
 def adjoint_sweep(
     T: wp.array[wp.float32],
     cost: wp.array[wp.float32],
-    fan: wp.array[wp.int32],
-    fan_corner: wp.array[wp.int32],
-    fan_dist: wp.array[wp.float32],
-    corners: wp.array2d[wp.int32],
+    fans: CornerFans,
     order_desc: wp.array[wp.int32],
     stride: int,
     h: float,
@@ -376,11 +409,11 @@ def adjoint_sweep(
         if c > 0.0 and c < wp.inf and lk != 0.0:
             tk = T[k]
             s = h / c
-            t, e = local_update(T, cost, k, stride, c, order, fan, fan_corner, fan_dist, corners)
+            t, e = local_update(T, cost, k, stride, c, order, fans)
             if e >= 0:
                 # T_k = T_corner + d c_k: the corner time is a rotated first-order Godunov update.
-                tc, k_side, k_diag, use_side, use_diag, c_rot = corner_time(T, cost, corners, fan_corner[e])
-                d = fan_dist[e]
+                tc, k_side, k_diag, use_side, use_diag, c_rot = corner_time(T, cost, fans.corners, fans.fan_corner[e])
+                d = fans.fan_dist[e]
                 grad_speed[k] = grad_speed[k] + lk * wp.float64(-d * c / s)  # d c_k / d S_k = -c_k / S_k
                 g_side = float(0.0)
                 g_diag = float(0.0)

@@ -54,7 +54,7 @@ def speed_gradient(solution: EikonalSolution, dj_dt) -> np.ndarray:
     grad_dev = wp.zeros(lam.shape[0], dtype=wp.float64, device=device)
     order_dev = wp.array(order_desc, dtype=wp.int32, device=device)
     wp.launch(K.adjoint_sweep, dim=1,
-              inputs=[solution.t_dev, solution.cost_dev, *solution.fans_dev.update_args(), order_dev, layout.stride,
+              inputs=[solution.t_dev, solution.cost_dev, solution.fans_dev, order_dev, layout.stride,
                       float(solution.grid.resolution), int(solution.config.order), lam_dev, grad_dev],
               device=device)
     lam = lam_dev.numpy()

@@ -123,23 +123,6 @@ class GridLayout:
         return (np.asarray(iy) + PAD) * self.stride + np.asarray(ix) + PAD
 
 
-@dataclass(frozen=True)
-class _FanArrays:
-    """:class:`~.corners.CornerFans` on the device (see :func:`kernels.eikonal.local_update`)."""
-
-    fan: object
-    fan_corner: object
-    fan_dist: object
-    corners: object
-    corner_wake: object
-
-    def sweep_args(self) -> list:
-        return [self.fan, self.fan_corner, self.fan_dist, self.corners, self.corner_wake]
-
-    def update_args(self) -> list:
-        return [self.fan, self.fan_corner, self.fan_dist, self.corners]
-
-
 @dataclass
 class SolveStats:
     """What a solve cost: wall time [ms], scheduling rounds, tile visits, cell updates (sweeps times tile cells,
@@ -171,7 +154,7 @@ class EikonalSolution:
     layout: GridLayout
     t_dev: object
     cost_dev: object
-    fans_dev: _FanArrays
+    fans_dev: object  # kernels.eikonal.CornerFans on the device
     exact: ExactStart
     stats: SolveStats = field(default_factory=SolveStats)
 
@@ -324,10 +307,11 @@ class _TileScheduler:
         self.wake = wp.full((9, n_tiles), np.inf, dtype=wp.float32, device=device)
         self.tile_list = wp.zeros(n_tiles, dtype=wp.int32, device=device)
         self.sweeps = wp.zeros(n_tiles, dtype=wp.int32, device=device)
-        self.args = [
-            *fields, self.tile_list, 0, self.wake, self.sweeps, layout.nx, layout.ny, layout.stride, layout.tile,
-            layout.tiles_x, layout.tiles_y, int(config.order), float(config.tol), int(config.max_sweeps),
-        ]
+        sweep = K.TileSweep()
+        sweep.nx, sweep.ny, sweep.stride, sweep.tile = layout.nx, layout.ny, layout.stride, layout.tile
+        sweep.tiles_x, sweep.tiles_y = layout.tiles_x, layout.tiles_y
+        sweep.order, sweep.tol, sweep.max_sweeps = int(config.order), float(config.tol), int(config.max_sweeps)
+        self.args = [*fields, self.tile_list, 0, self.wake, self.sweeps, sweep]
         self.on_cpu = device == "cpu"
         self._local = threading.local()
 
@@ -430,18 +414,17 @@ def solve_eikonal(
     copy = device != "cpu"
     t_dev = wp.array(t_pad.ravel(), dtype=wp.float32, device=device, copy=copy)
     cost_dev = wp.array(cost_pad.ravel(), dtype=wp.float32, device=device, copy=copy)
-    fans_dev = _FanArrays(
-        fan=wp.array(fans.fan, dtype=wp.int32, device=device, copy=copy),
-        fan_corner=wp.array(fans.fan_corner, dtype=wp.int32, device=device, copy=copy),
-        fan_dist=wp.array(fans.fan_dist, dtype=wp.float32, device=device, copy=copy),
-        corners=wp.array(fans.corners, dtype=wp.int32, device=device, copy=copy),
-        corner_wake=wp.array(fans.corner_wake, dtype=wp.uint8, device=device, copy=copy),
-    )
+    fans_dev = K.CornerFans()  # the host's CornerFans on the device
+    fans_dev.fan = wp.array(fans.fan, dtype=wp.int32, device=device, copy=copy)
+    fans_dev.fan_corner = wp.array(fans.fan_corner, dtype=wp.int32, device=device, copy=copy)
+    fans_dev.fan_dist = wp.array(fans.fan_dist, dtype=wp.float32, device=device, copy=copy)
+    fans_dev.corners = wp.array(fans.corners, dtype=wp.int32, device=device, copy=copy)
+    fans_dev.corner_wake = wp.array(fans.corner_wake, dtype=wp.uint8, device=device, copy=copy)
 
     threads = 1 if device != "cpu" else int(config.threads or default_threads())
     # The scheduling window: the time to cross config.window tiles at the highest speed.
     window = float(config.window * layout.tile * h / speed[passable].max())
-    scheduler = _TileScheduler(K, layout, [t_dev, cost_dev, *fans_dev.sweep_args()], config, device, threads,
+    scheduler = _TileScheduler(K, layout, [t_dev, cost_dev, fans_dev], config, device, threads,
                                window)
     # The tiles holding the frozen cells, and their eight neighbours, which may read them.
     fy, fx = np.divmod(exact.cells, layout.stride)
