@@ -92,3 +92,20 @@ def test_not_a_dataset(tmp_path):
         load_split(tmp_path, "train")
     with pytest.raises(ArgumentError, match="unknown split"):
         load_episodes(tmp_path, "test")
+
+
+def test_regeneration_needs_force_and_swaps_the_folder_whole(tmp_path):
+    tiny = DatasetConfig(steps=6, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=2,
+                         episodes_val=1, episodes_heldout_regime=1, episodes_heldout_scene=1)
+    root = tmp_path / "ds"
+    generate_dataset(root, tiny, progress=False)
+    (root / "stray.txt").write_text("from an older run")
+    with pytest.raises(ArgumentError, match="--force"):
+        generate_dataset(root, tiny, progress=False)
+    assert load_manifest(root)["config"]["seed"] == 0 and (root / "stray.txt").exists()
+    generate_dataset(root, DatasetConfig(**{**tiny.__dict__, "seed": 3}), progress=False, force=True)
+    assert load_manifest(root)["config"]["seed"] == 3
+    assert not (root / "stray.txt").exists()  # replaced whole, not mixed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no temporaries beside it
+    with pytest.raises(ArgumentError, match="seed"):
+        DatasetConfig(seed=-1)
