@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 from ..errors import ArgumentError
 from . import schema
@@ -190,11 +191,17 @@ def write_scene(desc: SceneDescription, path) -> None:
             raise ArgumentError(f"USD could not export the scene to {str(path)!r}")
 
 
+@lru_cache(maxsize=1)
+def _pxr():
+    from pxr import Gf, Sdf, Vt
+
+    return Gf, Sdf, Vt
+
+
 def _shape_spec(layer, path: str, shape: Box | Disc, z0: float, z1: float, color, schemas: list[str]):
     """Author (as an Sdf prim spec) a Cube (box) or Cylinder (disc) spanning ``z0..z1`` [m] over the footprint,
     with the same attributes and values that ``UsdGeom`` and ``XformCommonAPI`` would write."""
-    from pxr import Gf, Sdf, Vt
-
+    Gf, Sdf, Vt = _pxr()
     spec = Sdf.CreatePrimInLayer(layer, path)
     spec.specifier = Sdf.SpecifierDef
     if schemas:
