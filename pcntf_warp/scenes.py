@@ -9,10 +9,10 @@ from ._src.scenes.loader import Footprints, Scene, load_scene, rasterize
 from ._src.scenes.materials import MATERIALS, material
 from ._src.scenes.robot import RobotSpec
 from ._src.scenes.rosmap import OccupancyMap, map_to_description, read_rosmap
-from ._src.scenes.suites import SUITES, generate
+from ._src.scenes.suites import SUITES, description_grid, generate
 
 __all__ = [
     "FREE", "MATERIALS", "OBSTACLE", "SUITES", "UNKNOWN", "Box", "Disc", "Episode", "Footprints", "Material", "Obstacle",
-    "OccupancyMap", "RobotSpec", "Scene", "SceneDescription", "SceneGrid", "TerrainPatch", "build_stage", "generate",
+    "OccupancyMap", "RobotSpec", "Scene", "SceneDescription", "SceneGrid", "TerrainPatch", "build_stage", "description_grid", "generate",
     "load_scene", "map_to_description", "material", "rasterize", "read_rosmap", "write_scene",
 ]

@@ -23,6 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
         "neural time fields for robot navigation.",
         epilog="--debug (anywhere on the line) prints the traceback of an unexpected error.",
     )
+    from ... import __version__
+
+    parser.add_argument("--version", action="version", version=f"pcntf {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(f"{__name__}.{name}").register(sub)

@@ -1,0 +1,1 @@
+"""Short runnable examples of the public API (run each with ``.venv/bin/python -m examples.NAME``)."""
