@@ -35,15 +35,15 @@ from ._src.wm.synthetic import synthetic_windows
 from ._src.wm.train import TrainResult, train_from_root, train_world_model
 
 __all__ = [
+    "ELWM",
+    "META_FIELDS",
+    "PROPRIO_FIELDS",
     "CheckpointError",
     "DatasetError",
-    "ELWM",
     "ELWMConfig",
     "GenericWM",
     "LatentState",
-    "META_FIELDS",
     "Motion",
-    "PROPRIO_FIELDS",
     "Rollout",
     "StepTerms",
     "TrainConfig",

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from badinput import Case, _fingerprint, run_case
+
 from pcntf_warp._src.data import DatasetConfig, generate_dataset
 from pcntf_warp.cli import main
 
@@ -245,7 +245,7 @@ CASES = [
 
 
 def _in_ws(case: Case, ws: Path) -> Case:
-    sub = lambda texts: tuple(t.replace("{ws}", str(ws)) for t in texts)  # noqa: E731
+    sub = lambda texts: tuple(t.replace("{ws}", str(ws)) for t in texts)
     return replace(case, argv=sub(case.argv), names=sub(case.names), untouched=sub(case.untouched))
 
 
@@ -282,7 +282,7 @@ def _siblings(path: Path) -> list[Path]:
 
 
 def test_interrupted_regeneration_keeps_the_old_dataset(ws, tmp_path, capsys, monkeypatch):
-    import pcntf_warp._src.data.store as store
+    from pcntf_warp._src.data import store
 
     data = tmp_path / "data"
     shutil.copytree(ws / "q", data)
@@ -304,7 +304,7 @@ def test_interrupted_regeneration_keeps_the_old_dataset(ws, tmp_path, capsys, mo
 
 
 def test_interrupted_training_keeps_the_old_folder(ws, tmp_path, capsys, monkeypatch):
-    import pcntf_warp._src.wm.train as train
+    from pcntf_warp._src.wm import train
 
     run = tmp_path / "run"
     shutil.copytree(ws / "gen", run)
@@ -352,14 +352,14 @@ def test_force_replaces_a_training_folder_whole_and_cleans_stale_temporaries(ws,
 
 def test_a_folder_set_aside_by_a_killed_swap_is_restored(tmp_path):
     from pcntf_warp._src.data.outputs import atomic_folder
+    from pcntf_warp._src.errors import ArgumentError
 
     dest = tmp_path / "ds"
     aside = tmp_path / ".ds.x1.old"
     aside.mkdir()
     (aside / "manifest.json").write_text("{}")
-    with pytest.raises(Exception, match="--force"):
-        with atomic_folder(dest, False, "dataset folder", ("manifest.json",)):
-            pass
+    with pytest.raises(ArgumentError, match="--force"), atomic_folder(dest, False, "dataset folder", ("manifest.json",)):
+        pass
     assert (dest / "manifest.json").read_text() == "{}" and _siblings(dest) == []
 
 

@@ -58,7 +58,8 @@ class DatasetConfig:
                              episodes_val=12, episodes_heldout_regime=16, episodes_heldout_scene=16)
 
     def __post_init__(self):
-        if not (isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool) and 0 <= self.seed < 2**32):
+        seed_ok = isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool)
+        if not (seed_ok and 0 <= self.seed < 2**32):
             raise ArgumentError(f"DatasetConfig.seed must be an integer in [0, 2**32), got {self.seed!r}")
         if self.steps < 4:
             raise ArgumentError(f"DatasetConfig.steps must be >= 4, got {self.steps}")

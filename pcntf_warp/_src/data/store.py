@@ -171,7 +171,7 @@ def load_episodes(root, split: str) -> dict:
     out = {}
     try:
         data = np.load(path, allow_pickle=False)
-    except Exception as exc:  # zipfile.BadZipFile, ValueError, EOFError, OSError ...
+    except Exception as exc:  # noqa: BLE001 - zipfile.BadZipFile, ValueError, EOFError, OSError ...
         raise DatasetError(f"{where} cannot be read as .npz ({_why(exc)}); regenerate the dataset") from None
     with data:
         if not hasattr(data, "files"):
@@ -181,7 +181,7 @@ def load_episodes(root, split: str) -> dict:
                 raise DatasetError(f"{where} has no array {name!r}; regenerate the dataset")
             try:
                 a = data[name]
-            except Exception as exc:  # a bad CRC-32, a truncated member, a corrupted .npy header
+            except Exception as exc:  # noqa: BLE001 - a bad CRC-32, a truncated member, a corrupted .npy header
                 raise DatasetError(f"{where}: array {name!r} cannot be read ({_why(exc)}); regenerate the dataset"
                                    ) from None
             if a.dtype != dtype or a.shape != shape:

@@ -89,7 +89,7 @@ def read_checkpoint(path) -> dict:
         with warnings.catch_warnings():  # torch warns about foreign pickle protocols before failing on them
             warnings.simplefilter("ignore")
             data = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated, zeroed, random bytes, a foreign pickle ...
+    except Exception as exc:  # noqa: BLE001 - truncated, zeroed, random bytes, a foreign pickle ...
         raise CheckpointError(f"{where} is not a readable torch checkpoint (truncated or corrupted?): "
                               f"{_why(exc, sentence=True)}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("model") not in KINDS:
@@ -104,7 +104,7 @@ def read_checkpoint(path) -> dict:
     if "sha256" in data:
         try:
             digest = content_hash(data)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever a corrupted tensor raises
             raise CheckpointError(f"{where}: content cannot be hashed ({_why(exc)}); the file is corrupted") from None
         if digest != data["sha256"]:
             raise CheckpointError(f"{where}: content does not match its stored SHA-256 (the file is corrupted, e.g. "
@@ -135,7 +135,7 @@ def _build(data: dict, where: str):
         return build_model(data["model"], cfg)
     except PcntfError as exc:
         raise CheckpointError(f"{where}: its model configuration is invalid ({exc})") from None
-    except Exception as exc:  # a wrongly typed field
+    except Exception as exc:  # noqa: BLE001 - a wrongly typed field
         raise CheckpointError(f"{where}: its model configuration does not build a model ({_why(exc)})") from None
 
 

@@ -183,10 +183,11 @@ def evaluate_from_dirs(elwm_dir, generic_dir, root, loader=None, splits=SPLITS, 
     ``root`` (``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_windows``).
 
     Raises :class:`~pcntf_warp._src.errors.CheckpointError` (naming the argument by ``labels``) when a checkpoint
-    is corrupted or of the wrong kind (the two swapped), when both name the same checkpoint, and when a model does not fit the dataset's windows. Each model's metrics carry ``truncated_by_time_limit``
+    is corrupted or of the wrong kind (the two swapped), when both name the same checkpoint, and when a model does
+    not fit the dataset's windows. Each model's metrics carry ``truncated_by_time_limit``
     (from its checkpoint: ``--max-minutes`` ended its training early) and ``trained_steps``.
     """
-    from .checkpoint import check_compatible, read_checkpoint, resolve_checkpoint, load_checkpoint
+    from .checkpoint import check_compatible, load_checkpoint, read_checkpoint, resolve_checkpoint
     from .train import torch_device
 
     if loader is None:
