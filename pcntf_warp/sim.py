@@ -5,7 +5,7 @@ from kernels.layout import ENERGY_FIELDS, GROUND_FIELDS, PARAM_FIELDS, STATE_FIE
 from ._src.sim.autograd import rollout_torch
 from ._src.sim.config import SimConfig
 from ._src.sim.params import initial_state, robot_params
-from ._src.sim.reference import rollout_reference
+from ._src.sim.reference import reference_fields, rollout_reference
 from ._src.sim.result import Rollout
 from ._src.sim.rollout import RolloutEngine, simulate
 from ._src.sim.worlds import WorldStack
@@ -14,6 +14,6 @@ from ._src.sim.speed import effective_speed_grid
 
 __all__ = [
     "ENERGY_FIELDS", "GROUND_FIELDS", "PARAM_FIELDS", "STATE_FIELDS", "CameraConfig", "ImuConfig", "Rollout", "RolloutEngine", "SceneRenderer",
-    "SimConfig", "WorldStack", "effective_speed_grid", "imu_odometry", "initial_state", "robot_params", "rollout_reference", "rollout_torch",
+    "SimConfig", "WorldStack", "effective_speed_grid", "imu_odometry", "initial_state", "reference_fields", "robot_params", "rollout_reference", "rollout_torch",
     "simulate",
 ]

@@ -10,7 +10,9 @@ import pytest
 from pcntf_warp._src.errors import ArgumentError
 from pcntf_warp._src.scenes.grid import MAX_FRICTION, SceneGrid
 from pcntf_warp.scenes import RobotSpec
-from pcntf_warp.sim import PARAM_FIELDS, WorldStack, initial_state, robot_params, rollout_reference, simulate
+from pcntf_warp.sim import (
+    PARAM_FIELDS, WorldStack, initial_state, reference_fields, robot_params, rollout_reference, simulate,
+)
 
 
 def uniform_grid(mu: float, n: int = 50, crr: float = 0.012) -> SceneGrid:
@@ -102,7 +104,7 @@ def test_reference_gradient_at_zero_yaw_command_matches_the_kernel():
     robot = RobotSpec(actuation_delay=0.0)
     cmd = np.zeros((1, 6, 2), np.float32)
     cmd[..., 0] = 0.5
-    fields = torch.tensor(np.stack([grid.sdf, grid.friction, grid.rolling_resistance], -1), dtype=torch.float64)
+    fields = reference_fields(grid, torch, dtype=torch.float64)
     c64 = torch.tensor(cmd, dtype=torch.float64, requires_grad=True)
     states, _, _ = rollout_reference(torch, fields, torch.tensor(grid.origin, dtype=torch.float64), grid.resolution,
                                      torch.tensor(robot_params(robot)[None], dtype=torch.float64), c64,

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from pcntf_warp.sim import (
-    PARAM_FIELDS, RolloutEngine, SimConfig, WorldStack, initial_state, robot_params, rollout_reference, rollout_torch,
+    PARAM_FIELDS, RolloutEngine, SimConfig, WorldStack, initial_state, reference_fields, robot_params, rollout_reference,
+    rollout_torch,
 )
 
 
@@ -37,7 +38,7 @@ def test_adjoint_matches_torch_autograd_of_the_reference(flat_scene, rng):
     assert r.contact.sum() == 0  # a smooth region of the dynamics
     loss_of(r.substates, r.energy).backward()
 
-    fields = torch.tensor(np.stack([g.sdf, g.friction, g.rolling_resistance], -1), dtype=torch.float64)
+    fields = reference_fields(g, torch, dtype=torch.float64)
     p64 = torch.tensor(params, dtype=torch.float64, requires_grad=True)
     c64 = torch.tensor(cmd, dtype=torch.float64, requires_grad=True)
     s64 = torch.tensor(x0, dtype=torch.float64, requires_grad=True)

@@ -9,7 +9,9 @@ import pytest
 
 from pcntf_warp._src.errors import ArgumentError
 from pcntf_warp.scenes import RobotSpec
-from pcntf_warp.sim import PARAM_FIELDS, SimConfig, WorldStack, initial_state, robot_params, rollout_reference, simulate
+from pcntf_warp.sim import (
+    PARAM_FIELDS, SimConfig, WorldStack, initial_state, reference_fields, robot_params, rollout_reference, simulate,
+)
 
 G = 9.81
 TILE_MU, TILE_CRR = 0.65, 0.012
@@ -201,7 +203,7 @@ def test_kernel_matches_float64_reference(flat_scene, rng):
     x0 = np.stack([initial_state(rng.uniform(0.6, 2.0), rng.uniform(0.6, 1.5), rng.uniform(-3, 3)) for _ in range(b)])
     prev = rng.uniform(-0.3, 0.3, (b, 2, 2)).astype(np.float32)  # two steps of history: delays up to 0.2 s
     r = simulate(WorldStack(g), 0, params, cmd, prev, x0)
-    fields = np.stack([g.sdf, g.friction, g.rolling_resistance], -1).astype(np.float64)
+    fields = reference_fields(g).astype(np.float64)
     ref, energy, contact = rollout_reference(np, fields, np.array(g.origin), g.resolution, params.astype(np.float64),
                                              cmd.astype(np.float64), prev.astype(np.float64), x0.astype(np.float64))
     clean = contact.sum(axis=1) == 0  # contacts are a discontinuity where float32 and float64 may part ways
@@ -301,5 +303,6 @@ def test_reference_mirrors_the_kernel_constants():
     from kernels.layout import PARAM_DIM, STATE_DIM
 
     assert reference.NEWTON_ITERATIONS == k.NEWTON_ITERATIONS
+    assert reference.LATERAL_ITERATIONS == k.LATERAL_ITERATIONS
     assert reference.MIN_FRICTION_FORCE == pytest.approx(k.MIN_FRICTION_FORCE)
     assert (STATE_DIM, PARAM_DIM) == (k.STATE_DIM, k.PARAM_DIM)

@@ -42,7 +42,7 @@ class _Implementations:
     def __init__(self, grid, params, commands, prev, state0, threads=None):
         import torch
 
-        from ...sim import RolloutEngine, SimConfig, WorldStack
+        from ...sim import RolloutEngine, SimConfig, WorldStack, reference_fields
 
         self.config = SimConfig()
         self.batch, self.steps = commands.shape[:2]
@@ -56,7 +56,7 @@ class _Implementations:
         n = self.steps * self.config.substeps
         self.grad_states = np.zeros((self.batch, n + 1, 10), np.float32)
         self.grad_states[:, -1, :2] = 1.0  # d(sum of final x, y)
-        self.fields = np.stack([grid.sdf, grid.friction, grid.rolling_resistance], -1).astype(np.float32)
+        self.fields = reference_fields(grid).astype(np.float32)
         self.origin = np.asarray(grid.origin, np.float32)
         self.res = np.float32(grid.resolution)
         self.t_fields = torch.tensor(self.fields)

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from kernels.layout import PARAM_FIELDS, STATE_DIM
+from kernels.layout import GROUND_FIELDS, PARAM_FIELDS, STATE_DIM
 
 from .config import SimConfig
 
 _P = {name: i for i, name in enumerate(PARAM_FIELDS)}
+SDF, FRICTION, ROLLING = (GROUND_FIELDS.index(f) for f in ("sdf", "friction", "rolling_resistance"))
 NEWTON_ITERATIONS = 6
 LATERAL_ITERATIONS = 6
 MIN_FRICTION_FORCE = 1e-3
@@ -149,8 +150,15 @@ def lateral_step(o: _Ops, u0, m, h, big_f, c2_l, c2_r):
     return u, lateral_force(o, u, big_f, c2_l)[0], lateral_force(o, u, big_f, c2_r)[0]
 
 
+def reference_fields(grid, xp=np, **tensor_kw):
+    """``[ny, nx, len(GROUND_FIELDS)]`` ground fields of a :class:`SceneGrid`, as ``rollout_reference`` takes them."""
+    fields = np.stack([getattr(grid, f) for f in GROUND_FIELDS], axis=-1)
+    return fields if xp is np else xp.tensor(fields, **tensor_kw)
+
+
 def ground_sample(o: _Ops, grid_fields, origin, res, p_x, p_y):
-    """Bilinear ``(sdf, mu, C_rr)`` and sdf gradient at points; ``grid_fields[ny, nx, 3]`` of one world."""
+    """Bilinear ground fields and the sdf gradient at points; ``grid_fields[ny, nx, len(GROUND_FIELDS)]`` of one
+    world (``sim.reference_fields`` stacks them)."""
     ny, nx = grid_fields.shape[:2]
     fx = o.clip((p_x - origin[0]) / res - 0.5, 0.0, float(nx - 1))
     fy = o.clip((p_y - origin[1]) / res - 0.5, 0.0, float(ny - 1))
@@ -162,8 +170,8 @@ def ground_sample(o: _Ops, grid_fields, origin, res, p_x, p_y):
     f00, f10, f01, f11 = grid_fields[y0, x0], grid_fields[y0, x1], grid_fields[y1, x0], grid_fields[y1, x1]
     value = (f00 * (1 - tx) + f10 * tx) * (1 - ty) + (f01 * (1 - tx) + f11 * tx) * ty
     tx, ty = tx[:, 0], ty[:, 0]
-    dsdx = ((f10[:, 0] - f00[:, 0]) * (1 - ty) + (f11[:, 0] - f01[:, 0]) * ty) / res
-    dsdy = ((f01[:, 0] - f00[:, 0]) * (1 - tx) + (f11[:, 0] - f10[:, 0]) * tx) / res
+    dsdx = ((f10[:, SDF] - f00[:, SDF]) * (1 - ty) + (f11[:, SDF] - f01[:, SDF]) * ty) / res
+    dsdy = ((f01[:, SDF] - f00[:, SDF]) * (1 - tx) + (f11[:, SDF] - f10[:, SDF]) * tx) / res
     return value, dsdx, dsdy
 
 
@@ -199,8 +207,8 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
         ref_r1 = ref_r + smooth_clamp(o, (v_c + hb * w_c) / r - ref_r, max_dref, sharp)
 
         g, _, _ = ground_sample(o, grid_fields, origin, res, x, y)
-        fmax = xp.maximum(g[:, 1], 0.0 * g[:, 1]) * col["friction_scale"] * normal
-        c_roll = xp.maximum(g[:, 2], 0.0 * g[:, 2]) * col["rolling_scale"] * normal
+        fmax = xp.maximum(g[:, FRICTION], 0.0 * g[:, FRICTION]) * col["friction_scale"] * normal
+        c_roll = xp.maximum(g[:, ROLLING], 0.0 * g[:, ROLLING]) * col["rolling_scale"] * normal
         c, s = xp.cos(psi + h * om), xp.sin(psi + h * om)  # the frame the substep ends in
         q = [c * vx + s * vy, -s * vx + c * vy, om]
         wheels = []
@@ -239,7 +247,7 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
         x1, y1, psi1 = x + h * vx1, y + h * vy1, psi + h * om1
 
         g1, gx, gy = ground_sample(o, grid_fields, origin, res, x1, y1)
-        gap = g1[:, 0] - col["footprint_radius"]
+        gap = g1[:, SDF] - col["footprint_radius"]
         hit = gap < 0
         norm = xp.sqrt(gx * gx + gy * gy + 1e-12)
         nx_, ny_ = gx / norm, gy / norm
