@@ -351,7 +351,7 @@ def test_force_replaces_a_training_folder_whole_and_cleans_stale_temporaries(ws,
 
 
 def test_a_folder_set_aside_by_a_killed_swap_is_restored(tmp_path):
-    from pcntf_warp._src.data.outputs import atomic_folder
+    from pcntf_warp._src.io import atomic_folder
     from pcntf_warp._src.errors import ArgumentError
 
     dest = tmp_path / "ds"

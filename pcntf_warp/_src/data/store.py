@@ -44,7 +44,7 @@ import numpy as np
 from ..errors import ArgumentError, DatasetError
 from ..io import atomic_path, write_json
 from .generate import SPLITS, DatasetConfig, config_json, plan_episodes, scene_specs, simulate_episodes
-from .outputs import atomic_folder
+from ..io import atomic_folder
 
 FORMAT_VERSION = 1
 

@@ -10,7 +10,7 @@ Outputs in ``out_dir``:
 - ``loss_curves.png``; ``config.json``: model kind, both configurations and the selection.
 
 The folder is built in a temporary sibling and swapped in whole when training ends
-(:func:`~pcntf_warp._src.data.outputs.atomic_folder`): an interrupted run (Ctrl-C, an error) leaves the old folder
+(:func:`~pcntf_warp._src.io.atomic_folder`): an interrupted run (Ctrl-C, an error) leaves the old folder
 as it was and no temporary behind; an existing folder is replaced only with ``force`` (``--force``).
 
 Training is bounded by ``TrainConfig.steps``. ``TrainConfig.max_minutes`` (default ``None``) is an opt-in
@@ -155,7 +155,7 @@ def train_world_model(kind: str, train: WMBatch, val: WMBatch, out_dir=None, mod
     """
     if out_dir is None:
         return _train(kind, train, val, None, model_cfg, train_cfg)
-    from ..data.outputs import atomic_folder
+    from ..io import atomic_folder
 
     with atomic_folder(out_dir, force, "training folder", TRAINING_MARKERS) as tmp:
         result = _train(kind, train, val, tmp, model_cfg, train_cfg)
@@ -290,6 +290,6 @@ def train_from_root(kind: str, root, out_dir, quick: bool = False, loader=None, 
 
 def check_training_folder(out_dir, force: bool) -> None:
     """Raise :class:`ArgumentError` now if ``out_dir`` could not be replaced at the end of training."""
-    from ..data.outputs import claim_folder
+    from ..io import claim_folder
 
     claim_folder(out_dir, force, "training folder", TRAINING_MARKERS)
