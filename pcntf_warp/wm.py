@@ -29,7 +29,7 @@ from ._src.wm.evaluate import (
 )
 from ._src.wm.integrator import StepTerms, discrete_gradient_step, integrate_control_step
 from ._src.wm.losses import wm_objective
-from ._src.wm.models import ELWM, GenericWM, LatentState, Rollout, WorldModel, build_model
+from ._src.wm.models import ELWM, GenericWM, LatentRollout, LatentState, WorldModel, build_model
 from ._src.wm.sigreg import sigreg
 from ._src.wm.synthetic import synthetic_windows
 from ._src.wm.train import TrainResult, train_from_root, train_world_model
@@ -44,7 +44,7 @@ __all__ = [
     "GenericWM",
     "LatentState",
     "Motion",
-    "Rollout",
+    "LatentRollout",
     "StepTerms",
     "TrainConfig",
     "TrainResult",

@@ -82,7 +82,7 @@ class EnergyLog:
 
 
 @dataclass
-class Rollout:
+class LatentRollout:
     """Predicted latents ``z [N, K, d_z]`` at ``t+1 .. t+K``, the latent inputs ``u [N, K, m]`` and, for ELWM,
     the energy bookkeeping."""
 
@@ -181,7 +181,7 @@ class WorldModel(nn.Module):
         norm = lambda a: self.norm.normalize("action", a)  # noqa: E731
         return self.control(norm(actions), norm(prev), state.obs_n, state.meta_n)
 
-    def rollout(self, state_or_batch, actions: torch.Tensor | None = None) -> Rollout:
+    def rollout(self, state_or_batch, actions: torch.Tensor | None = None) -> LatentRollout:
         """Roll the latent forward under ``actions [N, K', 2]`` (``K'`` any length; default: a batch's own
         future commands). ``state_or_batch`` is a :class:`LatentState` or a :class:`WMBatch` (encoded first)."""
         if isinstance(state_or_batch, WMBatch):
@@ -195,9 +195,9 @@ class WorldModel(nn.Module):
                 raise ArgumentError("rollout from a LatentState needs actions [N, K, 2]")
         u = self.control_input(state, actions)
         z, energy = self.transition(state, u)
-        return Rollout(z=z, u=u, energy=energy)
+        return LatentRollout(z=z, u=u, energy=energy)
 
-    def decode(self, state: LatentState, rollout: Rollout, detach: bool = False) -> Motion:
+    def decode(self, state: LatentState, rollout: LatentRollout, detach: bool = False) -> Motion:
         """Observable motion of a rollout (twist at ``t .. t+K'``, increments, progress and poses relative to
         ``t``). ``detach`` stops decoder gradients at the latents."""
         z_seq = torch.cat([state.z.unsqueeze(1), rollout.z], 1)
