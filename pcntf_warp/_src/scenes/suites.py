@@ -125,21 +125,39 @@ def description_grid(desc: SceneDescription, resolution: float | None = None):
 
 
 def reachable_components(grid, clearance: float) -> np.ndarray:
-    """Label the 4-connected components of free cells with at least ``clearance`` [m] to obstacles (-1 elsewhere)."""
-    ok = (grid.occupancy == FREE) & (grid.sdf >= clearance)
-    labels = np.where(ok, np.arange(ok.size).reshape(ok.shape), -1)
-    big = ok.size
-    while True:
-        cur = np.where(ok, labels, big)
-        best = cur.copy()
-        best[1:, :] = np.minimum(best[1:, :], cur[:-1, :])
-        best[:-1, :] = np.minimum(best[:-1, :], cur[1:, :])
-        best[:, 1:] = np.minimum(best[:, 1:], cur[:, :-1])
-        best[:, :-1] = np.minimum(best[:, :-1], cur[:, 1:])
-        best = np.where(ok, best, -1)
-        if np.array_equal(best, labels):
-            return labels
-        labels = best
+    """Label the 4-connected components of free cells with at least ``clearance`` [m] to obstacles (-1 elsewhere);
+    a component's label is the smallest flat index ``iy * nx + ix`` among its cells."""
+    return connected_components((grid.occupancy == FREE) & (grid.sdf >= clearance))
+
+
+def connected_components(mask: np.ndarray) -> np.ndarray:
+    """4-connected components of a boolean ``[ny, nx]`` mask, labelled by their smallest flat index (-1 outside).
+
+    Union by hooking the larger root under the smaller one along every edge, then pointer jumping until each
+    cell points at its root: a handful of vectorised rounds, linear in the cells (a 4000^2 map in seconds), where
+    propagating labels cell by cell would take as many passes as the widest component is long.
+    """
+    ny, nx = mask.shape
+    flat = mask.ravel()
+    k = np.arange(flat.size).reshape(ny, nx)
+    right = (mask[:, :-1] & mask[:, 1:])
+    down = (mask[:-1, :] & mask[1:, :])
+    eu = np.concatenate([k[:, :-1][right], k[:-1, :][down]])
+    ev = np.concatenate([k[:, 1:][right], k[1:, :][down]])
+    parent = np.arange(flat.size)
+    while eu.size:
+        pu, pv = parent[eu], parent[ev]
+        differ = pu != pv
+        if not differ.any():
+            break
+        eu, ev, pu, pv = eu[differ], ev[differ], pu[differ], pv[differ]
+        np.minimum.at(parent, np.maximum(pu, pv), np.minimum(pu, pv))
+        while True:  # pointer jumping: every cell ends pointing at its current root
+            jumped = parent[parent]
+            if np.array_equal(jumped, parent):
+                break
+            parent = jumped
+    return np.where(flat, parent, -1).reshape(ny, nx)
 
 
 #: The most navigation queries a scene file carries; benchmarks draw more episodes from a scene's free space.
