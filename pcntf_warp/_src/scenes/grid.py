@@ -141,3 +141,16 @@ class SceneGrid:
             "axis_order": "[iy, ix]: row index is y, column index is x",
             "cell_center": "origin + (index + 0.5) * resolution",
         }
+
+
+#: What unknown ground looks like to the camera and in renders (linear RGB).
+UNKNOWN_COLOR = (0.05, 0.05, 0.05)
+
+
+def ground_colors(grid) -> np.ndarray:
+    """``[ny, nx, 3]`` display colour of the ground material of each cell (dark where unknown)."""
+    table = np.array([m.color for m in grid.materials] + [UNKNOWN_COLOR], np.float32)
+    idx = np.where(grid.material >= 0, grid.material, len(grid.materials)).astype(np.int64)
+    colors = table[idx]
+    colors[grid.occupancy == UNKNOWN] = UNKNOWN_COLOR
+    return colors

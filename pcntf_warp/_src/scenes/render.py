@@ -9,7 +9,7 @@ from .grid import OBSTACLE, UNKNOWN
 
 def scene_image(grid) -> np.ndarray:
     """``[ny, nx, 3]`` RGB picture of a raster: material colours, obstacles dark grey, unknown space black."""
-    from ..sim.sensors import ground_colors
+    from .grid import ground_colors
 
     img = ground_colors(grid).copy()
     img[grid.occupancy == OBSTACLE] = (0.25, 0.25, 0.28)

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import ArgumentError
 from ..runtime import init_warp, resolve_device, run_sharded
-from ..scenes.grid import UNKNOWN
+from ..scenes.grid import ground_colors
 from ..scenes.loader import FOOTPRINT_BOX
 from kernels.layout import PARAM_FIELDS
 
@@ -22,7 +22,6 @@ from .result import Rollout
 from .worlds import pack_cells, pack_grids
 
 IMU_FIELDS = ("imu_ax", "imu_ay", "imu_yaw_rate", "odom_v", "odom_omega")
-UNKNOWN_COLOR = (0.05, 0.05, 0.05)
 
 
 @dataclass(frozen=True)
@@ -114,15 +113,6 @@ def obstacle_mesh(obstacles):
     mesh = trimesh.util.concatenate(parts)
     return (np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32),
             np.concatenate(colors).astype(np.float32))
-
-
-def ground_colors(grid) -> np.ndarray:
-    """``[ny, nx, 3]`` display colour of the ground material of each cell (dark where unknown)."""
-    table = np.array([m.color for m in grid.materials] + [UNKNOWN_COLOR], np.float32)
-    idx = np.where(grid.material >= 0, grid.material, len(grid.materials)).astype(np.int64)
-    colors = table[idx]
-    colors[grid.occupancy == UNKNOWN] = UNKNOWN_COLOR
-    return colors
 
 
 class SceneRenderer:
