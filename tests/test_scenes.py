@@ -169,3 +169,21 @@ def test_unknown_space_is_not_an_obstacle_but_is_marked(tmp_path):
     ix, iy = g.cell_of([3.5, 3.5])
     assert g.occupancy[iy, ix] == UNKNOWN
     assert g.sample("sdf", [3.5, 3.5]) > 1.0  # no obstacle distance from unknown space
+
+
+def test_optional_robot_attributes_take_their_defaults(tmp_path, flat_description, monkeypatch):
+    """A robot field outside RobotSpec.REQUIRED (as any field added later is) may be missing from a scene."""
+    from pxr import Usd
+
+    from pcntf_warp._src.errors import SceneError
+    from pcntf_warp.scenes import RobotSpec, load_scene, write_scene
+
+    path = tmp_path / "old.usda"
+    write_scene(flat_description, path)
+    stage = Usd.Stage.Open(str(path))
+    stage.GetPrimAtPath("/World/Robot").RemoveProperty("pcntf:actuationDelay")
+    stage.GetRootLayer().Save()
+    with pytest.raises(SceneError, match="actuationDelay"):
+        load_scene(path)
+    monkeypatch.setattr(RobotSpec, "REQUIRED", tuple(f for f in RobotSpec.REQUIRED if f != "actuation_delay"))
+    assert load_scene(path).robot.actuation_delay == RobotSpec().actuation_delay

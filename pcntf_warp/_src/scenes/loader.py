@@ -444,6 +444,8 @@ def _read_robot(stage, path) -> tuple[RobotSpec, tuple[float, float, float]]:
         raise SceneError("the scene has no robot prim", path=path, prim=schema.ROBOT)
     values = {}
     for field_name, attr_name in ROBOT_ATTRIBUTES.items():
+        if field_name not in RobotSpec.REQUIRED and not prim.HasAttribute(attr_name):
+            continue  # optional: the RobotSpec default applies
         values[field_name] = _read_float(prim, attr_name, path, positive=field_name in RobotSpec.POSITIVE)
     xf = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(0.0)
     t = xf.ExtractTranslation()

@@ -49,6 +49,12 @@ class RobotSpec:
     motor_time_constant: float = 0.15
     actuation_delay: float = 0.05
 
+    #: Fields every scene must author. A field added later is optional: scenes without it take its default here,
+    #: so committed scenes and datasets keep loading.
+    REQUIRED = ("mass", "payload_mass", "payload_gyration_radius", "wheel_base", "wheel_radius", "footprint_radius",
+                "max_speed", "max_yaw_rate", "max_accel", "max_wheel_torque", "motor_no_load_speed",
+                "motor_time_constant", "actuation_delay")
+
     #: Fields that must be strictly positive (the rest must be >= 0).
     POSITIVE = ("mass", "wheel_base", "wheel_radius", "footprint_radius", "max_speed", "max_yaw_rate", "max_accel",
                 "max_wheel_torque", "motor_no_load_speed", "motor_time_constant")
