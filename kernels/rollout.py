@@ -36,8 +36,7 @@ the ``P_*`` constants; ground fields per cell ``GROUND_FIELDS`` = ``(sdf [m], mu
 
 import warp as wp
 
-from .layout import (G_FRICTION, G_ROLLING, G_SDF, PARAM_DIM, STATE_DIM, Grids, GroundSample,  # noqa: F401
-                     param_index)
+from .layout import G_FRICTION, G_ROLLING, G_SDF, PARAM_DIM, STATE_DIM, Grids, GroundSample, param_index  # noqa: F401
 
 P_MASS = param_index("mass")
 P_INERTIA = param_index("yaw_inertia")

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from badinput import Case, run_case
 
 ROOMS = "{scenes}/rooms_0.usda"

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from badinput import SCENES, Case, run_case
 
 ROOMS = "{scenes}/rooms_0.usda"

@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from pcntf_warp._src.errors import ArgumentError
+from pcntf_warp._src.scenes.grid import OBSTACLE, UNKNOWN, SceneGrid
 from pcntf_warp.eikonal import (
     EikonalConfig,
     eikonal_residual,
@@ -25,8 +27,6 @@ from pcntf_warp.eikonal import (
     speed_at,
     unit_speed,
 )
-from pcntf_warp._src.errors import ArgumentError
-from pcntf_warp._src.scenes.grid import OBSTACLE, UNKNOWN, SceneGrid
 
 
 def make_grid(n: int, size: float = 1.0, obstacle=None, unknown=None, ny: int | None = None, sdf=None) -> SceneGrid:
@@ -473,9 +473,9 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_cli_eikonal(flat_scene_path, tmp_path, capsys):
-    from pcntf_warp._src.cli import eikonal as cli
-
     import argparse
+
+    from pcntf_warp._src.cli import eikonal as cli
 
     parser = argparse.ArgumentParser()
     cli.register(parser.add_subparsers())

@@ -11,7 +11,13 @@ from pcntf_warp._src.errors import ArgumentError
 from pcntf_warp._src.scenes.grid import MAX_FRICTION, SceneGrid
 from pcntf_warp.scenes import RobotSpec
 from pcntf_warp.sim import (
-    PARAM_FIELDS, WorldStack, initial_state, reference_fields, robot_params, rollout_reference, simulate,
+    PARAM_FIELDS,
+    WorldStack,
+    initial_state,
+    reference_fields,
+    robot_params,
+    rollout_reference,
+    simulate,
 )
 
 

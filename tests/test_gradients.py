@@ -8,7 +8,14 @@ import pytest
 import torch
 
 from pcntf_warp.sim import (
-    PARAM_FIELDS, RolloutEngine, SimConfig, WorldStack, initial_state, reference_fields, robot_params, rollout_reference,
+    PARAM_FIELDS,
+    RolloutEngine,
+    SimConfig,
+    WorldStack,
+    initial_state,
+    reference_fields,
+    robot_params,
+    rollout_reference,
     rollout_torch,
 )
 

@@ -10,7 +10,14 @@ import pytest
 from pcntf_warp._src.errors import ArgumentError
 from pcntf_warp.scenes import RobotSpec
 from pcntf_warp.sim import (
-    PARAM_FIELDS, SimConfig, WorldStack, initial_state, reference_fields, robot_params, rollout_reference, simulate,
+    PARAM_FIELDS,
+    SimConfig,
+    WorldStack,
+    initial_state,
+    reference_fields,
+    robot_params,
+    rollout_reference,
+    simulate,
 )
 
 G = 9.81
@@ -298,9 +305,8 @@ def test_stepping_one_control_step_at_a_time_matches_one_launch(flat_scene, rng)
 
 def test_reference_mirrors_the_kernel_constants():
     from kernels import rollout as k
-
-    from pcntf_warp._src.sim import reference
     from kernels.layout import PARAM_DIM, STATE_DIM
+    from pcntf_warp._src.sim import reference
 
     assert reference.NEWTON_ITERATIONS == k.NEWTON_ITERATIONS
     assert reference.LATERAL_ITERATIONS == k.LATERAL_ITERATIONS

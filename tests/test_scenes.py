@@ -7,7 +7,15 @@ import pytest
 
 from pcntf_warp._src.errors import ArgumentError, SceneError
 from pcntf_warp.scenes import (
-    FREE, MATERIALS, OBSTACLE, UNKNOWN, Box, RobotSpec, SceneDescription, load_scene, write_scene,
+    FREE,
+    MATERIALS,
+    OBSTACLE,
+    UNKNOWN,
+    Box,
+    RobotSpec,
+    SceneDescription,
+    load_scene,
+    write_scene,
 )
 
 

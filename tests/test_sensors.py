@@ -8,8 +8,16 @@ import numpy as np
 import pytest
 
 from pcntf_warp.scenes import MATERIALS
-from pcntf_warp.sim import CameraConfig, ImuConfig, SceneRenderer, WorldStack, imu_odometry, initial_state, robot_params
-from pcntf_warp.sim import simulate
+from pcntf_warp.sim import (
+    CameraConfig,
+    ImuConfig,
+    SceneRenderer,
+    WorldStack,
+    imu_odometry,
+    initial_state,
+    robot_params,
+    simulate,
+)
 
 NO_NOISE = ImuConfig(accel_noise=0, gyro_noise=0, odom_speed_noise=0, odom_yaw_noise=0)
 

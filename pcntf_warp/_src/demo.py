@@ -90,11 +90,11 @@ def geometric_path(scene, start, goal) -> np.ndarray:
 def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device: str = "cpu") -> dict:
     """Run the demo, writing ``scene.usda`` (unless a scene is given), ``rollouts.png``, ``rollouts.usda`` and
     ``summary.json`` to ``out_dir``; return the summary."""
+    from ..sim import SimConfig, WorldStack, robot_params
     from .io import write_json
     from .scenes.authoring import write_scene
     from .scenes.loader import load_scene
     from .scenes.suites import generate
-    from ..sim import SimConfig, WorldStack, robot_params
     from .sim.usd_export import write_rollouts_usd
 
     if config.steps < 1:

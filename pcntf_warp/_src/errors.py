@@ -41,7 +41,8 @@ class ArgumentError(PcntfError, ValueError):
     """A function or command-line argument holds an invalid value."""
 
 
-def require_finite_nonnegative(value: float, what: str, *, path=None, prim=None, attribute=None, positive=False) -> float:
+def require_finite_nonnegative(value: float, what: str, *, path=None, prim=None, attribute=None,
+                               positive=False) -> float:
     """Return ``value`` as a float, or raise :class:`SceneError` if it is non-finite or negative (or zero when
     ``positive``). ``what`` is a short human description used in the message."""
     import math

@@ -13,7 +13,6 @@ from functools import lru_cache
 
 from .errors import ArgumentError
 
-
 #: What Warp's native library prints on every start on a machine without an NVIDIA driver (not a problem here:
 #: CPU devices work and CUDA devices are reported missing when asked for).
 _NO_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"

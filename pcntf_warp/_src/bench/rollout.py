@@ -20,8 +20,8 @@ def add_arguments(parser) -> None:
 
 def _workload(batch: int, steps: int, seed: int = 0):
     """A rooms scene, and ``batch`` random command sequences from free starts (NumPy float32)."""
-    from ..scenes.suites import description_grid, generate
     from ...sim import initial_state, robot_params
+    from ..scenes.suites import description_grid, generate
 
     desc = generate("rooms", 0, episodes=1)
     grid = description_grid(desc)

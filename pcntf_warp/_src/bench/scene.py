@@ -44,7 +44,8 @@ def add_arguments(parser) -> None:
 
     parser.add_argument("--sizes", type=positive_int, nargs="+", default=[500, 1000, 2000, 4000],
                         help="map sizes n (n x n cells at 0.05 m; default: 500 1000 2000 4000)")
-    parser.add_argument("--repeats", type=positive_int, default=1, help="timed runs per size (median reported; default 1)")
+    parser.add_argument("--repeats", type=positive_int, default=1,
+                        help="timed runs per size (median reported; default 1)")
     parser.add_argument("--reference-max", type=int, default=1000,
                         help="largest n at which the quadratic reference rasteriser also runs (default 1000)")
     parser.add_argument("--seed", type=seed, default=0, help="seed of the office generator")

@@ -26,7 +26,8 @@ def run(args) -> int:
                        device=args.device)
 
     def lines(s):
-        out = [f"{s['rollouts']} rollouts of {s['steps']} steps on {s['scene']} in {s['simulate_seconds'] * 1e3:.1f} ms"]
+        out = [f"{s['rollouts']} rollouts of {s['steps']} steps on {s['scene']} in "
+               f"{s['simulate_seconds'] * 1e3:.1f} ms"]
         for r in s["results"]:
             out.append(f"  {r['episode']:>8} payload {r['payload_mass']:4.0f} kg  mu x{r['friction_scale']:.1f}  "
                        f"travelled {r['distance_travelled']:5.2f} m  arrives "

@@ -50,7 +50,8 @@ def info_lines(info: dict) -> list[str]:
         f"obstacles   {info['obstacle_count']}   terrain patches {info['terrain_patch_count']}",
         "materials   " + ", ".join(f"{m['name']} (mu {m['friction']:.2f}, C_rr {m['rolling_resistance']:.3f}, "
                                    f"{100 * m['free_area_fraction']:.0f}% of the map)" for m in info["materials"]),
-        f"robot       mass {r['mass']:.1f} kg + payload {r['payload_mass']:.1f} kg, wheel base {r['wheel_base']:.2f} m, "
+        f"robot       mass {r['mass']:.1f} kg + payload {r['payload_mass']:.1f} kg, "
+        f"wheel base {r['wheel_base']:.2f} m, "
         f"wheel radius {r['wheel_radius']:.3f} m, footprint {r['footprint_radius']:.2f} m",
         f"            limits {r['max_speed']:.2f} m/s, {r['max_yaw_rate']:.2f} rad/s, {r['max_accel']:.2f} m/s^2, "
         f"{r['max_wheel_torque']:.2f} N m; motor tau {r['motor_time_constant']:.3f} s, delay "

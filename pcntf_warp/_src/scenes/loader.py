@@ -391,7 +391,8 @@ def _read_materials(stage, path) -> dict[str, Material]:
                              attribute="physics:dynamicFriction", **where)
         crr = _read_float(prim, schema.ATTR_ROLLING_RESISTANCE, path)
         color_attr = prim.GetAttribute(schema.ATTR_DISPLAY_COLOR)
-        color = tuple(float(c) for c in color_attr.Get()) if color_attr and color_attr.HasAuthoredValue() else (0.5,) * 3
+        authored = color_attr and color_attr.HasAuthoredValue()
+        color = tuple(float(c) for c in color_attr.Get()) if authored else (0.5,) * 3
         if len(color) != 3 or not all(0.0 <= c <= 1.0 for c in color):
             raise SceneError(f"expected an RGB colour in [0, 1], got {color}", attribute=schema.ATTR_DISPLAY_COLOR,
                              **where)
@@ -509,7 +510,8 @@ def _newton_model(stage, materials: dict[str, Material], path):
         mat = bound_material(prim)
         if mat not in index_of:
             raise SceneError(f"terrain patch must be bound (purpose 'physics') to a material under {schema.MATERIALS}, "
-                             f"found {mat!r}", path=path, prim=str(prim.GetPath()), attribute="material:binding:physics")
+                             f"found {mat!r}", path=path, prim=str(prim.GetPath()),
+                             attribute="material:binding:physics")
         return index_of[mat]
 
     def rolling_resistance(_value, ctx):

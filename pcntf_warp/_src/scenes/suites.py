@@ -352,7 +352,8 @@ def _terrain(desc: SceneDescription, rng, episodes: int) -> None:
     heavy = (None, 15.0, 25.0, 35.0)
     # gravel: start and goal at the two ends of the bay, so the straight line crosses the field
     sample_episodes(desc, rng, per_bay[0], min_distance=bay_w * 0.6, payloads=heavy,
-                    start_region=((0.3, 0.3), (lane, bay_h - 0.3)), goal_region=((width - lane, 0.3), (width - 0.3, bay_h - 0.3)))
+                    start_region=((0.3, 0.3), (lane, bay_h - 0.3)),
+                    goal_region=((width - lane, 0.3), (width - 0.3, bay_h - 0.3)))
     # ice: from left of the divider to right of it, around the wet corner
     sample_episodes(desc, rng, per_bay[1], min_distance=2.0, payloads=(None, 10.0, 20.0),
                     start_region=((0.3, y0 + 1.5), (split - 0.4, y0 + bay_h - 0.3)),

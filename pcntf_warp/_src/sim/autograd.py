@@ -37,7 +37,6 @@ def _make_autograd_function():
     class _Rollout(torch.autograd.Function):
         @staticmethod
         def forward(ctx, params, commands, prev_command, state0, worlds, world, config, threads):
-            dev = worlds.device
             b, steps = commands.shape[:2]
             n = steps * config.substeps
             tdev = params.device

@@ -180,7 +180,8 @@ def rollout_reference(xp, grid_fields, origin, res, params, commands, prev_comma
     """Roll out a batch on one world with array library ``xp`` (``numpy`` or ``torch``).
 
     ``grid_fields[ny, nx, 3]`` holds ``(sdf, mu, C_rr)``; other arguments as :func:`~.rollout.simulate` (``params``
-    ``[B, P]``, ``prev_command [B, H, 2]``). Returns ``(substates [B, T*S+1, 10], energy [B, T*S, 4], contact [B, T*S])``.
+    ``[B, P]``, ``prev_command [B, H, 2]``). Returns ``(substates [B, T*S+1, 10], energy [B, T*S, 4],
+    contact [B, T*S])``.
     """
     o = _Ops(xp)
     if prev_command.ndim == 2:  # a single command: one step of history

@@ -113,7 +113,8 @@ class RolloutEngine:
             try:
                 arr = np.broadcast_to(arr, shapes[name])
             except ValueError:
-                raise ArgumentError(f"{name} must broadcast to shape {list(shapes[name])}, got {list(arr.shape)}") from None
+                raise ArgumentError(f"{name} must broadcast to shape {list(shapes[name])}, "
+                                    f"got {list(arr.shape)}") from None
             self._in[name].assign(np.ascontiguousarray(arr))
         check_inputs(self.worlds, self._in["world"].numpy(), self._in["params"].numpy(),
                       self._in["commands"].numpy(), self._in["prev_command"].numpy(), self._in["state0"].numpy())

@@ -12,12 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kernels.layout import PARAM_FIELDS
+
 from ..errors import ArgumentError
 from ..runtime import init_warp, resolve_device, run_sharded
 from ..scenes.grid import ground_colors
 from ..scenes.loader import FOOTPRINT_BOX
-from kernels.layout import PARAM_FIELDS
-
 from .result import Rollout
 from .worlds import pack_cells, pack_grids
 

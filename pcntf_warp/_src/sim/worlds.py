@@ -37,7 +37,6 @@ class WorldStack:
     (``GROUND_FIELDS``) per cell; rollouts pick a world by index."""
 
     def __init__(self, grids: list[SceneGrid] | SceneGrid, device: str = "cpu"):
-        wp = init_warp()
         grids = [grids] if isinstance(grids, SceneGrid) else list(grids)
         if not grids:
             raise ArgumentError("WorldStack needs at least one SceneGrid")
