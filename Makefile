@@ -3,12 +3,12 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: setup demo test bench clean scenes
+.PHONY: setup demo test bench clean scenes constraints
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test]' -c constraints.txt
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -32,3 +32,11 @@ scenes: $(STAMP)
 	.venv/bin/pcntf scene generate --suite heldout --seed 0 --out scenes/heldout_0.usda --force
 	.venv/bin/pcntf scene generate --suite terrain --seed 0 --out scenes/terrain_0.usda --force
 	.venv/bin/pcntf scene import-rosmap ../shared/maps/lse_arena.yaml --episodes 4 --out scenes/lse_arena.usda --force
+
+# Re-pin constraints.txt from a fresh virtual environment of the default build.
+constraints:
+	rm -rf /tmp/pcntf-constraints && python3 -m venv /tmp/pcntf-constraints
+	/tmp/pcntf-constraints/bin/python -m pip install --quiet --upgrade pip
+	/tmp/pcntf-constraints/bin/python -m pip install --quiet -e '.[test]'
+	{ head -2 constraints.txt; /tmp/pcntf-constraints/bin/python -m pip freeze | grep -v -e '^-e' -e pcntf \
+	  | sed 's/^torch==\(.*\)+cpu$$/torch==\1/'; } > constraints.txt.new && mv constraints.txt.new constraints.txt
