@@ -232,8 +232,9 @@ def run_benchmark(args) -> dict:
         raise ArgumentError(f"--repeats must be >= 1, got {repeats}")
     try:
         import skfmm
-    except ImportError:  # pragma: no cover - scikit-fmm is a test dependency
-        skfmm = None
+    except ImportError:  # pragma: no cover - scikit-fmm is in the test and bench extras
+        raise ArgumentError("pcntf bench eikonal compares against scikit-fmm, which is not installed: "
+                            "pip install 'pcntf-warp[bench]' (or .venv/bin/pip install scikit-fmm)") from None
 
     rows = []
     for n in sizes:
@@ -244,9 +245,8 @@ def run_benchmark(args) -> dict:
             phi, speed = _skfmm_inputs(case, r0)
             for order in orders:
                 config = EikonalConfig(order=order, threads=threads, init_radius=init_radius)
-                fns = {"pcntf-warp": lambda: solve_eikonal(case.grid, case.goal, config=config, device=device)}
-                if skfmm is not None:
-                    fns["scikit-fmm"] = lambda: skfmm.travel_time(phi, speed, dx=h, order=order)
+                fns = {"pcntf-warp": lambda: solve_eikonal(case.grid, case.goal, config=config, device=device),
+                       "scikit-fmm": lambda: skfmm.travel_time(phi, speed, dx=h, order=order)}
                 ms, out = _interleaved_ms(fns, repeats)
                 sol = out["pcntf-warp"]
                 rows.append({
@@ -255,13 +255,12 @@ def run_benchmark(args) -> dict:
                     "threads": sol.stats.threads, "rounds": sol.stats.rounds, "tile_visits": sol.stats.tile_visits,
                     "converged": sol.stats.converged, **_errors(case, sol.T),
                 })
-                if skfmm is not None:
-                    T = np.ma.filled(out["scikit-fmm"], np.inf) + r0
-                    rows.append({
-                        "case": name, "n": n, "cells": n * n, "solver": "scikit-fmm", "order": order,
-                        "ms": ms["scikit-fmm"], "mcells_per_s": n * n / ms["scikit-fmm"] / 1e3, "threads": 1,
-                        **_errors(case, T),
-                    })
+                T = np.ma.filled(out["scikit-fmm"], np.inf) + r0  # the reference, in the same run
+                rows.append({
+                    "case": name, "n": n, "cells": n * n, "solver": "scikit-fmm", "order": order,
+                    "ms": ms["scikit-fmm"], "mcells_per_s": n * n / ms["scikit-fmm"] / 1e3, "threads": 1,
+                    **_errors(case, T),
+                })
 
     def find(solver, case="maze", n=1024, order=2):
         return next((r for r in rows if (r["solver"], r["case"], r["n"], r["order"]) == (solver, case, n, order)), None)
