@@ -64,12 +64,12 @@ def gap(a0: float, a1: float, b0: float, b1: float) -> float:
 def union_sdf(
     origin: wp.vec2,
     res: float,
-    kind: wp.array(dtype=int),
-    center: wp.array(dtype=wp.vec2),
-    yaw: wp.array(dtype=float),
-    half: wp.array(dtype=wp.vec2),
+    kind: wp.array[int],
+    center: wp.array[wp.vec2],
+    yaw: wp.array[float],
+    half: wp.array[wp.vec2],
     empty_value: float,
-    sdf: wp.array2d(dtype=float),
+    sdf: wp.array2d[float],
 ):
     """Signed distance [m] of each cell centre to the union of all footprints (``empty_value`` if none)."""
     iy, ix = wp.tid()
@@ -84,16 +84,16 @@ def union_sdf(
 def paint_layers(
     origin: wp.vec2,
     res: float,
-    kind: wp.array(dtype=int),
-    center: wp.array(dtype=wp.vec2),
-    yaw: wp.array(dtype=float),
-    half: wp.array(dtype=wp.vec2),
-    label: wp.array(dtype=int),
-    friction: wp.array(dtype=float),
-    rolling_resistance: wp.array(dtype=float),
-    out_label: wp.array2d(dtype=int),
-    out_friction: wp.array2d(dtype=float),
-    out_rolling_resistance: wp.array2d(dtype=float),
+    kind: wp.array[int],
+    center: wp.array[wp.vec2],
+    yaw: wp.array[float],
+    half: wp.array[wp.vec2],
+    label: wp.array[int],
+    friction: wp.array[float],
+    rolling_resistance: wp.array[float],
+    out_label: wp.array2d[int],
+    out_friction: wp.array2d[float],
+    out_rolling_resistance: wp.array2d[float],
 ):
     """Painter's algorithm: each cell takes the values of the last footprint (in array order) containing its
     centre; cells covered by none get label -1 and zero coefficients."""
@@ -122,14 +122,14 @@ def tile_centre_bounds(
     res: float,
     tile: int,
     tiles_x: int,
-    kind: wp.array(dtype=int),
-    center: wp.array(dtype=wp.vec2),
-    yaw: wp.array(dtype=float),
-    half: wp.array(dtype=wp.vec2),
-    bin_start: wp.array(dtype=int),
-    bin_items: wp.array(dtype=int),
-    bound: wp.array(dtype=float),
-    seed: wp.array(dtype=int),
+    kind: wp.array[int],
+    center: wp.array[wp.vec2],
+    yaw: wp.array[float],
+    half: wp.array[wp.vec2],
+    bin_start: wp.array[int],
+    bin_items: wp.array[int],
+    bound: wp.array[float],
+    seed: wp.array[int],
 ):
     """Per tile (one thread each): an upper bound [m] of the distance from the tile's centre to the union of the
     footprints registered in its bin (``NO_BOUND`` if none), and ``seed`` = the tile's own index (-1 if none)."""
@@ -150,8 +150,8 @@ def tile_centre_bounds(
 
 
 @wp.func
-def relax(b: int, n: int, tiles_x: int, size: float, bound: wp.array(dtype=float), seed: wp.array(dtype=int),
-          best: wp.array(dtype=float)):
+def relax(b: int, n: int, tiles_x: int, size: float, bound: wp.array[float], seed: wp.array[int],
+          best: wp.array[float]):
     """Offer tile ``n``'s nearest seed to tile ``b``: keep it if it bounds ``b``'s distance more tightly."""
     s = seed[n]
     if s >= 0:
@@ -166,8 +166,8 @@ def relax(b: int, n: int, tiles_x: int, size: float, bound: wp.array(dtype=float
 
 
 @wp.kernel
-def propagate_bounds(tiles_x: int, tiles_y: int, size: float, bound: wp.array(dtype=float),
-                     seed: wp.array(dtype=int), best: wp.array(dtype=float)):
+def propagate_bounds(tiles_x: int, tiles_y: int, size: float, bound: wp.array[float],
+                     seed: wp.array[int], best: wp.array[float]):
     """One thread: two raster sweeps (8-neighbour vector propagation) give each tile a seed tile ``s`` and
     ``best = bound[s] + |centre - centre_s|`` [m], an upper bound of the distance from the tile's centre to the
     nearest footprint (``size`` is the tile's side [m]). The bound is valid whichever seed is found; the sweeps
@@ -215,20 +215,20 @@ def union_sdf_binned(
     tile: int,
     tiles_x: int,
     tiles_y: int,
-    kind: wp.array(dtype=int),
-    center: wp.array(dtype=wp.vec2),
-    yaw: wp.array(dtype=float),
-    half: wp.array(dtype=wp.vec2),
-    lo: wp.array(dtype=wp.vec2),
-    hi: wp.array(dtype=wp.vec2),
-    first_bin: wp.array(dtype=wp.vec2i),
-    bin_start: wp.array(dtype=int),
-    bin_items: wp.array(dtype=int),
-    next_bin: wp.array2d(dtype=int),
-    reach: wp.array(dtype=float),
+    kind: wp.array[int],
+    center: wp.array[wp.vec2],
+    yaw: wp.array[float],
+    half: wp.array[wp.vec2],
+    lo: wp.array[wp.vec2],
+    hi: wp.array[wp.vec2],
+    first_bin: wp.array[wp.vec2i],
+    bin_start: wp.array[int],
+    bin_items: wp.array[int],
+    next_bin: wp.array2d[int],
+    reach: wp.array[float],
     empty_value: float,
-    sdf: wp.array2d(dtype=float),
-    visits: wp.array(dtype=int),
+    sdf: wp.array2d[float],
+    visits: wp.array[int],
 ):
     """Signed distance [m] of each cell centre to the union of the footprints, one thread per tile.
 
@@ -297,18 +297,18 @@ def paint_layers_binned(
     res: float,
     tile: int,
     tiles_x: int,
-    kind: wp.array(dtype=int),
-    center: wp.array(dtype=wp.vec2),
-    yaw: wp.array(dtype=float),
-    half: wp.array(dtype=wp.vec2),
-    bin_start: wp.array(dtype=int),
-    bin_items: wp.array(dtype=int),
-    label: wp.array(dtype=int),
-    friction: wp.array(dtype=float),
-    rolling_resistance: wp.array(dtype=float),
-    out_label: wp.array2d(dtype=int),
-    out_friction: wp.array2d(dtype=float),
-    out_rolling_resistance: wp.array2d(dtype=float),
+    kind: wp.array[int],
+    center: wp.array[wp.vec2],
+    yaw: wp.array[float],
+    half: wp.array[wp.vec2],
+    bin_start: wp.array[int],
+    bin_items: wp.array[int],
+    label: wp.array[int],
+    friction: wp.array[float],
+    rolling_resistance: wp.array[float],
+    out_label: wp.array2d[int],
+    out_friction: wp.array2d[float],
+    out_rolling_resistance: wp.array2d[float],
 ):
     """:func:`paint_layers` one thread per tile, over the footprints registered in the tile's bin (those whose
     bounds overlap it, in ascending order): the last footprint containing a cell centre paints it."""
@@ -351,8 +351,8 @@ def paint_layers_binned(
 
 
 @wp.kernel
-def merge_rectangles(mask: wp.array2d(dtype=wp.uint8), used: wp.array2d(dtype=wp.uint8), capacity: int, limit: int,
-                     rects: wp.array(dtype=wp.vec4i), count: wp.array(dtype=int)):
+def merge_rectangles(mask: wp.array2d[wp.uint8], used: wp.array2d[wp.uint8], capacity: int, limit: int,
+                     rects: wp.array[wp.vec4i], count: wp.array[int]):
     """One thread: cover the non-zero cells of ``mask[ny, nx]`` with disjoint rectangles ``(ix0, iy0, ix1, iy1)``
     (half-open, in cells), greedily in row-major order: the maximal run of uncovered cells in a row, extended
     upwards while the rows above hold the whole run uncovered. Writes at most ``capacity`` rectangles, stops
