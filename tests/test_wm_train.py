@@ -87,3 +87,92 @@ def test_train_from_root_uses_the_loader(tmp_path):
                         val_windows=16)
     assert (tmp_path / "checkpoint.pt").is_file() and len(r.history) == 3
     assert torch.isfinite(torch.tensor(r.best_val["loss"]))
+
+
+def _tiny_cfg(**kw):
+    mcfg, tcfg = quick_config()
+    return mcfg, replace(tcfg, steps=20, eval_every=5, val_windows=16, batch_size=8, warmup_steps=3, sig_slices=16,
+                         **kw)
+
+
+def _losses(history):
+    return [(h["step"], h["train"].get("loss"), h["val"]["loss"]) for h in history]
+
+
+@pytest.mark.parametrize("kind", ["generic"])
+def test_stop_resume_equals_an_uninterrupted_run(kind, tmp_path):
+    """10 steps + resume + 10 steps == 20 steps: loss history, final and selected weights, bit for bit on CPU."""
+    from pcntf_warp._src.wm.train import read_resume_state, resume_training
+
+    train, val = synthetic_windows(20, seed=3, split="train"), synthetic_windows(16, seed=3, split="val")
+    mcfg, tcfg = _tiny_cfg()  # 20 windows / batch 8: an epoch of 2 batches, so the resume crosses epochs
+    full = train_world_model(kind, train, val, tmp_path / "full", mcfg, tcfg)
+    part = train_world_model(kind, train, val, tmp_path / "run", mcfg, tcfg, stop_after=10)
+    assert part.steps_run == 10 and part.steps_planned == 20 and not part.truncated_by_time_limit
+    state = read_resume_state(tmp_path / "run")
+    assert state["step"] == 10 and {"optimizer", "rng", "sampler", "history"} <= set(state["resume"])
+    assert set(state["resume"]["rng"]) >= {"torch", "numpy", "python", "sigreg", "loader"}
+    torch.manual_seed(999)  # whatever the process did in between does not matter
+    resumed = resume_training(tmp_path / "run", train, val)
+    assert resumed.steps_run == 20
+    assert _losses(resumed.history) == _losses(full.history)
+    last_full, last_res = read_checkpoint(tmp_path / "full" / "last.pt"), read_checkpoint(tmp_path / "run" / "last.pt")
+    for k, t in last_full["state_dict"].items():
+        assert torch.equal(t, last_res["state_dict"][k]), k
+    best_full, best_res = read_checkpoint(tmp_path / "full"), read_checkpoint(tmp_path / "run")
+    assert best_full["step"] == best_res["step"]
+    assert all(torch.equal(t, best_res["state_dict"][k]) for k, t in best_full["state_dict"].items())
+    with pytest.raises(Exception, match="already ran"):
+        resume_training(tmp_path / "run", train, val)
+
+
+def test_training_leaves_torch_threads_as_they_were():
+    train, val = synthetic_windows(16, seed=0, split="train"), synthetic_windows(8, seed=0, split="val")
+    mcfg, tcfg = _tiny_cfg(threads=1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        train_world_model("generic", train, val, None, mcfg, replace(tcfg, steps=1, eval_every=1))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_forward_is_the_objective():
+    from pcntf_warp._src.wm.losses import wm_objective
+    from pcntf_warp._src.wm.models import build_model
+    from pcntf_warp._src.wm.train import adapt_config
+
+    b = synthetic_windows(8, seed=1)
+    mcfg, tcfg = _tiny_cfg()
+    torch.manual_seed(0)
+    model = build_model("elwm", adapt_config(mcfg, b))
+    model.fit_normalizers(b)
+    a = model(b, tcfg, torch.Generator().manual_seed(5))
+    c = wm_objective(model, b, tcfg, torch.Generator().manual_seed(5))
+    assert torch.equal(a.loss, c.loss) and a.logs == c.logs
+
+
+def test_windows_protocol_and_sampler():
+    from pcntf_warp._src.wm.windows import BatchWindows, GlobalBatchSampler, collate_windows
+
+    b = synthetic_windows(10, seed=2)
+    ds = BatchWindows(b)
+    got = collate_windows([ds[i] for i in (3, 1, 7)])
+    ref = b.index(torch.tensor([3, 1, 7]))
+    for f in ("rgbd", "proprio", "actions", "meta", "pose", "twist", "progress", "scene_id"):
+        assert torch.equal(getattr(got, f), getattr(ref, f))
+    light = ds.batch([3, 1], frames=False)
+    assert light.rgbd.shape == ref.rgbd[:2].shape and light.rgbd.stride() == (0,) * 5
+    # the global batches do not depend on the number of ranks; shards are contiguous and disjoint
+    one = GlobalBatchSampler(10, 4, seed=7)
+    two = [GlobalBatchSampler(10, 4, seed=7, rank=r, world_size=2) for r in range(2)]
+    it1, it2 = iter(one), [iter(s) for s in two]
+    for k in range(7):
+        g = next(it1)
+        assert g == one.global_batch(k) == next(it2[0]) + next(it2[1])
+    # a restored sampler continues where the state was taken
+    st = one.state_dict(5)
+    again = GlobalBatchSampler(10, 4, seed=7)
+    again.load_state_dict(st)
+    assert next(iter(again)) == one.global_batch(5)

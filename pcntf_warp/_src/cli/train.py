@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .args import add_force, positive_float, positive_int, seed
+from .args import add_force, nonnegative_int, positive_float, positive_int, seed
 
 DEFAULT_DATA = "data/wm"
 QUICK_DATA = "data/wm_quick"
@@ -17,19 +17,32 @@ def register(sub) -> None:
                       "(selected), last.pt, config.json, history.json and loss_curves.png to --out, built in a "
                       "temporary sibling folder and swapped in when training ends; an existing training folder is "
                       "replaced only with --force. Training runs its --steps; --max-minutes adds an opt-in "
-                      "wall-clock limit, and a run it cuts is marked truncated_by_time_limit.")
-    w.add_argument("--model", required=True, choices=["elwm", "generic"])
-    w.add_argument("--out", required=True, help="training folder")
+                      "wall-clock limit, and a run it cuts is marked truncated_by_time_limit. --resume DIR "
+                      "continues a run. Under torchrun (WORLD_SIZE > 1) it trains with DistributedDataParallel "
+                      "(gloo on CPU, nccl on CUDA); only rank 0 writes.")
+    w.add_argument("--model", choices=["elwm", "generic"], default=None,
+                   help="model to train (required unless --resume, which reads it from the run)")
+    w.add_argument("--out", default=None, help="training folder (required unless --resume)")
     w.add_argument("--data", default=None, help=f"dataset folder (default {DEFAULT_DATA}, or {QUICK_DATA} with "
-                   "--quick); generated if it does not exist or is empty")
+                   "--quick; with --resume, the run's own); generated if it does not exist or is empty")
     w.add_argument("--quick", action="store_true", help="tiny dataset and model, trains in seconds (tests)")
-    w.add_argument("--steps", type=positive_int, default=None, help="override the number of optimisation steps")
+    w.add_argument("--steps", type=positive_int, default=None, help="override the number of optimisation steps "
+                   "(with --resume: extend the run to this many steps)")
     w.add_argument("--seed", type=seed, default=None, help="override the training seed, an integer in [0, 2**32)")
     w.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's)")
-    w.add_argument("--device", default=None, help="torch device, cpu or cuda:N")
+    w.add_argument("--workers", type=nonnegative_int, default=None,
+                   help="DataLoader worker processes cutting the windows (default 0: in the training process)")
+    w.add_argument("--device", default=None, help="torch device, cpu or cuda:N (under torchrun: cpu or cuda, "
+                   "each rank taking cuda:LOCAL_RANK)")
     w.add_argument("--max-minutes", type=positive_float, default=None,
                    help="opt-in wall-clock limit: stop after this many minutes even if --steps are not done (the "
                    "run is then marked truncated_by_time_limit); default: no limit")
+    w.add_argument("--stop-after", type=positive_int, default=None, metavar="N",
+                   help="end this invocation after N more optimisation steps, writing a folder that --resume "
+                   "continues (the learning-rate schedule stays that of --steps)")
+    w.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the run in training folder DIR from its last.pt (optimizer, step, RNG and data "
+                   "order restored) and write DIR back when it ends")
     add_force(w)
     w.add_argument("--json", action="store_true", help="print the result summary as JSON")
     w.set_defaults(func=run)
@@ -51,34 +64,112 @@ def ensure_dataset(root, quick: bool, progress: bool = True):
     return root
 
 
+def _init_distributed(device):
+    """Join the torchrun process group when ``WORLD_SIZE`` > 1 (gloo on CPU, nccl on CUDA); return the device
+    of this rank and whether a group was created here."""
+    import os
+
+    import torch
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
+        return device, False
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device is not None and device.startswith("cuda"):
+        device = f"cuda:{local}"
+        torch.cuda.set_device(local)
+        backend = "nccl"
+    else:
+        backend = "gloo"
+    dist.init_process_group(backend)
+    return device, True
+
+
 def run(args) -> int:
+    import os
     import sys
 
-    from ..wm.train import check_training_folder, torch_device, train_from_root
+    import torch
+
+    from ..errors import ArgumentError
+    from ..wm.train import (
+        check_training_folder,
+        default_loader,
+        read_resume_state,
+        resume_training,
+        torch_device,
+        train_from_root,
+    )
     from . import emit
 
-    check_training_folder(args.out, args.force)  # before any simulation or training
+    if args.resume is None and (args.model is None or args.out is None):
+        raise ArgumentError("--model and --out are required (unless --resume DIR continues a run)")
+    if args.resume is not None:
+        if args.out is not None and os.path.abspath(args.out) != os.path.abspath(args.resume):
+            raise ArgumentError("--resume writes the run back into its own folder; drop --out")
+        for flag, value in (("--seed", args.seed), ("--quick", args.quick or None), ("--force", args.force or None)):
+            if value is not None:
+                raise ArgumentError(f"{flag} cannot be combined with --resume (the run keeps its own)")
+        resumed = read_resume_state(args.resume)  # verified before any data is read
+    elif int(os.environ.get("RANK", "0")) == 0:
+        check_training_folder(args.out, args.force)  # before any simulation or training
     if args.device is not None:
-        torch_device(args.device)
-    root = ensure_dataset(args.data or (QUICK_DATA if args.quick else DEFAULT_DATA), args.quick,
-                          progress=not args.json)
-    overrides = {k: v for k, v in (("steps", args.steps), ("seed", args.seed), ("threads", args.threads),
-                                   ("max_minutes", args.max_minutes)) if v is not None}
-    if args.json:
-        overrides["progress"] = False
-    result = train_from_root(args.model, root, args.out, quick=args.quick, device=args.device, force=args.force,
-                             **overrides)
-    summary = {"model": args.model, "out": str(result.out_dir), "data": str(root), "best_step": result.best_step,
+        torch_device(args.device.split(":")[0] if os.environ.get("WORLD_SIZE", "1") != "1" else args.device)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)  # the CLI process only; library training restores its threads
+    device, own_group = _init_distributed(args.device)
+    try:
+        import torch.distributed as dist
+
+        rank = dist.get_rank() if dist.is_initialized() else 0
+        overrides = {k: v for k, v in (("steps", args.steps), ("max_minutes", args.max_minutes),
+                                       ("workers", args.workers)) if v is not None}
+        if args.json or rank != 0:
+            overrides["progress"] = False
+        if device is not None:
+            overrides["device"] = device
+        if args.resume is not None:
+            root = args.data or resumed.get("resume", {}).get("data") or DEFAULT_DATA
+            if rank == 0:
+                ensure_dataset(root, False, progress=not args.json)
+            if own_group:
+                dist.barrier()
+            result = resume_training(args.resume, default_loader(root, "train"), default_loader(root, "val"),
+                                     stop_after=args.stop_after, model=args.model, data_root=root, **overrides)
+            kind, out = resumed["model"], args.resume
+        else:
+            root = args.data or (QUICK_DATA if args.quick else DEFAULT_DATA)
+            if rank == 0:
+                ensure_dataset(root, args.quick, progress=not args.json)
+            if own_group:
+                dist.barrier()
+            if args.seed is not None:
+                overrides["seed"] = args.seed
+            overrides.pop("device", None)
+            result = train_from_root(args.model, root, args.out, quick=args.quick, device=device, force=args.force,
+                                     stop_after=args.stop_after, **overrides)
+            kind, out = args.model, args.out
+        if own_group:
+            dist.barrier()
+    finally:
+        if own_group:
+            dist.destroy_process_group()
+    if rank != 0:
+        return 0
+    summary = {"model": kind, "out": str(out), "data": str(root), "best_step": result.best_step,
                "best_val": result.best_val, "elapsed_s": result.elapsed_s,
                "params": result.model.num_parameters(), "steps_run": result.steps_run,
                "steps_planned": result.steps_planned, "truncated_by_time_limit": result.truncated_by_time_limit}
     if result.truncated_by_time_limit:
         print(f"pcntf train: note: --max-minutes {args.max_minutes:g} ended training after {result.steps_run} of "
-              f"{result.steps_planned} steps; {result.out_dir} is marked truncated_by_time_limit", file=sys.stderr)
+              f"{result.steps_planned} steps; {out} is marked truncated_by_time_limit", file=sys.stderr)
     emit(summary, args.json, lambda s: [f"trained {s['model']} ({s['params']} parameters) in {s['elapsed_s']:.0f} s;"
                                          f" best step {s['best_step']}, validation loss "
                                          f"{s['best_val'].get('loss', float('nan')):.4f}; "
                                          + (f"TRUNCATED by the time limit after {s['steps_run']} of "
                                             f"{s['steps_planned']} steps; " if s["truncated_by_time_limit"] else "")
+                                         + (f"stopped after {s['steps_run']} of {s['steps_planned']} steps "
+                                            "(continue with --resume); " if s["steps_run"] < s["steps_planned"]
+                                            and not s["truncated_by_time_limit"] else "")
                                          + f"wrote {s['out']}"])
     return 0

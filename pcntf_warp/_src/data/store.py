@@ -40,6 +40,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+import torch
+import torch.utils.data
 
 from ..errors import ArgumentError, DatasetError
 from ..io import atomic_path, write_json
@@ -53,19 +55,26 @@ DATASET_MARKERS = ("manifest.json", "scenes", *(f"{s}.npz" for s in SPLITS))
 
 
 def generate_dataset(root, config: DatasetConfig = DatasetConfig(), progress: bool = True,
-                     force: bool = False) -> dict:
+                     force: bool = False, workers: int | None = None, ray_address: str | None = None) -> dict:
     """Simulate every split of ``config`` and write the dataset to ``root``; return the manifest.
 
     An existing, non-empty ``root`` is replaced (atomically) only when ``force`` is true; the new dataset is built
-    beside it and swapped in whole at the end.
+    beside it and swapped in whole at the end. ``workers`` local processes (default 1: serially) or Ray tasks at
+    ``ray_address`` share the episodes (:mod:`pcntf_warp._src.parallel`); the dataset is identical either way.
     """
+    from ..parallel import Workers
+
+    workers = Workers(workers, ray_address)  # bad arguments fail here, before any folder is touched
     with atomic_folder(root, force, "dataset folder", DATASET_MARKERS) as tmp:
-        manifest = _write_dataset(tmp, config, progress)
+        manifest = _write_dataset(tmp, config, progress, workers)
     return manifest
 
 
-def _write_dataset(root: Path, config: DatasetConfig, progress: bool) -> dict:
+def _write_dataset(root: Path, config: DatasetConfig, progress: bool, workers=None) -> dict:
     from tqdm import tqdm
+
+    from ..parallel import Workers
+    from .generate import warm_kernels
 
     from ..scenes.authoring import write_scene
     from ..scenes.loader import load_scene
@@ -80,14 +89,17 @@ def _write_dataset(root: Path, config: DatasetConfig, progress: bool) -> dict:
         scenes.append(load_scene(path))
     plans = plan_episodes(config, scenes)
     counts = {}
-    for split in SPLITS:
-        split_plans = [p for p in plans if p.split == split]
-        with tqdm(total=len(split_plans) * config.steps, desc=f"simulate {split}", unit="robot-step",
-                  disable=not progress) as bar:
-            episodes = simulate_episodes(split_plans, scenes, config, progress=bar)
-        with atomic_path(root / f"{split}.npz", suffix=".npz") as tmp:
-            np.savez(tmp, **episodes.arrays)
-        counts[split] = len(episodes)
+    workers = workers if workers is not None else Workers()
+    workers.warm = warm_kernels
+    with workers:
+        for split in SPLITS:
+            split_plans = [p for p in plans if p.split == split]
+            with tqdm(total=len(split_plans) * config.steps, desc=f"simulate {split}", unit="robot-step",
+                      disable=not progress) as bar:
+                episodes = simulate_episodes(split_plans, scenes, config, progress=bar, workers=workers)
+            with atomic_path(root / f"{split}.npz", suffix=".npz") as tmp:
+                np.savez(tmp, **episodes.arrays)
+            counts[split] = len(episodes)
     manifest = {"format_version": FORMAT_VERSION, "config": config_json(config), "episodes": counts,
                 "dt": SimConfig().dt, "fields": _FIELDS}
     write_json(root / "manifest.json", manifest)  # last: a folder with a manifest is complete
@@ -206,17 +218,21 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-class WindowDataset:
-    """Windows of ``history + horizon`` consecutive steps cut from the episodes of one split.
+class WindowDataset(torch.utils.data.Dataset):
+    """Windows of ``history + horizon`` consecutive steps cut from the episodes of one split, on demand.
 
-    Windows start every ``stride`` steps and never cross episodes. ``batch(idx)`` materialises selected windows as
-    a :class:`~pcntf_warp._src.wm.batch.WMBatch` (float32 tensors), ``all()`` every window.
+    Windows start every ``stride`` steps and never cross episodes. Nothing is materialised up front: the episode
+    arrays stay in their stored dtypes (uint8 colour, float16 depth) and a window is cut when it is asked for.
+    ``ds[i]`` is one window as a dict of float32 tensors (the window-source protocol of
+    :mod:`pcntf_warp._src.wm.windows`, stacked by its ``collate_windows``), ``batch(idx)`` the selected windows as
+    a :class:`~pcntf_warp._src.wm.batch.WMBatch` (vectorised), ``all()`` every window (materialised).
     """
 
     def __init__(self, arrays: dict, history: int, horizon: int, stride: int, dt: float = 0.1):
         if history < 1 or horizon < 1 or stride < 1:
             raise ArgumentError(f"history, horizon and stride must be >= 1, got {history}, {horizon}, {stride}")
         self.arrays, self.history, self.horizon, self.dt = arrays, history, horizon, dt
+        self.stride = stride
         steps = arrays["actions"].shape[1]
         span = history + horizon
         if span > steps:
@@ -224,6 +240,7 @@ class WindowDataset:
         starts = np.arange(0, steps - span + 1, stride)
         episodes = np.arange(arrays["actions"].shape[0])
         self.index = np.stack(np.meshgrid(episodes, starts, indexing="ij"), axis=-1).reshape(-1, 2)
+        self.image_hw = tuple(int(v) for v in arrays["rgb"].shape[-2:])
 
     def __len__(self) -> int:
         return len(self.index)
@@ -232,21 +249,43 @@ class WindowDataset:
         """Per-window label (``scene_id``, ``surface_id``, ``config_id``)."""
         return self.arrays[name][self.index[:, 0]]
 
-    def batch(self, idx):
-        import torch
+    def __getitem__(self, i) -> dict:
+        """Window ``i`` (a dict of tensors, see :mod:`pcntf_warp._src.wm.windows`), cut from the episodes."""
+        e, s = (int(v) for v in self.index[i])
+        sl = slice(s, s + self.history + self.horizon)
+        a = self.arrays
 
+        def cut(name):
+            return torch.from_numpy(np.array(a[name][e, sl], dtype=np.float32))
+
+        rgb = torch.from_numpy(a["rgb"][e, sl].astype(np.float32) / 255.0)
+        depth = torch.from_numpy(a["depth"][e, sl].astype(np.float32))[:, None]
+        return {"rgbd": torch.cat([rgb, depth], dim=1), "proprio": cut("proprio"), "actions": cut("actions"),
+                "meta": torch.from_numpy(a["meta"][e].astype(np.float32)), "pose": cut("pose"),
+                "twist": cut("twist"), "progress": cut("progress"),
+                "scene_id": torch.tensor(int(a["scene_id"][e])), "surface_id": torch.tensor(int(a["surface_id"][e])),
+                "config_id": torch.tensor(int(a["config_id"][e])), "history": self.history, "dt": self.dt}
+
+    def batch(self, idx, frames: bool = True):
+        """The windows ``idx`` as one WMBatch; ``frames=False`` leaves ``rgbd`` a zero-stride placeholder (the
+        motion fields only, no image memory)."""
         from ..wm.batch import WMBatch
+        from ..wm.windows import placeholder_frames
 
-        e, s = self.index[np.asarray(idx)].T
+        e, s = self.index[np.asarray(idx, dtype=np.int64).reshape(-1)].T
         steps = s[:, None] + np.arange(self.history + self.horizon)[None]
         a = self.arrays
 
         def cut(name, dtype=np.float32):
             return torch.from_numpy(np.ascontiguousarray(a[name][e[:, None], steps], dtype=dtype))
 
-        rgb = torch.from_numpy(a["rgb"][e[:, None], steps].astype(np.float32) / 255.0)
-        depth = torch.from_numpy(a["depth"][e[:, None], steps].astype(np.float32))[:, :, None]
-        return WMBatch(rgbd=torch.cat([rgb, depth], dim=2), proprio=cut("proprio"), actions=cut("actions"),
+        if frames:
+            rgb = torch.from_numpy(a["rgb"][e[:, None], steps].astype(np.float32) / 255.0)
+            depth = torch.from_numpy(a["depth"][e[:, None], steps].astype(np.float32))[:, :, None]
+            rgbd = torch.cat([rgb, depth], dim=2)
+        else:
+            rgbd = placeholder_frames(len(e), steps.shape[1], self.image_hw)
+        return WMBatch(rgbd=rgbd, proprio=cut("proprio"), actions=cut("actions"),
                        meta=torch.from_numpy(a["meta"][e].astype(np.float32)), pose=cut("pose"), twist=cut("twist"),
                        progress=cut("progress"), scene_id=torch.from_numpy(a["scene_id"][e]),
                        surface_id=torch.from_numpy(a["surface_id"][e]), config_id=torch.from_numpy(a["config_id"][e]),
@@ -284,6 +323,7 @@ _FIELDS = {
 
 
 def load_windows(root, split: str, history: int = 8, horizon: int = 8, stride: int = 8):
-    """Every window of one split as one in-memory :class:`~pcntf_warp._src.wm.batch.WMBatch` (what the world-model
-    trainer and evaluator take); ``stride`` 8 keeps about 1 GB of float32 frames for the default training split."""
+    """Every window of one split as one in-memory :class:`~pcntf_warp._src.wm.batch.WMBatch` (materialised:
+    about 1 GB of float32 frames for the default training split at ``stride`` 8). The trainer and the evaluator
+    read :func:`load_split` instead, which cuts windows on demand."""
     return load_split(root, split, history, horizon, stride).all()

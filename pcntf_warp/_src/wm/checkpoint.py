@@ -4,6 +4,7 @@ Layout of the file (a ``torch.save`` dict of plain types, loadable with ``weight
 
     {"format": 1, "model": "elwm" | "generic", "config": asdict(ELWMConfig), "train_config": asdict(TrainConfig),
      "state_dict": ..., "step": int, "metrics": {...}, "steps_run": int, "truncated_by_time_limit": bool,
+     ["resume": {...} (last.pt only: optimizer, RNG, sampler states, history, best weights so far),]
      "sha256": hex digest of everything else}
 
 Loading checks everything before a model is used: the file unpickles (a truncated, zeroed or random file is a
@@ -40,21 +41,45 @@ def content_hash(payload: dict) -> str:
     """SHA-256 of a checkpoint dict without its ``"sha256"`` entry: the metadata as canonical JSON, then every
     tensor's name, dtype, shape and bytes in key order."""
     h = hashlib.sha256()
-    meta = {k: v for k, v in payload.items() if k not in ("state_dict", "sha256")}
+    meta = {k: v for k, v in payload.items() if k not in ("state_dict", "sha256", "resume")}
     h.update(json.dumps(meta, sort_keys=True, default=str).encode())
     for name in sorted(payload["state_dict"]):
-        t = payload["state_dict"][name]
-        h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
-        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+        _hash_tensor(h, name, payload["state_dict"][name])
+    if "resume" in payload:  # training state of last.pt: a tree of dicts, lists, tensors and plain values
+        h.update(b"\0resume\0")
+        _hash_tree(h, "resume", payload["resume"])
     return h.hexdigest()
 
 
+def _hash_tensor(h, name: str, t: torch.Tensor) -> None:
+    h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+    h.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes()
+             if t.dtype == torch.bfloat16 else t.detach().cpu().contiguous().numpy().tobytes())
+
+
+def _hash_tree(h, path: str, obj) -> None:
+    if isinstance(obj, torch.Tensor):
+        _hash_tensor(h, path, obj)
+    elif isinstance(obj, dict):
+        h.update(f"\0{path}{{{len(obj)}\0".encode())
+        for k in sorted(obj, key=lambda k: (type(k).__name__, str(k))):
+            _hash_tree(h, f"{path}.{k}", obj[k])
+    elif isinstance(obj, (list, tuple)):
+        h.update(f"\0{path}[{len(obj)}\0".encode())
+        for i, v in enumerate(obj):
+            _hash_tree(h, f"{path}.{i}", v)
+    else:
+        h.update(f"\0{path}={json.dumps(obj, default=str)}\0".encode())
+
+
 def save_checkpoint(path, model, train_cfg: TrainConfig | None = None, step: int = 0, metrics: dict | None = None,
-                    steps_run: int | None = None, truncated_by_time_limit: bool = False):
+                    steps_run: int | None = None, truncated_by_time_limit: bool = False, resume: dict | None = None):
     """Write ``model`` (its kind, config and weights, with a content hash) to ``path`` atomically.
 
     ``steps_run`` is the number of optimisation steps the training ran (default ``step``);
-    ``truncated_by_time_limit`` records that ``TrainConfig.max_minutes`` ended it before ``TrainConfig.steps``."""
+    ``truncated_by_time_limit`` records that ``TrainConfig.max_minutes`` ended it before ``TrainConfig.steps``;
+    ``resume`` (``last.pt``) is the training state a resumed run continues from (optimizer, RNG and sampler
+    states, history, best weights so far), covered by the content hash as well."""
     payload = {
         "format": FORMAT,
         "model": model.kind,
@@ -66,6 +91,8 @@ def save_checkpoint(path, model, train_cfg: TrainConfig | None = None, step: int
         "steps_run": int(step if steps_run is None else steps_run),
         "truncated_by_time_limit": bool(truncated_by_time_limit),
     }
+    if resume is not None:
+        payload["resume"] = resume
     payload["sha256"] = content_hash(payload)
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save(payload, tmp)

@@ -113,7 +113,8 @@ class TrainConfig:
     select_max_energy_residual: float = 1e-5  # checkpoints above this rollout residual are not selected
     seed: int = 0
     device: str = "cpu"
-    threads: int = 0  # torch intra-op threads; 0 = leave torch's default
+    threads: int = 0  # torch intra-op threads while training (restored afterwards); 0 = leave torch's default
+    workers: int = 0  # DataLoader worker processes cutting the windows; 0 = in the training process
     max_minutes: float | None = None  # opt-in wall-clock limit; a run it cuts is marked truncated_by_time_limit
     progress: bool = True  # tqdm progress bar
 
@@ -125,6 +126,8 @@ class TrainConfig:
         if self.max_minutes is not None and not (isinstance(self.max_minutes, (int, float))
                                                  and math.isfinite(self.max_minutes) and self.max_minutes > 0):
             raise ArgumentError(f"max_minutes must be None or a finite number > 0, got {self.max_minutes!r}")
+        if not (isinstance(self.workers, int) and self.workers >= 0):
+            raise ArgumentError(f"workers must be an integer >= 0, got {self.workers!r}")
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2**32):
             raise ArgumentError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
         return self

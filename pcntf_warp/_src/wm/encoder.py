@@ -56,11 +56,14 @@ class Normalizer(nn.Module):
     @torch.no_grad()
     def fit(self, batch: WMBatch, max_windows: int = 2048) -> None:
         """Fit every statistic on (up to ``max_windows`` windows of) a training batch."""
-        from .decoders import motion_targets
-
         b = batch.index(slice(0, max_windows))
         rgbd = b.rgbd.float()
         self._set("rgbd", *self._stats(rgbd.transpose(2, -1).reshape(-1, 4), 0))
+        self._fit_motion(b)
+
+    def _fit_motion(self, b: WMBatch) -> None:
+        from .decoders import motion_targets
+
         self._set("proprio", *self._stats(b.proprio.reshape(-1, b.proprio.shape[-1]), 0))
         self._set("meta", *self._stats(b.meta, 0))
         self._set("action", *self._stats(b.actions.reshape(-1, b.actions.shape[-1]), 0))
@@ -70,6 +73,32 @@ class Normalizer(nn.Module):
         self.progress_scale.copy_(tgt.progress.abs().mean().clamp_min(1e-3))
         self.pose_std.copy_(torch.maximum(tgt.pose.std(0), torch.full_like(self.pose_std, 1e-3)))
         self.fitted.fill_(True)
+
+    @torch.no_grad()
+    def fit_windows(self, windows, max_windows: int = 2048, chunk: int = 64) -> None:
+        """:meth:`fit` on the first ``max_windows`` windows of a window source (see :mod:`.windows`) without
+        materialising their frames: the motion statistics come from one frame-less batch, the RGB-D channel
+        statistics from two float64 passes over chunks of ``chunk`` windows (the same definitions as
+        :meth:`fit`, up to the summation order)."""
+        import numpy as np
+
+        n = min(max_windows, len(windows))
+        light = windows.batch(np.arange(n), frames=False)
+        chunks = [np.arange(s, min(n, s + chunk)) for s in range(0, n, chunk)]
+        total, count = torch.zeros(4, dtype=torch.float64), 0
+        for idx in chunks:
+            x = windows.batch(idx).rgbd.transpose(2, -1).reshape(-1, 4).double()
+            total += x.sum(0)
+            count += x.shape[0]
+        mean = total / count
+        sq = torch.zeros(4, dtype=torch.float64)
+        for idx in chunks:
+            x = windows.batch(idx).rgbd.transpose(2, -1).reshape(-1, 4).double()
+            sq += (x - mean).square().sum(0)
+        std = (sq / max(1, count - 1)).sqrt()
+        mean, std = mean.float(), std.float()
+        self._fit_motion(light)
+        self._set("rgbd", mean, torch.maximum(std, 1e-3 + 0.05 * mean.abs()))
 
     def _set(self, name, mean, std):
         getattr(self, f"{name}_mean").copy_(mean)

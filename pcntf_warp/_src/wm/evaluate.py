@@ -30,7 +30,6 @@ from dataclasses import fields
 import torch
 
 from ..errors import CheckpointError
-from .batch import WMBatch
 from .decoders import motion_targets
 from .losses import latent_mse, rollout_energy_stats
 from .models import LatentState, WorldModel, build_model
@@ -76,8 +75,14 @@ def _cat_states(states: list[LatentState]) -> LatentState:
 
 
 @torch.no_grad()
-def evaluate_model(model: WorldModel, data: WMBatch, batch_size: int = 256, seed: int = 0, device="cpu") -> dict:
-    """Every metric of the module docstring for one model on one split."""
+def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0, device="cpu") -> dict:
+    """Every metric of the module docstring for one model on one split (a :class:`WMBatch` or a window dataset
+    such as ``load_split``'s, whose frames are cut chunk by chunk and never held for the whole split)."""
+    import numpy as np
+
+    from .windows import as_windows
+
+    data = as_windows(data)
     model = model.to(device).eval()
     n, K = len(data), model.cfg.horizon
     gen = torch.Generator().manual_seed(seed)
@@ -87,12 +92,13 @@ def evaluate_model(model: WorldModel, data: WMBatch, batch_size: int = 256, seed
 
     states, targets = [], []
     for sl in chunks:
-        enc = model.encode_windows(data.index(sl).to(device))
+        enc = model.encode_windows(data.batch(np.arange(sl.start, sl.stop)).to(device))
         states.append(enc.current)
         targets.append(enc.target_z)
     state, target_z = _cat_states(states), torch.cat(targets)
-    actions = model.future_actions(data).to(device)
-    truth = motion_targets(data, K)
+    motion_data = data.batch(np.arange(n), frames=False)  # every window's motion fields, no frames
+    actions = model.future_actions(motion_data).to(device)
+    truth = motion_targets(motion_data, K)
     obs_true = observable(truth).to(device)
 
     pred_obs, pred_prog, lat, energies, shuffled, slow, e_res, m_res, h_abs = [], [], [], [], [], [], [], [], []
@@ -167,7 +173,7 @@ def _merge_energy(logs):
     )
 
 
-def evaluate_world_models(elwm: WorldModel, generic: WorldModel, splits: dict[str, WMBatch],
+def evaluate_world_models(elwm: WorldModel, generic: WorldModel, splits: dict,
                           random_init: WorldModel | None = None, seed: int = 0, batch_size: int = 256,
                           device="cpu") -> dict:
     """``{split: {"elwm" | "generic" | "random_init": metrics}}`` for every split in ``splits``."""
@@ -180,7 +186,8 @@ def evaluate_world_models(elwm: WorldModel, generic: WorldModel, splits: dict[st
 def evaluate_from_dirs(elwm_dir, generic_dir, root, loader=None, splits=SPLITS, device="cpu", seed: int = 0,
                        batch_size: int = 256, labels: tuple[str, str] = ("ELWM", "generic")) -> dict:
     """Load both checkpoints (files or training folders) and evaluate them on ``splits`` of the dataset at
-    ``root`` (``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_windows``).
+    ``root`` (``loader(root, split)`` returns a window dataset or a WMBatch; the default,
+    :func:`~.train.default_loader`, cuts the windows of ``load_windows`` on demand).
 
     Raises :class:`~pcntf_warp._src.errors.CheckpointError` (naming the argument by ``labels``) when a checkpoint
     is corrupted or of the wrong kind (the two swapped), when both name the same checkpoint, and when a model does
@@ -190,8 +197,10 @@ def evaluate_from_dirs(elwm_dir, generic_dir, root, loader=None, splits=SPLITS, 
     from .checkpoint import check_compatible, load_checkpoint, read_checkpoint, resolve_checkpoint
     from .train import torch_device
 
+    from .windows import as_windows, first_windows
+
     if loader is None:
-        from ..data import load_windows as loader
+        from .train import default_loader as loader
     dev = torch_device(device)
     paths = (resolve_checkpoint(elwm_dir), resolve_checkpoint(generic_dir))
     if paths[0].resolve() == paths[1].resolve():
@@ -200,10 +209,11 @@ def evaluate_from_dirs(elwm_dir, generic_dir, root, loader=None, splits=SPLITS, 
     elwm = load_checkpoint(paths[0], dev, expect="elwm", label=labels[0])
     generic = load_checkpoint(paths[1], dev, expect="generic", label=labels[1])
     raw = [read_checkpoint(p) for p in paths]
-    data = {s: loader(root, s) for s in splits}
+    data = {s: as_windows(loader(root, s)) for s in splits}
     for (label, path), model in zip(zip(labels, paths), (elwm, generic)):
-        for s, batch in data.items():
-            check_compatible(model, batch, f"{label} checkpoint {str(path)!r}", f"split {s!r} of {str(root)!r}")
+        for s, windows in data.items():
+            check_compatible(model, first_windows(windows, 1, frames=False), f"{label} checkpoint {str(path)!r}",
+                             f"split {s!r} of {str(root)!r}")
     results = evaluate_world_models(elwm, generic, data, seed=seed, batch_size=batch_size, device=dev)
     info = {name: {"truncated_by_time_limit": bool(r.get("truncated_by_time_limit", False)),
                    "trained_steps": int(r.get("steps_run", r["step"]))} for name, r in zip(("elwm", "generic"), raw)}

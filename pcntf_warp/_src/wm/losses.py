@@ -89,12 +89,35 @@ class ObjectiveOutput:
     motion: Motion
 
 
+def gather_windows(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x`` concatenated along ``dim`` over the ranks of the default process group, in rank order, with
+    gradients flowing back to each rank's own part (``torch.distributed.nn.functional.all_gather``: the backward
+    sums, over ranks, the gradients every rank computes for this rank's slice). Every rank must pass the same
+    shape. Without an initialised process group (or with one process) ``x`` itself."""
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return x
+    from torch.distributed.nn.functional import all_gather
+
+    return torch.cat(all_gather(x.contiguous()), dim)
+
+
 def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,
-                 with_residuals: bool = False) -> ObjectiveOutput:
+                 with_residuals: bool = False, gather: bool = False) -> ObjectiveOutput:
     """The training loss of ``model`` on ``batch`` and its logged terms.
 
     ``generator`` draws the SIGReg directions; ``with_residuals`` also computes the target balance residuals
     (always computed when their weights are non-zero; ELWM only).
+
+    ``gather`` (data-parallel training): ``batch`` is this rank's shard of the global batch; SIGReg, a statistic
+    of the batch, is computed on the embeddings all-gathered over the process group (:func:`gather_windows`),
+    with the directions of ``generator`` (seeded identically on every rank), so that its value is the one of the
+    global batch on every rank. With DDP's gradient averaging over ``W`` equal shards, the gradient of the
+    prediction and decoder means is the global one, and the SIGReg gradient, which every rank computes for the
+    whole batch and the all-gather backward sums onto the owners, is ``W`` times its share before the average:
+    the global one as well. The loss value of a rank is its shard's means plus the global SIGReg term; their
+    mean over ranks is the global loss.
     """
     K = model.cfg.horizon
     enc = model.encode_windows(batch)
@@ -107,7 +130,10 @@ def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,
     s_cur = torch.cat([cur.M, cur.z], -1).unsqueeze(0)  # [1, N, D]
     s_tgt = torch.cat([enc.target_M, enc.target_z], -1).transpose(0, 1)  # [K, N, D]
     s_roll = torch.cat([cur.M.unsqueeze(1).expand(-1, K, -1), roll.z], -1).transpose(0, 1)
-    sig = sigreg(torch.cat([s_cur, s_tgt, s_roll], 0), slices=tcfg.sig_slices, generator=generator)
+    emb = torch.cat([s_cur, s_tgt, s_roll], 0)  # [K', N, D]
+    if gather:
+        emb = gather_windows(emb, 1)
+    sig = sigreg(emb, slices=tcfg.sig_slices, generator=generator)
 
     motion = model.decode(cur, roll, detach=not tcfg.decoder_to_encoder)
     dec, dec_parts = decoder_loss(motion, motion_targets(batch, K), model.norm)

@@ -121,9 +121,24 @@ class WorldModel(nn.Module):
         raise NotImplementedError
 
     # -- encoding ------------------------------------------------------------------------------------------------
-    def fit_normalizers(self, batch: WMBatch) -> None:
-        """Fit input/output statistics on the training split (call once before training)."""
-        self.norm.fit(batch)
+    def fit_normalizers(self, data) -> None:
+        """Fit input/output statistics on the training split (call once before training): a :class:`WMBatch`
+        or a window source (:mod:`.windows`, read in chunks)."""
+        data = getattr(data, "data", data)  # windows.BatchWindows: fit on the batch itself, exactly as before
+        if isinstance(data, WMBatch):
+            self.norm.fit(data)
+        else:
+            self.norm.fit_windows(data)
+
+    def forward(self, batch: WMBatch, train_cfg, generator: torch.Generator | None = None,
+                with_residuals: bool = False, gather: bool = False):
+        """The training objective on ``batch`` (an :class:`~.losses.ObjectiveOutput`: ``loss``, logged terms,
+        encodings, rollout, decoded motion), so that the model is called as ``model(batch, train_cfg, ...)``
+        (the nn.Module convention DDP relies on). ``gather``: compute SIGReg on the batch all-gathered over the
+        process group (see :func:`~.losses.wm_objective`)."""
+        from .losses import wm_objective
+
+        return wm_objective(self, batch, train_cfg, generator, with_residuals=with_residuals, gather=gather)
 
     def _encode_steps(self, rgbd, proprio, meta):
         feats = self.encoder.step_features(self.norm.normalize_rgbd(rgbd), self.norm.normalize("proprio", proprio))

@@ -4,7 +4,9 @@ Outputs in ``out_dir``:
 
 - ``checkpoint.pt``: the selected checkpoint (lowest validation loss among evaluations whose ELWM rollout
   energy residual is at most ``TrainConfig.select_max_energy_residual``; the paper selects with the logged
-  energy and momentum residuals); ``last.pt``: the final weights;
+  energy and momentum residuals); ``last.pt``: the final weights with the training state a resumed run
+  continues from (optimizer, step, RNG states of torch / numpy / python / the SIGReg and DataLoader generators,
+  the sampler position, history, best weights so far; :func:`resume_training`, ``--resume``);
 - ``history.json``: per evaluation, the mean training terms since the previous one and the validation terms
   (prediction, SIGReg, decoder, rollout energy residual, dissipation sign, target energy / momentum residuals);
 - ``loss_curves.png``; ``config.json``: model kind, both configurations and the selection.
@@ -17,8 +19,15 @@ Training is bounded by ``TrainConfig.steps``. ``TrainConfig.max_minutes`` (defau
 wall-clock limit; when it ends a run early, :class:`TrainResult`, every ``history.json`` record, ``config.json``
 and both checkpoints carry ``truncated_by_time_limit: true`` (and ``steps_run`` < ``steps_planned``).
 
+Data: windows are cut on demand by a ``torch.utils.data.DataLoader`` over a window dataset
+(:mod:`.windows`; ``TrainConfig.workers`` worker processes) whose batch sampler draws the global batch of every
+step from a seeded per-epoch permutation; under ``torch.distributed`` each rank reads its contiguous shard of it,
+and SIGReg is computed on the all-gathered batch (:func:`~.losses.wm_objective`), so that the objective is the
+single-process one.
+
 Determinism: parameters from ``torch.manual_seed(seed)``; minibatches and SIGReg directions from their own
-seeded ``torch.Generator``; the validation SIGReg uses the same directions at every evaluation.
+seeded ``torch.Generator``; the validation SIGReg uses the same directions at every evaluation. ``threads``
+applies while training only (the previous value is restored).
 """
 
 from __future__ import annotations
@@ -84,14 +93,20 @@ def _mean_logs(logs: list[dict]) -> dict:
 
 
 @torch.no_grad()
-def validate(model: WorldModel, val: WMBatch, tcfg: TrainConfig, device, seed: int = 12345) -> dict:
-    """Mean objective terms over ``val`` in chunks of the training batch size (SIGReg scales with the batch)."""
+def validate(model: WorldModel, val, tcfg: TrainConfig, device, seed: int = 12345, n: int | None = None) -> dict:
+    """Mean objective terms over the first ``n`` windows of ``val`` (a WMBatch or a window dataset; default:
+    all) in chunks of the training batch size (SIGReg scales with the batch)."""
+    import numpy as np
+
+    from .windows import as_windows
+
+    val = as_windows(val)
     model.eval()
     gen = torch.Generator().manual_seed(seed)
     logs = []
-    n = len(val)
+    n = len(val) if n is None else min(n, len(val))
     for start in range(0, n - tcfg.batch_size + 1 if n >= tcfg.batch_size else 1, tcfg.batch_size):
-        chunk = val.index(slice(start, start + tcfg.batch_size)).to(device)
+        chunk = val.batch(np.arange(start, min(n, start + tcfg.batch_size))).to(device)
         logs.append(wm_objective(model, chunk, tcfg, gen, with_residuals=True).logs)
     model.train()
     return _mean_logs(logs)
@@ -127,7 +142,7 @@ def plot_loss_curves(history: list[dict], dest, title: str = "") -> None:
     save_figure(fig, dest)
 
 
-def adapt_config(mcfg: ELWMConfig, batch: WMBatch) -> ELWMConfig:
+def adapt_config(mcfg: ELWMConfig, batch: WMBatch) -> ELWMConfig:  # frames may be a placeholder
     """``mcfg`` with the data-dependent sizes (history, horizon, dt, image, proprio, meta, action) of ``batch``."""
     return replace(
         mcfg,
@@ -143,68 +158,202 @@ def adapt_config(mcfg: ELWMConfig, batch: WMBatch) -> ELWMConfig:
 
 #: Files of which an existing folder must hold at least one to be replaced by a new training folder.
 TRAINING_MARKERS = (CHECKPOINT_NAME, "last.pt", "history.json", "config.json", "loss_curves.png")
+LAST_NAME = "last.pt"
 
 
-def train_world_model(kind: str, train: WMBatch, val: WMBatch, out_dir=None, model_cfg: ELWMConfig | None = None,
-                      train_cfg: TrainConfig | None = None, force: bool = False) -> TrainResult:
+def _dist():
+    """``(rank, world_size)`` of the default process group, ``(0, 1)`` without one."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def train_world_model(kind: str, train, val, out_dir=None, model_cfg: ELWMConfig | None = None,
+                      train_cfg: TrainConfig | None = None, force: bool = False, stop_after: int | None = None,
+                      resume: dict | None = None, data_root=None) -> TrainResult:
     """Train an ``"elwm"`` or ``"generic"`` world model on ``train``, select on ``val``, write ``out_dir``.
 
-    The data-dependent sizes of ``model_cfg`` are taken from ``train`` (:func:`adapt_config`); the horizon is
-    capped by the windows'. ``out_dir=None`` trains without writing anything. An existing, non-empty ``out_dir``
-    is replaced only when ``force`` is true, and only once training has finished.
+    ``train`` / ``val`` are :class:`WMBatch` es or window datasets (:mod:`.windows`; e.g. ``load_split``, whose
+    windows are cut on demand). The data-dependent sizes of ``model_cfg`` are taken from ``train``
+    (:func:`adapt_config`); the horizon is capped by the windows'. ``out_dir=None`` trains without writing
+    anything. An existing, non-empty ``out_dir`` is replaced only when ``force`` is true, and only once training
+    has finished. ``stop_after`` ends this invocation after that many steps (of ``train_cfg.steps``), writing a
+    folder that :func:`resume_training` continues; ``resume`` is the state read from a ``last.pt``.
+
+    Under ``torch.distributed`` (``torchrun``; the process group initialised by the caller) the model is wrapped
+    in DistributedDataParallel, every rank reads its shard of each global batch and only rank 0 validates and
+    writes ``out_dir`` (the other ranks ignore it). ``data_root`` (the dataset folder, if any) is recorded in
+    ``last.pt`` for ``--resume``.
     """
-    if out_dir is None:
-        return _train(kind, train, val, None, model_cfg, train_cfg)
+    rank, _ = _dist()
+    if out_dir is None or rank != 0:
+        return _train(kind, train, val, None, model_cfg, train_cfg, stop_after, resume, data_root)
     from ..io import atomic_folder
 
     with atomic_folder(out_dir, force, "training folder", TRAINING_MARKERS) as tmp:
-        result = _train(kind, train, val, tmp, model_cfg, train_cfg)
+        result = _train(kind, train, val, tmp, model_cfg, train_cfg, stop_after, resume, data_root)
     result.out_dir = Path(out_dir)
     return result
 
 
-def _train(kind, train, val, out, model_cfg, train_cfg) -> TrainResult:
+def _rng_state(extra: dict) -> dict:
+    import random
+
+    import numpy as np
+
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, pstate, gauss = random.getstate()
+    out = {"torch": torch.get_rng_state(), "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)),
+                                                      "pos": int(pos), "has_gauss": int(has_gauss),
+                                                      "cached_gaussian": float(cached)},
+           "python": {"version": version, "state": list(pstate), "gauss": gauss}}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    out.update({k: g.get_state() for k, g in extra.items()})
+    return out
+
+
+def _set_rng_state(state: dict, extra: dict) -> None:
+    import random
+
+    import numpy as np
+
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
+    if "cuda" in state and torch.cuda.is_available():
+        try:
+            torch.cuda.set_rng_state_all(state["cuda"])
+        except Exception:  # noqa: BLE001 - another number of devices: the CUDA streams are not used by training
+            pass
+    for k, g in extra.items():
+        g.set_state(state[k])
+
+
+def _all_finite(loss: torch.Tensor, world: int) -> bool:
+    ok = torch.isfinite(loss.detach()).to(torch.float32).reshape(1)
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.all_reduce(ok, op=dist.ReduceOp.MIN)
+    return bool(ok.item() > 0)
+
+
+def _gather_logs(logs: dict, world: int) -> dict:
+    """The logs of the global batch: per-rank values combined as :func:`_mean_logs` does over steps."""
+    if world == 1:
+        return logs
+    import torch.distributed as dist
+
+    parts = [None] * world
+    dist.all_gather_object(parts, logs)
+    return _mean_logs(parts)
+
+
+def _broadcast_flag(flag: bool, world: int) -> bool:
+    if world == 1:
+        return flag
+    import torch.distributed as dist
+
+    t = torch.tensor([1.0 if flag else 0.0])
+    dist.broadcast(t, 0)
+    return bool(t.item() > 0)
+
+
+def _train(kind, train, val, out, model_cfg, train_cfg, stop_after=None, resume=None, data_root=None) -> TrainResult:
+    from .windows import GlobalBatchSampler, as_windows, collate_windows, first_windows
+
+    prev_threads = torch.get_num_threads()
+    try:
+        return _train_inner(kind, as_windows(train), as_windows(val), out, model_cfg, train_cfg, stop_after, resume,
+                            data_root, GlobalBatchSampler, collate_windows, first_windows)
+    finally:
+        if torch.get_num_threads() != prev_threads:
+            torch.set_num_threads(prev_threads)  # no process-wide side effect of TrainConfig.threads
+
+
+def _train_inner(kind, train, val, out, model_cfg, train_cfg, stop_after, resume, data_root, GlobalBatchSampler,
+                 collate_windows, first_windows) -> TrainResult:
+    rank, world = _dist()
     mcfg = (model_cfg or ELWMConfig()).validate()
     tcfg = (train_cfg or TrainConfig()).validate()
     device = torch_device(tcfg.device)
     if tcfg.threads > 0:
         torch.set_num_threads(tcfg.threads)
-    mcfg = adapt_config(mcfg, train)
+    probe = first_windows(train, 1, frames=False)
+    mcfg = adapt_config(mcfg, probe) if resume is None else mcfg
     if len(train) < tcfg.batch_size:
         raise ArgumentError(f"training split has {len(train)} windows, fewer than batch_size={tcfg.batch_size}")
     if len(val) < 1:
         raise ArgumentError("validation split has no windows")
+    if stop_after is not None and stop_after < 1:
+        raise ArgumentError(f"stop_after must be >= 1, got {stop_after}")
 
     torch.manual_seed(tcfg.seed)
     model = build_model(kind, mcfg)
-    model.fit_normalizers(train)
+    if resume is None:
+        model.fit_normalizers(train)
+    else:
+        model.load_state_dict(resume["state_dict"])
     model.to(device).train()
+    ddp = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                      broadcast_buffers=False)
     opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    batch_gen = torch.Generator().manual_seed(tcfg.seed + 1)
+    sampler = GlobalBatchSampler(len(train), tcfg.batch_size, tcfg.seed + 1, rank, world)
     sig_gen = torch.Generator().manual_seed(tcfg.seed + 2)
-    val_sub = val.index(slice(0, tcfg.val_windows))
+    loader_gen = torch.Generator().manual_seed(tcfg.seed + 3)  # seeds DataLoader workers (and nothing else)
+    val_n = min(len(val), tcfg.val_windows)
 
     history, window_logs = [], []
     best = (math.inf, None, None)  # (val loss, step, state_dict)
     best_any = (math.inf, None, None)
-    order, pos = torch.randperm(len(train), generator=batch_gen), 0
+    skipped, first_step, elapsed_before = 0, 1, 0.0
+    if resume is not None:
+        r = resume["resume"]
+        opt.load_state_dict(r["optimizer"])
+        sampler.load_state_dict(r["sampler"])
+        _set_rng_state(r["rng"], {"sigreg": sig_gen, "loader": loader_gen})
+        history = list(r["history"])
+        window_logs = list(r["window_logs"])
+        skipped, elapsed_before = int(r["skipped_steps"]), float(r["elapsed_s"])
+        first_step = int(resume["step"]) + 1
+        for key in ("best", "best_any"):
+            b = r[key]
+            if b is not None:
+                val_b = (float(b["loss"]), int(b["step"]), b["state_dict"])
+                if key == "best":
+                    best = val_b
+                else:
+                    best_any = val_b
+    loader = torch.utils.data.DataLoader(train, batch_sampler=sampler, collate_fn=collate_windows,
+                                         num_workers=tcfg.workers, generator=loader_gen,
+                                         persistent_workers=False)
     start = time.monotonic()
-    skipped = 0
     truncated = False
     bar = None
-    if tcfg.progress:
+    if tcfg.progress and rank == 0:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=tcfg.steps, desc=f"train {kind}", unit="step")
+        bar = tqdm(total=tcfg.steps, initial=first_step - 1, desc=f"train {kind}", unit="step")
 
     def evaluate(step: int):
         nonlocal best, best_any
-        v = validate(model, val_sub, tcfg, device)
-        rec = {"step": step, "time_s": time.monotonic() - start, "train": _mean_logs(window_logs) if window_logs
-               else {}, "val": v, "skipped_steps": skipped, "truncated_by_time_limit": truncated}
+        v = validate(model, val, tcfg, device, n=val_n)
+        rec = {"step": step, "time_s": elapsed_before + time.monotonic() - start,
+               "train": _mean_logs(window_logs) if window_logs else {}, "val": v, "skipped_steps": skipped,
+               "truncated_by_time_limit": truncated}
         history.append(rec)
         window_logs.clear()
-        snap = lambda: {k: t.detach().clone() for k, t in model.state_dict().items()}  # noqa: E731
+        snap = lambda: {k: t.detach().cpu().clone() for k, t in model.state_dict().items()}  # noqa: E731
         if v["loss"] < best_any[0]:
             best_any = (v["loss"], step, snap())
         if _selectable(kind, v, tcfg) and v["loss"] < best[0]:
@@ -215,41 +364,65 @@ def _train(kind, train, val, out, model_cfg, train_cfg) -> TrainResult:
                 plot_loss_curves(history, out / "loss_curves.png", title=f"{kind} world model")
         return v
 
-    evaluate(0)
-    step = 0
-    for step in range(1, tcfg.steps + 1):
-        if pos + tcfg.batch_size > len(order):
-            order, pos = torch.randperm(len(train), generator=batch_gen), 0
-        idx = order[pos : pos + tcfg.batch_size]
-        pos += tcfg.batch_size
+    if resume is None and rank == 0:
+        evaluate(0)
+    elif out is not None and history:
+        write_json(out / "history.json", history)
+        if len(history) >= 2:
+            plot_loss_curves(history, out / "loss_curves.png", title=f"{kind} world model")
+    step = first_step - 1
+    last = tcfg.steps if stop_after is None else min(tcfg.steps, step + stop_after)
+    batches = iter(loader) if step < last else None
+    for step in range(first_step, last + 1):
+        batch = next(batches)
         for g in opt.param_groups:
             g["lr"] = _lr_at(step - 1, tcfg)
-        batch = train.index(idx).to(device)
-        res = wm_objective(model, batch, tcfg, sig_gen)
-        if not torch.isfinite(res.loss):
+        batch = batch.to(device)
+        res = ddp(batch, tcfg, sig_gen, gather=world > 1)
+        if not _all_finite(res.loss, world):
             skipped += 1
             continue
         opt.zero_grad(set_to_none=True)
         res.loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
         opt.step()
-        window_logs.append(res.logs)
+        logs = _gather_logs(res.logs, world)
+        window_logs.append(logs)
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{res.logs['loss']:.4f}")
-        truncated = (tcfg.max_minutes is not None and step < tcfg.steps
-                     and time.monotonic() - start > 60.0 * tcfg.max_minutes)
-        if step % tcfg.eval_every == 0 or step == tcfg.steps or truncated:
+            bar.set_postfix(loss=f"{logs['loss']:.4f}")
+        truncated = _broadcast_flag(tcfg.max_minutes is not None and step < tcfg.steps
+                                    and elapsed_before + time.monotonic() - start > 60.0 * tcfg.max_minutes, world)
+        if rank == 0 and (step % tcfg.eval_every == 0 or step == tcfg.steps or truncated):
             evaluate(step)
         if truncated:
             break
     if bar is not None:
         bar.close()
+    del batches
 
-    elapsed = time.monotonic() - start
+    elapsed = elapsed_before + time.monotonic() - start
     run_info = {"steps_run": step, "truncated_by_time_limit": truncated}
+    if rank != 0:
+        model.eval()
+        return TrainResult(model=model, history=[], out_dir=None, elapsed_s=elapsed, steps_run=step,
+                           steps_planned=tcfg.steps, truncated_by_time_limit=truncated)
     if out is not None:
-        save_checkpoint(out / "last.pt", model, tcfg, step, history[-1]["val"], **run_info)
+        pack = lambda b: None if b[2] is None else {"loss": b[0], "step": b[1], "state_dict": b[2]}  # noqa: E731
+        state = {
+            "optimizer": opt.state_dict(),
+            "rng": _rng_state({"sigreg": sig_gen, "loader": loader_gen}),
+            "sampler": sampler.state_dict(step),
+            "history": history,
+            "window_logs": window_logs,
+            "best": pack(best),
+            "best_any": pack(best_any),
+            "skipped_steps": skipped,
+            "elapsed_s": elapsed,
+            "world_size": world,
+            "data": None if data_root is None else str(data_root),
+        }
+        save_checkpoint(out / LAST_NAME, model, tcfg, step, history[-1]["val"], resume=state, **run_info)
     chosen = best if best[2] is not None else best_any
     note = "selected" if best[2] is not None else "no evaluation met the energy-residual bound; lowest val loss"
     model.load_state_dict(chosen[2])
@@ -260,32 +433,105 @@ def _train(kind, train, val, out, model_cfg, train_cfg) -> TrainResult:
         write_json(out / "config.json", {
             "model": kind, "config": asdict(mcfg), "train_config": asdict(tcfg), "params": model.num_parameters(),
             "selected_step": chosen[1], "selection": note, "steps_run": step, "steps_planned": tcfg.steps,
-            "truncated_by_time_limit": truncated, "elapsed_s": elapsed,
+            "truncated_by_time_limit": truncated, "elapsed_s": elapsed, "world_size": world,
+            "resumable": step < tcfg.steps,
         })
     return TrainResult(model=model, history=history, best_step=chosen[1], best_val=best_val, out_dir=out,
                        elapsed_s=elapsed, steps_run=step, steps_planned=tcfg.steps, truncated_by_time_limit=truncated)
 
 
+def default_loader(root, split: str):
+    """The windows of ``split`` at ``root`` that training and evaluation read: cut on demand (``load_split``,
+    history 8, horizon 8, stride 8 -- the windows ``load_windows`` would materialise)."""
+    from ..data import load_split
+
+    return load_split(root, split, history=8, horizon=8, stride=8)
+
+
 def train_from_root(kind: str, root, out_dir, quick: bool = False, loader=None, device: str | None = None,
-                    force: bool = False, **overrides) -> TrainResult:
+                    force: bool = False, stop_after: int | None = None, **overrides) -> TrainResult:
     """Train on the ``train`` / ``val`` splits of the dataset at ``root`` with the quick or default preset.
 
-    ``loader(root, split) -> WMBatch`` defaults to ``pcntf_warp._src.data.load_windows``; ``overrides`` replace
-    fields of the :class:`TrainConfig` preset (e.g. ``steps=100``). ``force`` lets an existing ``out_dir`` be
-    replaced; it is checked before the data are loaded.
+    ``loader(root, split)`` returns a window dataset or a ``WMBatch`` and defaults to :func:`default_loader`
+    (windows cut on demand); ``overrides`` replace fields of the :class:`TrainConfig` preset (e.g.
+    ``steps=100``). ``force`` lets an existing ``out_dir`` be replaced; it is checked before the data are loaded.
+    ``stop_after``: see :func:`train_world_model`.
     """
     if loader is None:
-        from ..data import load_windows as loader
+        loader = default_loader
     mcfg, tcfg = preset(quick)
     if device is not None:
         overrides["device"] = device
     tcfg = replace(tcfg, **overrides).validate()
     build_model(kind, mcfg)  # an unknown kind fails before the data are loaded
-    if out_dir is not None:
+    if out_dir is not None and _dist()[0] == 0:
         check_training_folder(out_dir, force)
     train = loader(root, "train")
     val = loader(root, "val")
-    return train_world_model(kind, train, val, out_dir, mcfg, tcfg, force=force)
+    return train_world_model(kind, train, val, out_dir, mcfg, tcfg, force=force, stop_after=stop_after,
+                             data_root=root)
+
+
+#: TrainConfig fields a resumed run may change (they do not alter the optimisation; ``steps`` extends the run).
+RESUME_OVERRIDES = ("steps", "device", "threads", "max_minutes", "progress", "workers")
+
+
+def read_resume_state(run_dir) -> dict:
+    """The verified ``last.pt`` of a training folder, with its resume state (raises ArgumentError when the folder
+    or its ``last.pt`` is missing, CheckpointError when that file is corrupted or holds no resume state)."""
+    import os
+
+    from ..errors import CheckpointError
+    from .checkpoint import check_state_dict, read_checkpoint
+    from .config import config_from_dict
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise ArgumentError(f"--resume: no training folder {os.fspath(d)!r}")
+    p = d / LAST_NAME
+    if not p.is_file():
+        raise ArgumentError(f"--resume: {os.fspath(d)!r} holds no {LAST_NAME} (not a training folder of pcntf)")
+    data = read_checkpoint(p)
+    where = f"--resume checkpoint {os.fspath(p)!r}"
+    r = data.get("resume")
+    keys = ("optimizer", "rng", "sampler", "history", "window_logs", "best", "best_any", "skipped_steps",
+            "elapsed_s")
+    if not isinstance(r, dict) or any(k not in r for k in keys):
+        raise CheckpointError(f"{where} holds no resume state (written before resumable checkpoints, or not a "
+                              "last.pt); retrain from scratch")
+    if not data.get("train_config"):
+        raise CheckpointError(f"{where} holds no training configuration")
+    try:
+        mcfg = config_from_dict(ELWMConfig, data["config"]).validate()
+        tcfg = config_from_dict(TrainConfig, data["train_config"]).validate()
+        model = build_model(data["model"], mcfg)
+    except Exception as exc:  # noqa: BLE001 - invalid or wrongly typed fields
+        raise CheckpointError(f"{where}: its configuration does not build a model ({exc})") from None
+    check_state_dict(model, data["state_dict"], where)
+    data["_model_cfg"], data["_train_cfg"], data["_path"] = mcfg, tcfg, p
+    return data
+
+
+def resume_training(run_dir, train, val, stop_after: int | None = None, model: str | None = None,
+                    data_root=None, **overrides) -> TrainResult:
+    """Continue the run whose folder is ``run_dir`` (its ``last.pt``) on the same ``train`` / ``val`` windows
+    and write the folder back (replaced whole when training ends). The optimizer, RNG and sampler states, the
+    history and the best weights so far are restored, so that ``N`` steps, a resume, and ``M`` more steps give
+    the run of ``N + M`` steps exactly (on CPU). ``overrides`` may change :data:`RESUME_OVERRIDES` only
+    (``steps`` extends a finished run; the learning-rate schedule then follows the new step count)."""
+    data = read_resume_state(run_dir)
+    if model is not None and model != data["model"]:
+        raise ArgumentError(f"--model {model} but {str(data['_path'])!r} holds a {data['model']} run")
+    bad = sorted(set(overrides) - set(RESUME_OVERRIDES))
+    if bad:
+        raise ArgumentError(f"a resumed run cannot change {', '.join(bad)}")
+    tcfg = replace(data["_train_cfg"], **overrides).validate()
+    if data["step"] >= tcfg.steps:
+        raise ArgumentError(f"the run in {str(run_dir)!r} already ran its {tcfg.steps} steps; pass --steps N "
+                            f"(N > {data['step']}) to extend it")
+    return train_world_model(data["model"], train, val, run_dir, data["_model_cfg"], tcfg, force=True,
+                             stop_after=stop_after, resume=data,
+                             data_root=data_root if data_root is not None else data["resume"].get("data"))
 
 
 def check_training_folder(out_dir, force: bool) -> None:
