@@ -1,0 +1,199 @@
+"""The neural time field ``T(xs, xg) = |xg - xs| / tau(xs, xg)`` (NTFields structure), and its speed model.
+
+- Coordinates are normalised to the scene box (the grid's extent mapped onto ``[-1, 1]`` along its longer side,
+  aspect kept), encoded with fixed Fourier features ``[p, sin(2 pi B p), cos(2 pi B p)]`` (``B`` Gaussian with
+  ``fourier_scale`` cycles per unit, seeded) and embedded by a Softplus MLP into ``e(p)``.
+- Start and goal embeddings are combined symmetrically, ``[max(e_s, e_g), min(e_s, e_g)]`` (elementwise), and a
+  second Softplus MLP gives ``y``; ``tau = max_speed * sigmoid(y)`` lies in ``(0, max_speed]``, so
+  ``T >= |xg - xs| / max_speed`` (no path beats the straight line at full speed). ``T(xs, xg) == T(xg, xs)``
+  holds exactly (max/min commute, ``|a - b| == |b - a|`` in floating point) and ``T(g, g) == 0``.
+- One network per scene, conditioned on any goal in it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import ArgumentError
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """Architecture of :class:`TimeField`.
+
+    Attributes:
+        fourier_features: number of Fourier frequencies (the encoding has ``2 + 2 * fourier_features`` channels).
+        fourier_scale: standard deviation of the frequencies [cycles per normalised unit; the box is 2 wide].
+        width: hidden width of both MLPs.
+        embed_layers: hidden layers of the point embedding ``e(p)``.
+        head_layers: hidden layers of the head on ``[max, min]``.
+        embed_dim: size of ``e(p)``.
+        seed: seed of the Fourier matrix and the initial weights.
+    """
+
+    fourier_features: int = 64
+    fourier_scale: float = 3.0
+    width: int = 128
+    embed_layers: int = 2
+    head_layers: int = 2
+    embed_dim: int = 128
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("fourier_features", "width", "embed_layers", "head_layers", "embed_dim"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ArgumentError(f"FieldConfig.{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.fourier_scale, (int, float)) and math.isfinite(self.fourier_scale)
+                and self.fourier_scale > 0):
+            raise ArgumentError(f"FieldConfig.fourier_scale must be a finite number > 0, got {self.fourier_scale!r}")
+        if not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**32:
+            raise ArgumentError(f"FieldConfig.seed must be an integer in [0, 2**32), got {self.seed!r}")
+
+    @classmethod
+    def quick(cls) -> FieldConfig:
+        return cls(fourier_features=16, fourier_scale=1.0, width=48, embed_layers=2, head_layers=1, embed_dim=32)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FieldConfig:
+        names = {f.name for f in fields(cls)}
+        if not isinstance(d, dict) or set(d) - names:
+            raise ArgumentError(f"FieldConfig takes the keys {sorted(names)}, got {sorted(d) if isinstance(d, dict) else d!r}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class GeoSpeed:
+    """The clearance speed ``s_geo = max_speed * clip(d - r, offset, margin) / margin`` of
+    :func:`~pcntf_warp._src.eikonal.speed.geometric_speed`; :meth:`grid` is its cell-constant form (what the
+    grid solver uses), :meth:`at` the continuous one (bilinear signed distance at the point)."""
+
+    footprint_radius: float
+    margin: float = 0.5
+    offset: float = 0.05
+    max_speed: float = 1.0
+    kind: str = "geo"
+
+    def __post_init__(self):
+        if self.kind != "geo":
+            raise ArgumentError(f"speed model kind must be 'geo', got {self.kind!r}")
+        if not (math.isfinite(self.footprint_radius) and self.footprint_radius >= 0):
+            raise ArgumentError(f"footprint_radius must be >= 0 [m], got {self.footprint_radius!r}")
+        if not (math.isfinite(self.offset) and math.isfinite(self.margin) and 0 < self.offset < self.margin):
+            raise ArgumentError(f"speed model needs 0 < offset < margin [m], got {self.offset}, {self.margin}")
+        if not (math.isfinite(self.max_speed) and self.max_speed > 0):
+            raise ArgumentError(f"max_speed must be > 0 [m/s], got {self.max_speed!r}")
+
+    @classmethod
+    def for_robot(cls, robot) -> GeoSpeed:
+        return cls(footprint_radius=float(robot.footprint_radius), max_speed=float(robot.max_speed))
+
+    def grid(self, grid) -> np.ndarray:
+        from ..eikonal.speed import geometric_speed
+
+        return geometric_speed(grid, self.footprint_radius, margin=self.margin, offset=self.offset,
+                               max_speed=self.max_speed)
+
+    def at(self, grid, points) -> np.ndarray:
+        """Continuous speed [m/s] at world points ``[N, 2]`` (bilinear signed distance)."""
+        d = grid.sample("sdf", np.asarray(points, dtype=np.float64)) - self.footprint_radius
+        return self.max_speed * np.clip(d, self.offset, self.margin) / self.margin
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def scene_hash(grid) -> str:
+    """SHA-256 of the scene grid: origin, resolution and the occupancy, signed-distance, friction, rolling-
+    resistance and material arrays (dtype, shape and bytes)."""
+    h = hashlib.sha256()
+    h.update(np.asarray(grid.origin, np.float64).tobytes())
+    h.update(np.float64(grid.resolution).tobytes())
+    for name in ("occupancy", "sdf", "friction", "rolling_resistance", "material"):
+        a = np.ascontiguousarray(getattr(grid, name))
+        h.update(f"\0{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def scene_box(grid) -> tuple[tuple[float, float], float]:
+    """``(centre [m], half extent [m])`` of the normalisation box of a grid (the longer side maps to [-1, 1])."""
+    w, hgt = grid.size
+    centre = (float(grid.origin[0] + 0.5 * w), float(grid.origin[1] + 0.5 * hgt))
+    return centre, float(0.5 * max(w, hgt))
+
+
+def _mlp(n_in: int, width: int, layers: int, n_out: int) -> nn.Sequential:
+    mods: list[nn.Module] = []
+    d = n_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, width), nn.Softplus(beta=1.0)]
+        d = width
+    mods.append(nn.Linear(d, n_out))
+    return nn.Sequential(*mods)
+
+
+class TimeField(nn.Module):
+    """Goal-conditioned arrival time ``T(xs, xg)`` [s] over one scene (see the module docstring).
+
+    Args:
+        config: the architecture.
+        centre: centre of the scene box [m].
+        half_extent: half of the box's longer side [m].
+        max_speed: the speed bound [m/s] of ``tau``.
+    """
+
+    def __init__(self, config: FieldConfig, centre=(0.0, 0.0), half_extent: float = 1.0, max_speed: float = 1.0):
+        super().__init__()
+        if not (math.isfinite(half_extent) and half_extent > 0):
+            raise ArgumentError(f"half_extent must be > 0 [m], got {half_extent!r}")
+        self.config = config
+        gen = torch.Generator().manual_seed(int(config.seed))
+        self.register_buffer("centre", torch.tensor(centre, dtype=torch.float32).reshape(2))
+        self.register_buffer("half_extent", torch.tensor(float(half_extent), dtype=torch.float32))
+        self.register_buffer("max_speed", torch.tensor(float(max_speed), dtype=torch.float32))
+        self.register_buffer("freqs", torch.randn(2, config.fourier_features, generator=gen) * config.fourier_scale)
+        n_in = 2 + 2 * config.fourier_features
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(config.seed))
+            self.embed = _mlp(n_in, config.width, config.embed_layers, config.embed_dim)
+            self.head = _mlp(2 * config.embed_dim, config.width, config.head_layers, 1)
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.centre) / self.half_extent
+
+    def embedding(self, x: torch.Tensor) -> torch.Tensor:
+        p = self.normalise(x)
+        a = (2.0 * math.pi) * (p @ self.freqs)
+        return self.embed(torch.cat([p, torch.sin(a), torch.cos(a)], dim=-1))
+
+    def tau(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
+        """The bounded factor ``tau`` in ``(0, max_speed]`` [m/s]."""
+        es, eg = self.embedding(xs), self.embedding(xg)
+        y = self.head(torch.cat([torch.maximum(es, eg), torch.minimum(es, eg)], dim=-1)).squeeze(-1)
+        return self.max_speed * torch.sigmoid(y)
+
+    def forward(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
+        """``T [N]`` [s] for starts ``xs [N, 2]`` and goals ``xg [N, 2]`` [m] (a single goal ``[2]`` or ``[1, 2]``
+        broadcasts)."""
+        xs, xg = torch.broadcast_tensors(xs, xg.reshape(-1, 2) if xg.dim() == 1 else xg)
+        dist = torch.linalg.vector_norm(xg - xs, dim=-1)
+        return dist / self.tau(xs, xg)
+
+    def time_and_grad(self, xs: torch.Tensor, xg: torch.Tensor, create_graph: bool = False):
+        """``T [N]`` and ``(grad_xs T, grad_xg T)`` [s/m] by autograd."""
+        with torch.enable_grad():
+            xs = xs.detach().requires_grad_(True)
+            xg = torch.broadcast_to(xg.reshape(-1, 2), xs.shape).detach().requires_grad_(True)
+            t = self.forward(xs, xg)
+            gs, gg = torch.autograd.grad(t.sum(), (xs, xg), create_graph=create_graph)
+        return t, gs, gg
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())

@@ -1,0 +1,234 @@
+"""Training a :class:`~.model.TimeField` on one scene: initialised from the grid Eikonal solver, refined with the
+Eikonal PINN loss (no expert paths).
+
+1. **Grid initialisation** (the paper: "the Eikonal solver formalises the time fields initialisation"): arrival
+   times of ``solve_eikonal(grid, goal, geometric_speed(grid, r), order 2)`` for ``goals`` seeded goals drawn
+   uniformly over the reachable free space, sampled (bilinear ``T`` and its gradient) at ``points_per_goal``
+   uniform free points each. The field regresses ``log T`` (relative error) and, with ``grad_weight``, the
+   gradient of the grid field too (Sobolev term).
+2. **PINN refinement**: random pairs ``(xs, xg)`` of free points with the *continuous* clearance speed ``S`` at
+   both (bilinear signed distance), and the NTFields loss ``Shat/S + S/Shat - 2`` with ``Shat = 1/|grad T|`` at
+   both endpoints; the supervised term stays in with weight ``data_weight``. ``T(g, g) = 0`` holds by the
+   factorisation.
+
+Training is bounded by its step counts (never by the clock); the wall time is only recorded.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+
+from ..errors import ArgumentError
+from .model import FieldConfig, GeoSpeed, TimeField, scene_box
+
+
+@dataclass(frozen=True)
+class FieldTrainConfig:
+    """Training preset (see the module docstring). ``quick()`` trains in a second or two (tests)."""
+
+    goals: int = 192
+    points_per_goal: int = 2048
+    pool: int = 200_000
+    batch: int = 4096
+    sup_steps: int = 1200
+    pinn_steps: int = 300
+    pinn_batch: int = 2048
+    lr: float = 2e-3
+    lr_final: float = 5e-5
+    grad_weight: float = 0.0
+    data_weight: float = 1.0
+    pinn_weight: float = 0.05
+    exclude_cells: float = 2.0
+    seed: int = 0
+    threads: int | None = None
+
+    def __post_init__(self):
+        for name in ("goals", "points_per_goal", "pool", "batch", "pinn_batch"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise ArgumentError(f"FieldTrainConfig.{name} must be an integer >= 1, got {v!r}")
+        for name in ("sup_steps", "pinn_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 0:
+                raise ArgumentError(f"FieldTrainConfig.{name} must be an integer >= 0, got {v!r}")
+        if self.sup_steps + self.pinn_steps < 1:
+            raise ArgumentError("FieldTrainConfig needs at least one step")
+        for name in ("lr", "lr_final"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ArgumentError(f"FieldTrainConfig.{name} must be > 0, got {v!r}")
+        for name in ("grad_weight", "data_weight", "pinn_weight", "exclude_cells"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ArgumentError(f"FieldTrainConfig.{name} must be >= 0, got {v!r}")
+        if not 0 <= int(self.seed) < 2**32:
+            raise ArgumentError(f"FieldTrainConfig.seed must be in [0, 2**32), got {self.seed!r}")
+
+    @classmethod
+    def quick(cls, **kw) -> FieldTrainConfig:
+        base = dict(goals=12, points_per_goal=512, pool=8192, batch=512, sup_steps=150, pinn_steps=40,
+                    pinn_batch=256, lr=5e-3)
+        base.update(kw)
+        return cls(**base)
+
+    @property
+    def steps(self) -> int:
+        return self.sup_steps + self.pinn_steps
+
+    def with_steps(self, steps: int) -> FieldTrainConfig:
+        """The same preset with ``steps`` in total, split between the phases in the preset's proportion."""
+        if int(steps) != steps or steps < 1:
+            raise ArgumentError(f"steps must be an integer >= 1, got {steps!r}")
+        pinn = int(round(steps * self.pinn_steps / self.steps))
+        return FieldTrainConfig(**{**asdict(self), "sup_steps": int(steps) - pinn, "pinn_steps": pinn})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FieldTrainConfig:
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def reachable_mask(grid, speed: GeoSpeed) -> np.ndarray:
+    """Free cells connected to the most open free cell (largest signed distance): the space goals and sample
+    points are drawn from (cells cut off from it have no finite arrival time)."""
+    from ..eikonal.solver import EikonalConfig, solve_eikonal
+
+    free = grid.free
+    if not free.any():
+        raise ArgumentError("the scene grid has no free cell")
+    sdf = np.where(free, grid.sdf, -np.inf)
+    iy, ix = np.unravel_index(int(np.argmax(sdf)), sdf.shape)
+    goal = (grid.origin[0] + (ix + 0.5) * grid.resolution, grid.origin[1] + (iy + 0.5) * grid.resolution)
+    sol = solve_eikonal(grid, goal, speed.grid(grid), config=EikonalConfig(order=1, corner_radius=0))
+    return np.isfinite(sol.T) & free
+
+
+def sample_free(grid, mask: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points ``[n, 2]`` [m] uniform over the cells of ``mask`` (a thousandth of a cell inside them)."""
+    iy, ix = np.nonzero(mask)
+    k = rng.integers(0, iy.size, size=n)
+    u = rng.uniform(1e-3, 1.0 - 1e-3, size=(n, 2))
+    h = grid.resolution
+    return np.stack([grid.origin[0] + (ix[k] + u[:, 0]) * h, grid.origin[1] + (iy[k] + u[:, 1]) * h], axis=1)
+
+
+def grid_targets(grid, speed: GeoSpeed, goals: np.ndarray, points_per_goal: int, mask, rng, exclude: float,
+                 device: str = "cpu"):
+    """Supervision from the grid solver: ``(xs [K, 2], xg [K, 2], T [K], grad_xs T [K, 2])`` at
+    ``points_per_goal`` random free points per goal (non-finite and near-goal samples dropped)."""
+    from ..eikonal.query import sample_time
+    from ..eikonal.solver import EikonalConfig, solve_eikonal
+
+    S = speed.grid(grid)
+    cfg = EikonalConfig(order=2)
+    out_s, out_g, out_t, out_d = [], [], [], []
+    for g in goals:
+        sol = solve_eikonal(grid, tuple(g), S, config=cfg, device=device if device.startswith("cuda") else "cpu")
+        pts = sample_free(grid, mask, points_per_goal, rng)
+        t, d = sample_time(sol, pts)
+        ok = np.isfinite(t) & np.isfinite(d).all(axis=1) & (np.linalg.norm(pts - g, axis=1) > exclude) & (t > 0)
+        out_s.append(pts[ok])
+        out_g.append(np.broadcast_to(g, (int(ok.sum()), 2)))
+        out_t.append(t[ok])
+        out_d.append(d[ok])
+    return (np.concatenate(out_s), np.concatenate(out_g), np.concatenate(out_t), np.concatenate(out_d))
+
+
+@dataclass
+class FieldTrainResult:
+    model: TimeField
+    history: list
+    train_s: float
+    steps_run: int
+
+
+def ntf_speed_loss(grad: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+    """NTFields loss ``Shat/S + S/Shat - 2`` with ``Shat = 1/|grad T|`` (zero exactly when ``S |grad T| = 1``)."""
+    q = speed * torch.linalg.vector_norm(grad, dim=-1).clamp_min(1e-6)
+    return q + 1.0 / q - 2.0
+
+
+def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfig | None = None, *,
+                speed: GeoSpeed | None = None, device: str = "cpu", progress=None) -> FieldTrainResult:
+    """Train a time field for ``scene`` (a loaded :class:`~pcntf_warp._src.scenes.loader.Scene`).
+
+    ``progress(step, record)`` is called with every logged record (about 20 per run) when given.
+    """
+    from ..runtime import parse_device
+    from .checkpoint import torch_device
+
+    config = config or FieldConfig()
+    train = train or FieldTrainConfig()
+    speed = speed or GeoSpeed.for_robot(scene.robot)
+    dev = torch_device(parse_device(device))
+    grid = scene.grid
+    if train.threads is not None:
+        torch.set_num_threads(int(train.threads))
+    start = time.perf_counter()
+    rng = np.random.default_rng(train.seed)
+    mask = reachable_mask(grid, speed)
+    goals = sample_free(grid, mask, train.goals, rng)
+    exclude = train.exclude_cells * grid.resolution
+    xs, xg, t, d = grid_targets(grid, speed, goals, train.points_per_goal, mask, rng, exclude)
+    pool = sample_free(grid, mask, train.pool, rng)
+    pool_s = speed.at(grid, pool)
+
+    f32 = dict(dtype=torch.float32, device=dev)
+    xs_t, xg_t = torch.as_tensor(xs, **f32), torch.as_tensor(xg, **f32)
+    logt_t, d_t = torch.as_tensor(np.log(t), **f32), torch.as_tensor(d, **f32)
+    pool_t, pool_s_t = torch.as_tensor(pool, **f32), torch.as_tensor(pool_s, **f32)
+
+    centre, half = scene_box(grid)
+    model = TimeField(config, centre, half, max_speed=speed.max_speed).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=train.lr)
+    total = train.steps
+    gen = torch.Generator(device="cpu").manual_seed(int(train.seed) + 1)
+    history = []
+    log_every = max(1, total // 20)
+    for step in range(total):
+        frac = step / max(1, total - 1)
+        lr = train.lr_final + 0.5 * (train.lr - train.lr_final) * (1.0 + math.cos(math.pi * frac))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        pinn = step >= train.sup_steps
+        idx = torch.randint(0, len(xs_t), (train.batch if not pinn else min(train.batch, train.pinn_batch),),
+                            generator=gen).to(dev)
+        rec = {"step": step, "lr": lr}
+        # Random order of start and goal: the network is symmetric anyway, but the gradient term is per end.
+        if train.grad_weight > 0 or pinn:
+            tp, gs, _ = model.time_and_grad(xs_t[idx], xg_t[idx], create_graph=True)
+        else:
+            tp, gs = model(xs_t[idx], xg_t[idx]), None
+        data = (torch.log(tp.clamp_min(1e-9)) - logt_t[idx]).pow(2).mean()
+        loss = data if not pinn else train.data_weight * data
+        rec["data"] = float(data.detach())
+        if train.grad_weight > 0:
+            dd = d_t[idx]  # relative to the target's norm (1/S): walls' slow cells do not dominate
+            gl = ((gs - dd).pow(2).sum(-1) / dd.pow(2).sum(-1).clamp_min(1e-6)).mean()
+            loss = loss + train.grad_weight * gl
+            rec["grad"] = float(gl.detach())
+        if pinn:
+            n = train.pinn_batch
+            a = torch.randint(0, len(pool_t), (n,), generator=gen).to(dev)
+            b = torch.randint(0, len(pool_t), (n,), generator=gen).to(dev)
+            _, ga, gb = model.time_and_grad(pool_t[a], pool_t[b], create_graph=True)
+            eik = 0.5 * (ntf_speed_loss(ga, pool_s_t[a]).mean() + ntf_speed_loss(gb, pool_s_t[b]).mean())
+            loss = loss + train.pinn_weight * eik
+            rec["eikonal"] = float(eik.detach())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        rec["loss"] = float(loss.detach())
+        if not math.isfinite(rec["loss"]):
+            raise FloatingPointError(f"time-field training diverged at step {step} (loss {rec['loss']})")
+        if step % log_every == 0 or step == total - 1:
+            history.append(rec)
+            if progress is not None:
+                progress(step, rec)
+    model.eval()
+    return FieldTrainResult(model=model, history=history, train_s=time.perf_counter() - start, steps_run=total)

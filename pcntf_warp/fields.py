@@ -1,0 +1,35 @@
+"""Neural time fields ``T(xs, xg) = |xg - xs| / tau(xs, xg)`` (NTFields structure, symmetric in start and goal,
+one network per scene), initialised from the grid Eikonal solver and refined with the Eikonal PINN loss.
+
+Example::
+
+    from pcntf_warp.scenes import load_scene
+    from pcntf_warp.fields import train_field, evaluate_field, save_field, load_field
+    scene = load_scene("scenes/rooms_0.usda")
+    result = train_field(scene)
+    save_field("out/field/field.pt", result.model, speed=GeoSpeed.for_robot(scene.robot), grid=scene.grid)
+"""
+
+from ._src.fields import (
+    CHECKPOINT_NAME,
+    FieldConfig,
+    FieldTrainConfig,
+    FieldTrainResult,
+    GeoSpeed,
+    TimeField,
+    evaluate_field,
+    follow_paths,
+    load_field,
+    ntf_speed_loss,
+    save_field,
+    save_plots,
+    scene_box,
+    scene_hash,
+    train_field,
+)
+
+__all__ = [
+    "CHECKPOINT_NAME", "FieldConfig", "FieldTrainConfig", "FieldTrainResult", "GeoSpeed", "TimeField",
+    "evaluate_field", "follow_paths", "load_field", "ntf_speed_loss", "save_field", "save_plots", "scene_box",
+    "scene_hash", "train_field",
+]

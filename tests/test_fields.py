@@ -1,0 +1,225 @@
+"""Neural time field (pcntf_warp.fields): structure, training, gradients, checkpoints, CLI help."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+import torch
+
+from pcntf_warp.errors import CheckpointError
+from pcntf_warp.fields import (
+    FieldConfig,
+    FieldTrainConfig,
+    GeoSpeed,
+    TimeField,
+    load_field,
+    save_field,
+    scene_box,
+    scene_hash,
+    train_field,
+)
+from pcntf_warp._src.fields.evaluate import eval_goals, follow_paths, residual_stats
+from pcntf_warp._src.fields.train import reachable_mask
+
+TINY_TRAIN = dict(goals=8, points_per_goal=384, pool=4096, batch=512, sup_steps=300, pinn_steps=50, pinn_batch=256,
+                  lr=5e-3)
+
+
+@pytest.fixture(scope="module")
+def scene(flat_scene):
+    return flat_scene
+
+
+@pytest.fixture(scope="module")
+def speed(scene):
+    return GeoSpeed.for_robot(scene.robot)
+
+
+@pytest.fixture(scope="module")
+def trained(scene, speed):
+    torch.set_num_threads(1)
+    return train_field(scene, FieldConfig.quick(), FieldTrainConfig(**TINY_TRAIN), speed=speed)
+
+
+def _model(scene, seed=0):
+    return TimeField(FieldConfig.quick() if seed == 0 else FieldConfig(seed=seed, width=32, embed_dim=16,
+                                                                         fourier_features=8),
+                     *scene_box(scene.grid))
+
+
+def _points(scene, n, seed):
+    rng = np.random.default_rng(seed)
+    lo = np.asarray(scene.grid.origin)
+    return torch.as_tensor(lo + rng.uniform(0.3, 1.0, (n, 2)) * np.asarray(scene.grid.size) * 0.9,
+                           dtype=torch.float32)
+
+
+def test_symmetric_and_zero_at_goal(scene):
+    m = _model(scene)
+    a, b = _points(scene, 256, 1), _points(scene, 256, 2)
+    with torch.no_grad():
+        assert torch.equal(m(a, b), m(b, a))  # exactly, by construction
+        t0 = m(a, a)
+    assert torch.equal(t0, torch.zeros_like(t0))
+    # tau in (0, max_speed]: T never beats the straight line at full speed
+    with torch.no_grad():
+        assert bool((m(a, b) >= torch.linalg.vector_norm(a - b, dim=1) / m.max_speed - 1e-6).all())
+    # gradients too: grad_xs T(a, b) == grad_xg T(b, a)
+    _, ga, _ = m.time_and_grad(a, b)
+    _, _, gb = m.time_and_grad(b, a)
+    assert torch.equal(ga, gb)
+
+
+def test_gradient_matches_finite_differences(scene):
+    m = _model(scene, seed=3).double()
+    a, b = _points(scene, 16, 3).double(), _points(scene, 16, 4).double()
+    _, ga, gb = m.time_and_grad(a, b)
+    eps = 1e-6
+    with torch.no_grad():
+        for k in range(2):
+            e = torch.zeros(2, dtype=torch.float64)
+            e[k] = eps
+            fd_a = (m(a + e, b) - m(a - e, b)) / (2 * eps)
+            fd_b = (m(a, b + e) - m(a, b - e)) / (2 * eps)
+            assert torch.allclose(ga[:, k], fd_a, rtol=1e-5, atol=1e-7)
+            assert torch.allclose(gb[:, k], fd_b, rtol=1e-5, atol=1e-7)
+
+
+def test_training_lowers_the_residual(scene, speed, trained):
+    mask = reachable_mask(scene.grid, speed)
+    goals = eval_goals(scene.grid, mask, 3, seed=5)
+    before = residual_stats(_model(scene), scene.grid, speed, goals, points=1500, seed=5, mask=mask)
+    after = residual_stats(trained.model, scene.grid, speed, goals, points=1500, seed=5, mask=mask)
+    assert after["residual"] < 0.75 * before["residual"], (before["residual"], after["residual"])
+    assert after["time_rel_error_median"] < before["time_rel_error_median"]
+    assert after["time_rel_error_median"] < 0.25
+    assert trained.steps_run == TINY_TRAIN["sup_steps"] + TINY_TRAIN["pinn_steps"]
+    # the grid solver's own residual under the continuous speed is small
+    assert after["grid_residual"] < 0.2
+
+
+def test_training_is_seeded(scene, speed, trained):
+    again = train_field(scene, FieldConfig.quick(), FieldTrainConfig(**{**TINY_TRAIN, "sup_steps": 5,
+                                                                        "pinn_steps": 2}), speed=speed)
+    twice = train_field(scene, FieldConfig.quick(), FieldTrainConfig(**{**TINY_TRAIN, "sup_steps": 5,
+                                                                        "pinn_steps": 2}), speed=speed)
+    for (k, v), w in zip(again.model.state_dict().items(), twice.model.state_dict().values()):
+        assert torch.equal(v, w), k
+
+
+def test_paths_follow_the_field(scene, speed, trained):
+    mask = reachable_mask(scene.grid, speed)
+    starts = np.array([[0.8, 0.8], [1.0, 2.0]])
+    goals = np.array([[2.5, 1.0], [4.0, 0.8]])
+    reached, collided, _ = follow_paths(trained.model, scene.grid, starts, goals, max_steps=400)
+    assert reached.shape == (2,) and collided.shape == (2,)
+    assert not (reached & collided).any()
+    assert mask.any()
+
+
+def test_checkpoint_round_trip(tmp_path, scene, speed, trained):
+    path = save_field(tmp_path / "field.pt", trained.model, speed=speed, grid=scene.grid, meta={"x": 1})
+    model, info = load_field(path, grid=scene.grid)
+    assert info["scene_hash"] == scene_hash(scene.grid) and info["meta"] == {"x": 1}
+    assert info["speed_model"] == speed
+    a, b = _points(scene, 64, 7), _points(scene, 64, 8)
+    with torch.no_grad():
+        assert torch.equal(model(a, b), trained.model(a, b))
+    assert not list(tmp_path.glob(".field.pt.*"))  # atomic write leaves no temporary
+
+
+def test_bad_checkpoints_are_named(tmp_path, scene, speed, trained, flat_description):
+    path = save_field(tmp_path / "field.pt", trained.model, speed=speed, grid=scene.grid)
+    # another scene: same layout with one more obstacle
+    other = scene.grid.__class__(**{**scene.grid.__dict__, "sdf": scene.grid.sdf + np.float32(0.01)})
+    with pytest.raises(CheckpointError, match="another scene"):
+        load_field(path, grid=other)
+    # truncated
+    bad = tmp_path / "trunc.pt"
+    bad.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        load_field(bad)
+    (tmp_path / "junk.pt").write_bytes(b"\0" * 1000)
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        load_field(tmp_path / "junk.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_field(tmp_path / "missing.pt")
+    payload = torch.load(path, weights_only=True)
+    key = next(k for k in payload["state_dict"] if k.endswith("weight"))
+    for name, edit, match in (
+        ("shape", lambda p: p["state_dict"].__setitem__(key, torch.zeros(3, 3)), "has shape"),
+        ("nan", lambda p: p["state_dict"].__setitem__(key, p["state_dict"][key] * float("nan")), "non-finite"),
+        ("keys", lambda p: p["state_dict"].pop(key), "missing keys"),
+        ("format", lambda p: p.__setitem__("format", "other"), "not a time-field checkpoint"),
+        ("config", lambda p: p["config"].__setitem__("width", -1), "invalid configuration"),
+    ):
+        p = torch.load(path, weights_only=True)
+        edit(p)
+        torch.save(p, tmp_path / f"{name}.pt")
+        with pytest.raises(CheckpointError, match=match):
+            load_field(tmp_path / f"{name}.pt")
+
+
+def test_devices(scene):
+    from pcntf_warp.errors import ArgumentError
+
+    m = _model(scene)
+    with pytest.raises(ArgumentError):
+        load_field("x.pt", device="gpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ArgumentError, match="not available"):
+            from pcntf_warp._src.fields.checkpoint import torch_device
+
+            torch_device("cuda:0")
+    else:
+        m = m.to("cuda:0")
+        a = _points(scene, 8, 1).to("cuda:0")
+        assert torch.isfinite(m(a, a.flip(0))).all()
+
+
+def _parser():
+    from pcntf_warp._src.cli.field import register_eval, register_train
+
+    parser = argparse.ArgumentParser(prog="pcntf")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register_train(sub.add_parser("train").add_subparsers(dest="train_command", required=True))
+    register_eval(sub.add_parser("eval").add_subparsers(dest="eval_command", required=True))
+    return parser
+
+
+@pytest.mark.parametrize("argv", [["train", "field", "--help"], ["eval", "field", "--help"]])
+def test_help(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        _parser().parse_args(argv)
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "field" in out and "usage" in out
+
+
+def test_cli_train_and_eval(tmp_path, flat_scene_path, capsys, monkeypatch):
+    import json
+
+    from pcntf_warp._src.fields import evaluate as ev
+
+    monkeypatch.setattr(ev, "EVAL_POINTS", 500)
+    monkeypatch.setattr(ev, "EVAL_GOALS", 2)
+    out = tmp_path / "tf"
+    args = _parser().parse_args(["train", "field", str(flat_scene_path), "--out", str(out), "--quick", "--steps", "30",
+                                 "--json"])
+    assert args.func(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["steps_run"] == 30 and (out / "field.pt").exists() and (out / "train.json").exists()
+    args = _parser().parse_args(["eval", "field", str(out), "--json"])
+    # a smaller evaluation for the test: few goals and points, few pairs
+    real = ev.evaluate_field
+    monkeypatch.setattr("pcntf_warp._src.fields.evaluate_field",
+                        lambda *a, **k: real(*a, **{**k, "goals": 2, "points": 500, "pairs": 4}))
+    assert args.func(args) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in ("residual", "residual_median", "grid_residual", "grid_residual_median", "time_rel_error_median",
+                "path_success", "train_s", "query_ms"):
+        assert key in res and np.isfinite(res[key]), key
+    assert (out / "residual_map.png").stat().st_size > 0 and (out / "time_field.png").stat().st_size > 0
+    assert (out / "eval.json").exists()
