@@ -137,6 +137,14 @@ def ws(tmp_path_factory):
             del d["episodes"]
             text = json.dumps(d)
         m.write_text(text)
+    # training folders given to `train wm --resume`
+    rs = root / "rs"
+    for name in ("trunc", "flip", "nostate"):
+        shutil.copytree(root / "elwm", rs / name)
+    last = (root / "elwm" / "last.pt").read_bytes()
+    (rs / "trunc" / "last.pt").write_bytes(last[: len(last) // 2])
+    _flip_in_largest_member(root / "elwm" / "last.pt", rs / "flip" / "last.pt", member_prefix="")
+    shutil.copy(root / "elwm" / "checkpoint.pt", rs / "nostate" / "last.pt")  # a checkpoint without resume state
     (root / "foreign").mkdir()
     (root / "foreign" / "notes.txt").write_text("not a dataset\n")
     (root / "afile").write_text("a file\n")
@@ -238,6 +246,24 @@ CASES = [
     Case("train_exists", _train("{ws}/q", out="{ws}/elwm"), ("{ws}/elwm", "--force"), untouched=("{ws}/elwm",)),
     Case("train_force_foreign", _train("{ws}/q", "--force", out="{ws}/foreign"), ("foreign", "refusing"),
          untouched=("{ws}/foreign",)),
+    Case("resume_missing", ("train", "wm", "--resume", "{tmp}/nothing", "--data", "{ws}/q"),
+         ("--resume", "nothing", "no training folder"), untouched=("{tmp}/nothing",)),
+    Case("resume_foreign", ("train", "wm", "--resume", "{ws}/foreign", "--data", "{ws}/q"),
+         ("--resume", "foreign", "last.pt"), untouched=("{ws}/foreign",)),
+    Case("resume_truncated", ("train", "wm", "--resume", "{ws}/rs/trunc", "--data", "{ws}/q", "--steps", "3"),
+         ("rs/trunc/last.pt", "truncated or corrupted"), untouched=("{ws}/rs/trunc",)),
+    Case("resume_flipped", ("train", "wm", "--resume", "{ws}/rs/flip", "--data", "{ws}/q", "--steps", "3"),
+         ("rs/flip/last.pt", "SHA-256"), untouched=("{ws}/rs/flip",)),
+    Case("resume_no_state", ("train", "wm", "--resume", "{ws}/rs/nostate", "--data", "{ws}/q", "--steps", "3"),
+         ("rs/nostate/last.pt", "no resume state"), untouched=("{ws}/rs/nostate",)),
+    Case("resume_finished", ("train", "wm", "--resume", "{ws}/elwm", "--data", "{ws}/q"),
+         ("already ran", "--steps"), untouched=("{ws}/elwm",)),
+    Case("resume_wrong_model", ("train", "wm", "--resume", "{ws}/elwm", "--model", "generic", "--data", "{ws}/q",
+                                "--steps", "3"), ("--model generic", "elwm"), untouched=("{ws}/elwm",)),
+    Case("resume_with_seed", ("train", "wm", "--resume", "{ws}/elwm", "--seed", "3", "--data", "{ws}/q"),
+         ("--seed", "--resume"), untouched=("{ws}/elwm",)),
+    Case("train_no_model", ("train", "wm", "--quick", "--out", "{tmp}/run", "--data", "{ws}/q"),
+         ("--model", "--resume"), untouched=NO_RUN),
     Case("eval_out_exists", ("eval", "wm", "--elwm", "{ws}/elwm", "--generic", "{ws}/gen", "--data", "{ws}/q",
                              "--out", "{ws}/existing.json"), ("existing.json", "--force"),
          untouched=("{ws}/existing.json",)),
@@ -319,7 +345,10 @@ def test_interrupted_training_keeps_the_old_folder(ws, tmp_path, capsys, monkeyp
             raise KeyboardInterrupt
         return objective(*args, **kwargs)
 
-    monkeypatch.setattr(train, "wm_objective", interrupt)
+    from pcntf_warp._src.wm import losses
+
+    monkeypatch.setattr(train, "wm_objective", interrupt)  # validation
+    monkeypatch.setattr(losses, "wm_objective", interrupt)  # training steps, through WorldModel.forward
     capsys.readouterr()
     code = main(["train", "wm", "--model", "generic", "--quick", "--steps", "5", "--data", str(ws / "q"),
                  "--out", str(run), "--force", "--json"])
@@ -405,3 +434,22 @@ def test_a_time_limited_run_says_so_in_the_summary_and_in_eval(ws, tmp_path, cap
         assert split["generic"]["truncated_by_time_limit"] is True
         assert split["elwm"]["truncated_by_time_limit"] is False and split["elwm"]["trained_steps"] == 1
     assert len(err.strip().splitlines()) == 1 and "generic" in err and "truncated_by_time_limit" in err
+
+
+# --------------------------------------------------------------------------------------------- --resume
+
+
+def test_stop_after_then_resume_through_the_cli(ws, tmp_path, capsys):
+    run = tmp_path / "run"
+    base = ["train", "wm", "--json", "--threads", "1"]
+    assert main([*base, "--model", "generic", "--quick", "--steps", "2", "--stop-after", "1", "--data",
+                 str(ws / "q"), "--out", str(run)]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["steps_run"] == 1 and first["steps_planned"] == 2 and not first["truncated_by_time_limit"]
+    assert json.loads((run / "config.json").read_text())["resumable"] is True
+    assert main([*base, "--resume", str(run)]) == 0  # the dataset folder comes from last.pt
+    second = json.loads(capsys.readouterr().out)
+    assert second["steps_run"] == 2 and second["data"] == str(ws / "q")
+    # the stop is not an evaluation point (quick: eval_every 20), so the history is that of a 2-step run
+    assert [h["step"] for h in json.loads((run / "history.json").read_text())] == [0, 2]
+    assert _siblings(run) == []

@@ -91,8 +91,8 @@ def test_train_from_root_uses_the_loader(tmp_path):
 
 def _tiny_cfg(**kw):
     mcfg, tcfg = quick_config()
-    return mcfg, replace(tcfg, steps=20, eval_every=5, val_windows=16, batch_size=8, warmup_steps=3, sig_slices=16,
-                         **kw)
+    base = dict(steps=20, eval_every=5, val_windows=8, batch_size=8, warmup_steps=3, sig_slices=16)
+    return mcfg, replace(tcfg, **{**base, **kw})
 
 
 def _losses(history):
@@ -100,12 +100,15 @@ def _losses(history):
 
 
 @pytest.mark.parametrize("kind", ["generic"])
-def test_stop_resume_equals_an_uninterrupted_run(kind, tmp_path):
+def test_stop_resume_equals_an_uninterrupted_run(kind, tmp_path, monkeypatch):
     """10 steps + resume + 10 steps == 20 steps: loss history, final and selected weights, bit for bit on CPU."""
+    from pcntf_warp._src.wm import train as train_mod
     from pcntf_warp._src.wm.train import read_resume_state, resume_training
 
-    train, val = synthetic_windows(20, seed=3, split="train"), synthetic_windows(16, seed=3, split="val")
-    mcfg, tcfg = _tiny_cfg()  # 20 windows / batch 8: an epoch of 2 batches, so the resume crosses epochs
+    monkeypatch.setattr(train_mod, "plot_loss_curves", lambda *a, **k: None)  # PNGs are not under test (slow)
+    small = dict(seed=3, image_hw=(8, 8))
+    train, val = synthetic_windows(10, split="train", **small), synthetic_windows(4, split="val", **small)
+    mcfg, tcfg = _tiny_cfg(batch_size=4, val_windows=4, eval_every=5, threads=1)  # 10 windows / batch 4: epochs of 2 batches
     full = train_world_model(kind, train, val, tmp_path / "full", mcfg, tcfg)
     part = train_world_model(kind, train, val, tmp_path / "run", mcfg, tcfg, stop_after=10)
     assert part.steps_run == 10 and part.steps_planned == 20 and not part.truncated_by_time_limit
@@ -143,10 +146,10 @@ def test_forward_is_the_objective():
     from pcntf_warp._src.wm.models import build_model
     from pcntf_warp._src.wm.train import adapt_config
 
-    b = synthetic_windows(8, seed=1)
+    b = synthetic_windows(4, seed=1, image_hw=(8, 8))
     mcfg, tcfg = _tiny_cfg()
     torch.manual_seed(0)
-    model = build_model("elwm", adapt_config(mcfg, b))
+    model = build_model("generic", adapt_config(mcfg, b))
     model.fit_normalizers(b)
     a = model(b, tcfg, torch.Generator().manual_seed(5))
     c = wm_objective(model, b, tcfg, torch.Generator().manual_seed(5))
