@@ -8,13 +8,18 @@ Typical use::
     state = model.encode(rgbd_history, proprio_history, meta)    # LatentState at the current time
     motion = model.predict_motion(state.repeat_interleave(C), candidate_actions)  # [N*C, K, ...] poses, twists
 
-Training and evaluation::
+Training and evaluation (``train`` / ``val``: a ``WMBatch`` or a window dataset such as
+``pcntf_warp.data.load_split``'s, whose windows a DataLoader cuts on demand)::
 
-    result = wm.train_world_model("elwm", train_batch, val_batch, "runs/elwm", *wm.quick_config())
-    tables = wm.evaluate_world_models(elwm, generic, {"heldout_regime": b1, "heldout_scene": b2})
+    result = wm.train_world_model("elwm", train, val, "runs/elwm", *wm.quick_config())
+    result = wm.train_world_model("elwm", train, val, "runs/elwm", *wm.quick_config(), stop_after=10)
+    result = wm.resume_training("runs/elwm", train, val)            # continues from runs/elwm/last.pt
+    loss = model(batch, train_cfg, generator).loss                  # forward() is the training objective
+    tables = wm.evaluate_world_models(elwm, generic, {"heldout_regime": w1, "heldout_scene": w2})
 """
 
 from ._src.errors import CheckpointError, DatasetError
+from ._src.io import claim_output, write_json
 from ._src.wm.batch import META_FIELDS, PROPRIO_FIELDS, WMBatch
 from ._src.wm.checkpoint import check_compatible, check_state_dict, load_checkpoint, read_checkpoint, save_checkpoint
 from ._src.wm.config import ELWMConfig, TrainConfig, default_config, quick_config
@@ -28,50 +33,70 @@ from ._src.wm.evaluate import (
     random_init_like,
 )
 from ._src.wm.integrator import StepTerms, discrete_gradient_step, integrate_control_step
-from ._src.wm.losses import wm_objective
+from ._src.wm.losses import gather_windows, wm_objective
 from ._src.wm.models import ELWM, GenericWM, LatentRollout, LatentState, WorldModel, build_model
 from ._src.wm.sigreg import sigreg
 from ._src.wm.synthetic import synthetic_windows
-from ._src.wm.train import TrainResult, train_from_root, train_world_model
+from ._src.wm.train import (
+    TrainResult,
+    check_training_folder,
+    default_loader,
+    read_resume_state,
+    resume_training,
+    train_from_root,
+    train_world_model,
+)
+from ._src.wm.windows import BatchWindows, GlobalBatchSampler, as_windows, collate_windows
 
 __all__ = [
-    "ELWM",
-    "META_FIELDS",
-    "PROPRIO_FIELDS",
+    "BatchWindows",
     "CheckpointError",
     "DatasetError",
+    "ELWM",
     "ELWMConfig",
     "GenericWM",
-    "LatentState",
-    "Motion",
+    "GlobalBatchSampler",
     "LatentRollout",
+    "LatentState",
+    "META_FIELDS",
+    "Motion",
+    "PROPRIO_FIELDS",
     "StepTerms",
     "TrainConfig",
     "TrainResult",
     "WMBatch",
     "WorldModel",
+    "as_windows",
     "build_model",
     "check_compatible",
     "check_state_dict",
     "check_targets",
+    "check_training_folder",
+    "claim_output",
+    "collate_windows",
     "compose_increments",
     "default_config",
+    "default_loader",
     "discrete_gradient_step",
     "evaluate_from_dirs",
     "evaluate_model",
     "evaluate_world_models",
     "format_tables",
+    "gather_windows",
     "integrate_control_step",
     "load_checkpoint",
     "motion_targets",
     "quick_config",
     "random_init_like",
     "read_checkpoint",
+    "read_resume_state",
     "relative_pose",
+    "resume_training",
     "save_checkpoint",
     "sigreg",
     "synthetic_windows",
     "train_from_root",
     "train_world_model",
     "wm_objective",
+    "write_json",
 ]

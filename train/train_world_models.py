@@ -15,15 +15,31 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
-from pcntf_warp._src.cli.args import add_force, positive_float
-from pcntf_warp._src.cli.train import DEFAULT_DATA, QUICK_DATA, ensure_dataset
-from pcntf_warp._src.errors import PcntfError
-from pcntf_warp._src.io import claim_output, write_json
-from pcntf_warp._src.wm.evaluate import check_targets, evaluate_from_dirs, format_tables
-from pcntf_warp._src.wm.train import check_training_folder, train_from_root
+from pcntf_warp.data import DEFAULT_DATA, QUICK_DATA, ensure_dataset
+from pcntf_warp.errors import PcntfError
+from pcntf_warp.wm import (
+    check_targets,
+    check_training_folder,
+    claim_output,
+    evaluate_from_dirs,
+    format_tables,
+    train_from_root,
+    write_json,
+)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
 
 
 def main(argv=None) -> int:
@@ -31,9 +47,9 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="tiny data and models (seconds)")
     parser.add_argument("--out", default="runs/wm", help="output folder (default runs/wm)")
     parser.add_argument("--data", default=None, help="dataset folder")
-    parser.add_argument("--max-minutes", type=positive_float, default=None,
+    parser.add_argument("--max-minutes", type=_positive_float, default=None,
                         help="opt-in wall-clock limit per model (default: none; training runs its steps)")
-    add_force(parser)
+    parser.add_argument("--force", action="store_true", help="replace existing outputs (atomically)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     try:

@@ -40,8 +40,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-import torch
-import torch.utils.data
 
 from ..errors import ArgumentError, DatasetError
 from ..io import atomic_path, write_json
@@ -63,10 +61,12 @@ def generate_dataset(root, config: DatasetConfig = DatasetConfig(), progress: bo
     ``ray_address`` share the episodes (:mod:`pcntf_warp._src.parallel`); the dataset is identical either way.
     """
     from ..parallel import Workers
+    from .generate import WORKER_MODULES, warm_kernels
 
-    workers = Workers(workers, ray_address)  # bad arguments fail here, before any folder is touched
-    with atomic_folder(root, force, "dataset folder", DATASET_MARKERS) as tmp:
-        manifest = _write_dataset(tmp, config, progress, workers)
+    # bad arguments and an unreachable cluster fail here, before any folder is touched
+    with Workers(workers, ray_address, warm=warm_kernels, preload=WORKER_MODULES) as pool, \
+            atomic_folder(root, force, "dataset folder", DATASET_MARKERS) as tmp:
+        manifest = _write_dataset(tmp, config, progress, pool)
     return manifest
 
 
@@ -74,7 +74,6 @@ def _write_dataset(root: Path, config: DatasetConfig, progress: bool, workers=No
     from tqdm import tqdm
 
     from ..parallel import Workers
-    from .generate import warm_kernels
 
     from ..scenes.authoring import write_scene
     from ..scenes.loader import load_scene
@@ -90,16 +89,14 @@ def _write_dataset(root: Path, config: DatasetConfig, progress: bool, workers=No
     plans = plan_episodes(config, scenes)
     counts = {}
     workers = workers if workers is not None else Workers()
-    workers.warm = warm_kernels
-    with workers:
-        for split in SPLITS:
-            split_plans = [p for p in plans if p.split == split]
-            with tqdm(total=len(split_plans) * config.steps, desc=f"simulate {split}", unit="robot-step",
-                      disable=not progress) as bar:
-                episodes = simulate_episodes(split_plans, scenes, config, progress=bar, workers=workers)
-            with atomic_path(root / f"{split}.npz", suffix=".npz") as tmp:
-                np.savez(tmp, **episodes.arrays)
-            counts[split] = len(episodes)
+    for split in SPLITS:
+        split_plans = [p for p in plans if p.split == split]
+        with tqdm(total=len(split_plans) * config.steps, desc=f"simulate {split}", unit="robot-step",
+                  disable=not progress) as bar:
+            episodes = simulate_episodes(split_plans, scenes, config, progress=bar, workers=workers)
+        with atomic_path(root / f"{split}.npz", suffix=".npz") as tmp:
+            np.savez(tmp, **episodes.arrays)
+        counts[split] = len(episodes)
     manifest = {"format_version": FORMAT_VERSION, "config": config_json(config), "episodes": counts,
                 "dt": SimConfig().dt, "fields": _FIELDS}
     write_json(root / "manifest.json", manifest)  # last: a folder with a manifest is complete
@@ -218,7 +215,7 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-class WindowDataset(torch.utils.data.Dataset):
+class WindowDataset:
     """Windows of ``history + horizon`` consecutive steps cut from the episodes of one split, on demand.
 
     Windows start every ``stride`` steps and never cross episodes. Nothing is materialised up front: the episode
@@ -226,6 +223,10 @@ class WindowDataset(torch.utils.data.Dataset):
     ``ds[i]`` is one window as a dict of float32 tensors (the window-source protocol of
     :mod:`pcntf_warp._src.wm.windows`, stacked by its ``collate_windows``), ``batch(idx)`` the selected windows as
     a :class:`~pcntf_warp._src.wm.batch.WMBatch` (vectorised), ``all()`` every window (materialised).
+
+    It is a map-style ``torch.utils.data`` dataset (``__len__`` and ``__getitem__``, what ``DataLoader`` reads)
+    without subclassing ``torch.utils.data.Dataset``, so that importing :mod:`pcntf_warp.data` does not import
+    torch (the project imports heavy dependencies only when used).
     """
 
     def __init__(self, arrays: dict, history: int, horizon: int, stride: int, dt: float = 0.1):
@@ -251,6 +252,8 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i) -> dict:
         """Window ``i`` (a dict of tensors, see :mod:`pcntf_warp._src.wm.windows`), cut from the episodes."""
+        import torch
+
         e, s = (int(v) for v in self.index[i])
         sl = slice(s, s + self.history + self.horizon)
         a = self.arrays
@@ -269,6 +272,8 @@ class WindowDataset(torch.utils.data.Dataset):
     def batch(self, idx, frames: bool = True):
         """The windows ``idx`` as one WMBatch; ``frames=False`` leaves ``rgbd`` a zero-stride placeholder (the
         motion fields only, no image memory)."""
+        import torch
+
         from ..wm.batch import WMBatch
         from ..wm.windows import placeholder_frames
 
