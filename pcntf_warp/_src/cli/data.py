@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .args import add_force, seed
+from .args import add_force, positive_int, seed
 
 
 def register(sub) -> None:
@@ -17,6 +17,14 @@ def register(sub) -> None:
     g.add_argument("--quick", action="store_true", help="tiny dataset for smoke tests")
     g.add_argument("--seed", type=seed, default=0, help="dataset seed, an integer in [0, 2**32) (default 0)")
     add_force(g)
+    g.add_argument("--workers", type=positive_int, default=None, metavar="N",
+                   help="simulate the episodes in N worker processes (default 1: in this process; with "
+                   "--ray-address: N Ray tasks per split, default the cluster's CPUs); the dataset is identical "
+                   "for any N")
+    g.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="run the workers as tasks on the Ray cluster at ADDR ('auto', HOST:6379 or "
+                   "ray://HOST:10001; 'local' starts a private Ray on this machine); needs the ray extra: "
+                   "pip install 'pcntf-warp[ray]'")
     g.add_argument("--json", action="store_true", help="print the manifest as JSON")
     g.set_defaults(func=_generate)
     i = ds.add_parser("info", help="summarise a dataset",
@@ -34,7 +42,8 @@ def _generate(args) -> int:
     from . import emit
 
     config = DatasetConfig.quick() if args.quick else DatasetConfig()
-    manifest = generate_dataset(args.out, replace(config, seed=args.seed), progress=not args.json, force=args.force)
+    manifest = generate_dataset(args.out, replace(config, seed=args.seed), progress=not args.json, force=args.force,
+                                workers=args.workers, ray_address=args.ray_address)
     emit(manifest, args.json, lambda m: [f"wrote {args.out}: " + ", ".join(f"{k} {v} episodes"
                                                                            for k, v in m["episodes"].items())])
     return 0

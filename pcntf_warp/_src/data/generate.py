@@ -187,19 +187,81 @@ def exploration_commands(noise, grid, robot, states, prev, dt: float) -> np.ndar
     return np.stack([v, w], axis=1).astype(np.float32)
 
 
-def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, progress=None) -> Episodes:
-    """Drive every planned episode closed-loop (one control step at a time, all episodes batched) and record it.
+def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, progress=None,
+                      workers=None) -> Episodes:
+    """Drive every planned episode of one split closed-loop (one control step at a time, episodes batched) and
+    record it.
 
-    The policy's randomness comes from each episode's seed, the sensor noise from seeds of the split, so no two
-    splits share noise and an episode does not depend on which others share its batch.
+    The policy's randomness comes from each episode's seed, the sensor noise from seeds of the split keyed by the
+    episode's index in the split, so no two splits share noise and an episode does not depend on which others
+    share its batch: the episodes can be cut into contiguous chunks simulated by separate workers
+    (``workers``: a :class:`~pcntf_warp._src.parallel.Workers`, or a number of local processes) with
+    bit-identical results. ``progress`` (a tqdm bar or None) advances by one per robot-step.
     """
+    from .. import parallel
+
+    if not plans:
+        return Episodes({})
+    split = plans[0].split
+    if any(p.split != split for p in plans):
+        raise ArgumentError("simulate_episodes takes the episodes of one split")
+    if not isinstance(workers, parallel.Workers):
+        with parallel.Workers(workers, warm=warm_kernels) as pool:
+            return simulate_episodes(plans, scenes, config, progress, pool)
+    source = scenes if workers.serial else _portable_scenes(scenes)
+    update = progress.update if progress is not None else None
+    parts = workers.map_shards(_simulate_chunk, plans, source, config, progress=update, what="episode")
+    arrays = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
+    return Episodes(_finish(arrays, config, SPLITS.index(split)))
+
+
+#: Modules a worker of :func:`simulate_episodes` imports; preloaded while the parent still builds the scenes.
+WORKER_MODULES = ("pcntf_warp._src.data.generate", "pcntf_warp.sim", "pcntf_warp._src.sim.sensors",
+                  "kernels.rollout", "kernels.sensors")
+
+
+def warm_kernels() -> None:
+    """Load (compiling once into Warp's shared kernel cache) every Warp module :func:`simulate_episodes` launches,
+    so parallel workers only read finished cache entries."""
+    from ..runtime import init_warp
+
+    wp = init_warp()
+    import kernels.rollout
+    import kernels.sensors
+
+    for module in (kernels.rollout, kernels.sensors):
+        wp.load_module(module, device="cpu")
+
+
+def split_seed(config: DatasetConfig, split_index: int) -> int:
+    """Seed of the sensor noise of one split (IMU ``seed``, camera ``seed + 1``)."""
+    return int(np.random.default_rng([config.seed, 2, split_index]).integers(2**31))
+
+
+def _portable_scenes(scenes) -> tuple:
+    """The scenes as workers need them (picklable): without the Newton model, which the simulation does not use
+    (building it would import Newton in every worker), and with the obstacle mesh the renderer needs."""
+    from dataclasses import replace
+
+    from ..sim.sensors import obstacle_mesh
+
+    out = []
+    for scene in scenes:
+        mesh = scene.cache.get("obstacle_mesh") or obstacle_mesh(scene.obstacles)
+        scene.cache["obstacle_mesh"] = mesh
+        out.append(replace(scene, model=None, cache={"obstacle_mesh": mesh}))
+    return tuple(out)
+
+
+def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) -> dict:
+    """Simulate ``plans``, the episodes ``start ..`` of one split; every array but the IMU, which is cheap and
+    computed over the whole split by :func:`_finish` (its noise counter is the episode's index in the split)."""
     from ...sim import Rollout, RolloutEngine, SimConfig, WorldStack, initial_state
-    from ..sim.sensors import CameraConfig, ImuConfig, SceneRenderer, imu_odometry
-    from ..wm.batch import META_FIELDS
+    from ..sim.sensors import CameraConfig, SceneRenderer
 
     sim = SimConfig()
     n, steps = len(plans), config.steps
-    split_index = SPLITS.index(plans[0].split)
+    seed = split_seed(config, SPLITS.index(plans[0].split))
     worlds = WorldStack([s.grid for s in scenes])
     params = np.stack([_params(p, scenes[p.scene_id].robot, config) for p in plans])
     robots = [_robot(p, scenes[p.scene_id].robot, config) for p in plans]
@@ -231,19 +293,16 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
         actions.append(cmd)
         state = r.substates[:, -1].copy()
         past = np.concatenate([past[:, 1:], cmd[:, None]], axis=1)
-        if progress is not None:
-            progress.update(n)
+        report(n)
     roll = Rollout(np.concatenate(sub_states, axis=1), np.concatenate(energy, axis=1),
                    np.concatenate(contact, axis=1), sim.substeps, params, sim.dt)
-    seed = int(np.random.default_rng([config.seed, 2, split_index]).integers(2**31))
-    imu = imu_odometry(roll, ImuConfig(), seed=seed)  # [E, T+1, 5]
     states = roll.states  # [E, T+1, 10]
 
     camera = CameraConfig(width=config.camera_width, height=config.camera_height)
     renderer = SceneRenderer(scenes)
     poses = states[:, :steps, :3]  # the frame seen at each step, before its command acts
-    frames = renderer.render(poses.reshape(-1, 3), world=np.repeat([p.scene_id for p in plans], steps),
-                             camera=camera, seed=seed + 1).reshape(n, steps, 4, camera.height, camera.width)
+    frames = _render(renderer, poses.reshape(-1, 3), np.repeat([p.scene_id for p in plans], steps), camera,
+                     seed + 1, start * steps).reshape(n, steps, 4, camera.height, camera.width)
     acts = np.stack(actions, axis=1)  # [E, T, 2]: command issued at each step
     prev_cmd = np.concatenate([np.zeros((n, 1, 2), np.float32), acts[:, :-1]], axis=1)
     psi = states[:, :steps, 2]
@@ -253,11 +312,10 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
     meta = np.stack([[robots[i].total_mass, robots[i].payload_mass, robots[i].wheel_base,
                       robots[i].wheel_radius, robots[i].footprint_radius, robots[i].max_speed,
                       robots[i].max_yaw_rate, robots[i].max_accel] for i in range(n)])
-    assert meta.shape[1] == len(META_FIELDS)
-    arrays = {
+    return {
         "rgb": np.clip(np.round(frames[:, :, :3] * 255), 0, 255).astype(np.uint8),
         "depth": frames[:, :, 3].astype(np.float16),
-        "proprio": np.concatenate([imu[:, :steps], prev_cmd], axis=2).astype(np.float32),
+        "prev_cmd": prev_cmd,
         "actions": acts.astype(np.float32),
         "meta": meta.astype(np.float32),
         "pose": states[:, :steps, :3].astype(np.float32),
@@ -269,8 +327,57 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
         "surface_id": np.array([p.surface_id for p in plans], np.int64),
         "config_id": np.array([p.config_id for p in plans], np.int64),
         "episode_seed": np.array([p.seed for p in plans], np.int64),
+        "substates": roll.substates,
+        "params": params,
     }
-    return Episodes(arrays)
+
+
+def _render(renderer, poses, world, camera, seed: int, frame_offset: int) -> np.ndarray:
+    """:meth:`SceneRenderer.render` of frames ``frame_offset ..`` of a split: the camera noise is keyed by the
+    frame's index in the split (the kernel's ``frame_offset``), so a chunk renders exactly what the whole split
+    would."""
+    from kernels import sensors as k
+
+    from ..runtime import init_warp, run_sharded
+
+    wp = init_warp()
+    poses = np.ascontiguousarray(np.asarray(poses, np.float32).reshape(-1, 3))
+    n = len(poses)
+    world = np.ascontiguousarray(world, np.int32)
+    dev = renderer.device
+    out = wp.empty((n, 4, camera.height, camera.width), dtype=float, device=dev)
+    poses_wp = wp.array(poses, dtype=wp.vec3, device=dev)
+    world_wp = wp.array(world, dtype=int, device=dev)
+    cam = camera.kernel_struct()
+    wp.load_module(k, device=dev)
+
+    def launch(first, count):
+        wp.launch(k.render_rgbd, dim=(count, camera.height, camera.width), device=dev, inputs=[
+            cam, poses_wp[first:first + count], world_wp[first:first + count], renderer.mesh_ids,
+            renderer.face_color, renderer.face_offset, renderer.grids, renderer.ground_color, int(seed),
+            frame_offset + first, out[first:first + count]])
+
+    run_sharded(launch, n, dev)
+    return out.numpy()
+
+
+def _finish(arrays: dict, config: DatasetConfig, split_index: int) -> dict:
+    """The split's arrays from its concatenated chunks: the IMU over the whole split, then ``proprio``."""
+    from ...sim import Rollout, SimConfig
+    from ..sim.sensors import ImuConfig, imu_odometry
+    from ..wm.batch import META_FIELDS
+
+    sim, steps = SimConfig(), config.steps
+    substates, params, prev_cmd = arrays.pop("substates"), arrays.pop("params"), arrays.pop("prev_cmd")
+    roll = Rollout(substates, None, None, sim.substeps, params, sim.dt)
+    imu = imu_odometry(roll, ImuConfig(), seed=split_seed(config, split_index))  # [E, T+1, 5]
+    assert arrays["meta"].shape[1] == len(META_FIELDS)
+    out = {}
+    for name in ("rgb", "depth"):
+        out[name] = arrays.pop(name)
+    out["proprio"] = np.concatenate([imu[:, :steps], prev_cmd], axis=2).astype(np.float32)
+    out.update(arrays)
+    return out
 
 
 def _robot(plan: EpisodePlan, base, config: DatasetConfig):
