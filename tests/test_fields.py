@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from pcntf_warp._src.fields.evaluate import eval_goals, follow_paths, residual_stats
+from pcntf_warp._src.fields.train import reachable_mask
 from pcntf_warp.errors import CheckpointError
 from pcntf_warp.fields import (
     FieldConfig,
@@ -20,10 +22,9 @@ from pcntf_warp.fields import (
     scene_hash,
     train_field,
 )
-from pcntf_warp._src.fields.evaluate import eval_goals, follow_paths, residual_stats
-from pcntf_warp._src.fields.train import reachable_mask
 
 TINY_TRAIN = dict(goals=8, points_per_goal=384, pool=4096, batch=512, sup_steps=300, pinn_steps=50, pinn_batch=256,
+                  grad_weight=0.0,
                   lr=5e-3)
 
 
@@ -66,6 +67,12 @@ def test_symmetric_and_zero_at_goal(scene):
     # tau in (0, max_speed]: T never beats the straight line at full speed
     with torch.no_grad():
         assert bool((m(a, b) >= torch.linalg.vector_norm(a - b, dim=1) / m.max_speed - 1e-6).all())
+    # one goal broadcasts (embedded once) to the same values as the goal repeated per row
+    with torch.no_grad():
+        one = m(a, b[:1])
+        assert torch.allclose(one, m(a, b[:1].expand_as(a)), rtol=1e-6, atol=1e-7)
+    _, g1, none = m.time_and_grad(a, b[:1], goal_grad=False)
+    assert none is None and torch.allclose(g1, m.time_and_grad(a, b[:1].expand_as(a))[1], rtol=1e-5, atol=1e-6)
     # gradients too: grad_xs T(a, b) == grad_xg T(b, a)
     _, ga, _ = m.time_and_grad(a, b)
     _, _, gb = m.time_and_grad(b, a)

@@ -38,7 +38,7 @@ def _nn_time_grad(model: TimeField, pts: np.ndarray, goal, chunk: int = 8192):
     g = torch.as_tensor(np.asarray(goal, np.float64).reshape(1, 2), dtype=torch.float32, device=dev)
     for i in range(0, len(pts), chunk):
         x = torch.as_tensor(pts[i:i + chunk], dtype=torch.float32, device=dev)
-        t, gx, _ = model.time_and_grad(x, g)
+        t, gx, _ = model.time_and_grad(x, g, goal_grad=False)
         ts.append(t.detach().cpu().numpy())
         gs.append(gx.detach().cpu().numpy())
     return np.concatenate(ts).astype(np.float64), np.concatenate(gs).astype(np.float64)
@@ -105,7 +105,7 @@ def query_ms(model: TimeField, grid, mask, repeats: int = 50, seed: int = EVAL_S
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         t0 = time.perf_counter()
-        t, gs, _ = model.time_and_grad(xs, xg)
+        t, gs, _ = model.time_and_grad(xs, xg, goal_grad=False)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         if i >= 5:
@@ -216,7 +216,8 @@ def save_plots(model: TimeField, scene, speed: GeoSpeed, maps: dict, folder) -> 
     img = np.where(cnt > 0, ssum / np.maximum(cnt, 1), np.nan)
     fig, ax = new_figure(1, 1, figsize=(7, 6))
     ax.imshow(np.where(grid.free, np.nan, 1.0), origin="lower", extent=ext, cmap="Greys", vmin=0, vmax=1.5)
-    im = ax.imshow(img, origin="lower", extent=ext, cmap="magma", vmin=0.0, vmax=max(0.05, float(np.nanpercentile(img, 99))))
+    vmax = max(0.05, float(np.nanpercentile(img, 99)))
+    im = ax.imshow(img, origin="lower", extent=ext, cmap="magma", vmin=0.0, vmax=vmax)
     fig.colorbar(im, ax=ax, label="mean |S |grad T| - 1| per cell (16 goals)")
     ax.set_title("neural time field: where the Eikonal residual concentrates")
     ax.set_xlabel("x [m]")

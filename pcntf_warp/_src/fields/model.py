@@ -64,7 +64,8 @@ class FieldConfig:
     def from_dict(cls, d: dict) -> FieldConfig:
         names = {f.name for f in fields(cls)}
         if not isinstance(d, dict) or set(d) - names:
-            raise ArgumentError(f"FieldConfig takes the keys {sorted(names)}, got {sorted(d) if isinstance(d, dict) else d!r}")
+            got = sorted(d) if isinstance(d, dict) else d
+            raise ArgumentError(f"FieldConfig takes the keys {sorted(names)}, got {got!r}")
         return cls(**d)
 
 
@@ -180,19 +181,26 @@ class TimeField(nn.Module):
         return self.max_speed * torch.sigmoid(y)
 
     def forward(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
-        """``T [N]`` [s] for starts ``xs [N, 2]`` and goals ``xg [N, 2]`` [m] (a single goal ``[2]`` or ``[1, 2]``
-        broadcasts)."""
-        xs, xg = torch.broadcast_tensors(xs, xg.reshape(-1, 2) if xg.dim() == 1 else xg)
+        """``T [N]`` [s] for starts ``xs [N, 2]`` and goals ``xg [N, 2]`` [m]; a single goal ``[2]`` or ``[1, 2]``
+        broadcasts (and is embedded once)."""
+        xg = xg.reshape(-1, 2)
         dist = torch.linalg.vector_norm(xg - xs, dim=-1)
         return dist / self.tau(xs, xg)
 
-    def time_and_grad(self, xs: torch.Tensor, xg: torch.Tensor, create_graph: bool = False):
-        """``T [N]`` and ``(grad_xs T, grad_xg T)`` [s/m] by autograd."""
+    def time_and_grad(self, xs: torch.Tensor, xg: torch.Tensor, create_graph: bool = False,
+                      goal_grad: bool = True):
+        """``T [N]`` and ``(grad_xs T, grad_xg T)`` [s/m] by autograd (``grad_xg T`` is ``None`` when
+        ``goal_grad`` is false: a single goal is then embedded once, the planner's query)."""
         with torch.enable_grad():
             xs = xs.detach().requires_grad_(True)
-            xg = torch.broadcast_to(xg.reshape(-1, 2), xs.shape).detach().requires_grad_(True)
-            t = self.forward(xs, xg)
-            gs, gg = torch.autograd.grad(t.sum(), (xs, xg), create_graph=create_graph)
+            if goal_grad:
+                xg = torch.broadcast_to(xg.reshape(-1, 2), xs.shape).detach().requires_grad_(True)
+                t = self.forward(xs, xg)
+                gs, gg = torch.autograd.grad(t.sum(), (xs, xg), create_graph=create_graph)
+            else:
+                t = self.forward(xs, xg.detach())
+                (gs,) = torch.autograd.grad(t.sum(), xs, create_graph=create_graph)
+                gg = None
         return t, gs, gg
 
     def num_parameters(self) -> int:

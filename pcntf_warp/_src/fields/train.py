@@ -35,14 +35,14 @@ class FieldTrainConfig:
     points_per_goal: int = 2048
     pool: int = 200_000
     batch: int = 4096
-    sup_steps: int = 1200
-    pinn_steps: int = 300
+    sup_steps: int = 1000
+    pinn_steps: int = 250
     pinn_batch: int = 2048
     lr: float = 2e-3
     lr_final: float = 5e-5
-    grad_weight: float = 0.0
+    grad_weight: float = 0.3
     data_weight: float = 1.0
-    pinn_weight: float = 0.05
+    pinn_weight: float = 0.1
     exclude_cells: float = 2.0
     seed: int = 0
     threads: int | None = None
@@ -72,7 +72,7 @@ class FieldTrainConfig:
     @classmethod
     def quick(cls, **kw) -> FieldTrainConfig:
         base = dict(goals=12, points_per_goal=512, pool=8192, batch=512, sup_steps=150, pinn_steps=40,
-                    pinn_batch=256, lr=5e-3)
+                    pinn_batch=256, lr=5e-3, grad_weight=0.0)
         base.update(kw)
         return cls(**base)
 
