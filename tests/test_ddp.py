@@ -55,7 +55,7 @@ def _worker(rank: int, rdzv: str, out: str, kind: str):
         torch.manual_seed(0)
         model = build_model(kind, mcfg)
         model.fit_normalizers(train)
-        ddp = DistributedDataParallel(model, broadcast_buffers=False)
+        ddp = DistributedDataParallel(model, forward_sync_buffers=False)
         half = tcfg.batch_size // WORLD
         shard = train.index(slice(rank * half, (rank + 1) * half))
         loss, sig, grads = _one_step(model, shard, tcfg, True, ddp)
@@ -120,3 +120,38 @@ def test_gather_is_the_identity_without_a_process_group():
 
     x = torch.randn(3, 4, 5)
     assert gather_windows(x, 1) is x
+
+
+@pytest.mark.slow
+def test_torchrun_cli_matches_a_single_process(tmp_path):
+    """``torchrun --nproc-per-node 2 -m pcntf_warp.cli train wm`` (gloo) writes one folder (rank 0) whose loss
+    history matches the single-process CLI run (about 20 s: a tiny simulated dataset and two 4-step runs)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pcntf_warp._src.data import DatasetConfig, generate_dataset
+    from pcntf_warp.cli import main
+
+    data = tmp_path / "q"
+    generate_dataset(data, DatasetConfig(steps=24, train_rooms=1, train_terrain=1, heldout_scenes=1,
+                                         episodes_train=16, episodes_val=4, episodes_heldout_regime=6,
+                                         episodes_heldout_scene=4), progress=False)
+    args = ["train", "wm", "--model", "generic", "--quick", "--steps", "4", "--data", str(data), "--json",
+            "--threads", "1"]
+    assert main([*args, "--out", str(tmp_path / "one")]) == 0
+    torchrun = Path(sys.executable).with_name("torchrun")
+    env = dict(os.environ, GLOO_SOCKET_IFNAME="lo", OMP_NUM_THREADS="1")
+    proc = subprocess.run([str(torchrun), "--nproc-per-node", "2", "--master-port", "29541", "-m", "pcntf_warp.cli",
+                           *args, "--out", str(tmp_path / "two")], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads((tmp_path / "two" / "config.json").read_text())["world_size"] == 2
+    one = json.loads((tmp_path / "one" / "history.json").read_text())
+    two = json.loads((tmp_path / "two" / "history.json").read_text())
+    assert [h["step"] for h in one] == [h["step"] for h in two]
+    for a, b in zip(one, two):
+        for part in ("train", "val"):
+            if "loss" in a[part]:
+                assert abs(a[part]["loss"] - b[part]["loss"]) <= TOL * max(1.0, abs(a[part]["loss"]))

@@ -89,18 +89,39 @@ class ObjectiveOutput:
     motion: Motion
 
 
+class _GatherWindows(torch.autograd.Function):
+    """All-gather along ``dim`` whose backward sums the gradients of every rank and keeps this rank's slice
+    (an all-reduce then a slice: a reduce-scatter that gloo and nccl both run)."""
+
+    @staticmethod
+    def forward(ctx, x, dim):
+        import torch.distributed as dist
+
+        x = x.contiguous()
+        parts = [torch.empty_like(x) for _ in range(dist.get_world_size())]
+        dist.all_gather(parts, x)
+        ctx.dim, ctx.size, ctx.rank = dim, x.shape[dim], dist.get_rank()
+        return torch.cat(parts, dim)
+
+    @staticmethod
+    def backward(ctx, grad):
+        import torch.distributed as dist
+
+        grad = grad.contiguous().clone()
+        dist.all_reduce(grad, op=dist.ReduceOp.SUM)
+        return grad.narrow(ctx.dim, ctx.rank * ctx.size, ctx.size), None
+
+
 def gather_windows(x: torch.Tensor, dim: int) -> torch.Tensor:
     """``x`` concatenated along ``dim`` over the ranks of the default process group, in rank order, with
-    gradients flowing back to each rank's own part (``torch.distributed.nn.functional.all_gather``: the backward
-    sums, over ranks, the gradients every rank computes for this rank's slice). Every rank must pass the same
-    shape. Without an initialised process group (or with one process) ``x`` itself."""
+    gradients flowing back to each rank's own part (the backward sums, over ranks, the gradients every rank
+    computes for this rank's slice, as ``torch.distributed.nn.functional.all_gather`` does). Every rank must pass
+    the same shape. Without an initialised process group (or with one process) ``x`` itself."""
     import torch.distributed as dist
 
     if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
         return x
-    from torch.distributed.nn.functional import all_gather
-
-    return torch.cat(all_gather(x.contiguous()), dim)
+    return _GatherWindows.apply(x, dim)
 
 
 def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,

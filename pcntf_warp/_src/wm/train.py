@@ -306,7 +306,7 @@ def _train_inner(kind, train, val, out, model_cfg, train_cfg, stop_after, resume
         from torch.nn.parallel import DistributedDataParallel
 
         ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                      broadcast_buffers=False)
+                                      forward_sync_buffers=False)  # buffers (normalisers) are fitted identically
     opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     sampler = GlobalBatchSampler(len(train), tcfg.batch_size, tcfg.seed + 1, rank, world)
     sig_gen = torch.Generator().manual_seed(tcfg.seed + 2)
