@@ -179,3 +179,48 @@ def test_windows_protocol_and_sampler():
     again = GlobalBatchSampler(10, 4, seed=7)
     again.load_state_dict(st)
     assert next(iter(again)) == one.global_batch(5)
+
+
+def _fake_episodes(E=3, T=20, hw=(8, 8), seed=0):
+    """Episode arrays in the on-disk dtypes and layout of a dataset split (pcntf_warp._src.data.store)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    H, W = hw
+    f = lambda *s: rng.standard_normal(s).astype(np.float32)  # noqa: E731
+    return {"rgb": rng.integers(0, 256, (E, T, 3, H, W), dtype=np.uint8),
+            "depth": rng.uniform(0, 5, (E, T, H, W)).astype(np.float16), "proprio": f(E, T, 7),
+            "actions": f(E, T, 2), "meta": np.abs(f(E, 8)) + 1, "pose": np.cumsum(f(E, T, 3), 1) * 0.1,
+            "twist": f(E, T, 2), "progress": np.abs(f(E, T)) * 0.1, "scene_id": np.arange(E, dtype=np.int64),
+            "surface_id": np.zeros(E, np.int64), "config_id": np.ones(E, np.int64)}
+
+
+def test_lazy_windows_equal_the_materialised_ones_in_data_loss_and_metrics():
+    import numpy as np
+
+    from pcntf_warp._src.data.store import WindowDataset
+    from pcntf_warp._src.wm.evaluate import evaluate_model
+    from pcntf_warp._src.wm.models import build_model
+    from pcntf_warp._src.wm.train import adapt_config
+    from pcntf_warp._src.wm.windows import collate_windows
+
+    ds = WindowDataset(_fake_episodes(), history=8, horizon=8, stride=2)
+    full = ds.all()
+    idx = [4, 0, len(ds) - 1]
+    one_by_one, vectorised, ref = collate_windows([ds[i] for i in idx]), ds.batch(idx), full.index(torch.tensor(idx))
+    for name in ("rgbd", "proprio", "actions", "meta", "pose", "twist", "progress", "scene_id", "config_id"):
+        assert torch.equal(getattr(one_by_one, name), getattr(ref, name)), name
+        assert torch.equal(getattr(vectorised, name), getattr(ref, name)), name
+    assert ds.batch(idx, frames=False).rgbd.shape == ref.rgbd.shape
+
+    mcfg, tcfg = _tiny_cfg()
+    torch.manual_seed(0)
+    model = build_model("generic", adapt_config(mcfg, full))
+    model.fit_normalizers(full)
+    streamed = build_model("generic", adapt_config(mcfg, full))
+    streamed.norm.fit_windows(ds, chunk=3)  # chunked float64 passes == one float32 pass, to rounding
+    for (k, a), b in zip(model.norm.state_dict().items(), streamed.norm.state_dict().values()):
+        assert torch.allclose(a.float(), b.float(), rtol=1e-5, atol=1e-6), k
+    lazy, eager = evaluate_model(model, ds, batch_size=4), evaluate_model(model, full, batch_size=4)
+    assert lazy == eager  # same windows in the same chunks: identical metrics
+    np.testing.assert_equal(ds.labels("scene_id"), full.scene_id.numpy())
