@@ -316,6 +316,15 @@ def _kill_pool(pool, futures) -> None:
         if p.is_alive():
             p.kill()
             p.join(timeout=5)
+    # A worker killed while sending a large result leaves half a message in the result pipe, and the pool's
+    # manager thread would wait for the rest forever (hanging the interpreter's exit): this process holds the
+    # pipe's other write end, so closing it turns the wait into end-of-file, which the pool treats as broken.
+    writer = getattr(getattr(pool, "_result_queue", None), "_writer", None)
+    if writer is not None:
+        try:
+            writer.close()
+        except OSError:
+            pass
     pool.shutdown(wait=False, cancel_futures=True)
 
 
