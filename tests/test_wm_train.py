@@ -108,7 +108,8 @@ def test_stop_resume_equals_an_uninterrupted_run(kind, tmp_path, monkeypatch):
     monkeypatch.setattr(train_mod, "plot_loss_curves", lambda *a, **k: None)  # PNGs are not under test (slow)
     small = dict(seed=3, image_hw=(8, 8))
     train, val = synthetic_windows(10, split="train", **small), synthetic_windows(4, split="val", **small)
-    mcfg, tcfg = _tiny_cfg(batch_size=4, val_windows=4, eval_every=5, threads=1)  # 10 windows / batch 4: epochs of 2 batches
+    # 10 windows, batches of 4: epochs of 2 batches, so the resume is mid-epoch and the run crosses epochs
+    mcfg, tcfg = _tiny_cfg(batch_size=4, val_windows=4, eval_every=5, threads=1)
     full = train_world_model(kind, train, val, tmp_path / "full", mcfg, tcfg)
     part = train_world_model(kind, train, val, tmp_path / "run", mcfg, tcfg, stop_after=10)
     assert part.steps_run == 10 and part.steps_planned == 20 and not part.truncated_by_time_limit

@@ -129,11 +129,7 @@ def run(args) -> int:
         if device is not None:
             overrides["device"] = device
         if args.resume is not None:
-            root = args.data or resumed.get("resume", {}).get("data") or DEFAULT_DATA
-            if rank == 0:
-                ensure_dataset(root, False, progress=not args.json)
-            if own_group:
-                dist.barrier()
+            root = args.data or resumed.get("resume", {}).get("data") or DEFAULT_DATA  # never simulated here
             result = resume_training(args.resume, default_loader(root, "train"), default_loader(root, "val"),
                                      stop_after=args.stop_after, model=args.model, data_root=root, **overrides)
             kind, out = resumed["model"], args.resume

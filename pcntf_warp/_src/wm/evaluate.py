@@ -196,7 +196,6 @@ def evaluate_from_dirs(elwm_dir, generic_dir, root, loader=None, splits=SPLITS, 
     """
     from .checkpoint import check_compatible, load_checkpoint, read_checkpoint, resolve_checkpoint
     from .train import torch_device
-
     from .windows import as_windows, first_windows
 
     if loader is None:
