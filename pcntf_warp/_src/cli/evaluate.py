@@ -26,6 +26,10 @@ def register(sub) -> None:
     w.add_argument("--json", action="store_true", help="print {split: {model: {metric: value}}} as JSON")
     w.set_defaults(func=run)
 
+    from .field import register_eval as register_field
+
+    register_field(es)
+
 
 def run(args) -> int:
     import json

@@ -47,6 +47,10 @@ def register(sub) -> None:
     w.add_argument("--json", action="store_true", help="print the result summary as JSON")
     w.set_defaults(func=run)
 
+    from .field import register_train as register_field
+
+    register_field(ts)
+
 
 def ensure_dataset(root, quick: bool, progress: bool = True):
     """The dataset at ``root``, simulated first when the folder does not exist or is empty."""
