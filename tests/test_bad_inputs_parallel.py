@@ -24,6 +24,8 @@ CASES = [
 RAY_CASES = [
     Case("ray_unreachable", (*GEN, "--ray-address", "127.0.0.1:1"), ("--ray-address", "127.0.0.1:1", "cannot reach"),
          untouched=("{tmp}/ds",)),
+    Case("ray_client_unreachable", (*GEN, "--ray-address", "ray://127.0.0.1:1"),
+         ("--ray-address", "ray://127.0.0.1:1", "cannot reach"), untouched=("{tmp}/ds",)),
     Case("ray_bad_port", (*GEN, "--ray-address", "127.0.0.1:port"), ("--ray-address", "127.0.0.1:port"),
          untouched=("{tmp}/ds",)),
 ]

@@ -352,8 +352,7 @@ def _ray_init(ray, address: str):
     # bounded waits while joining: Ray otherwise retries an unreachable GCS for minutes
     os.environ.setdefault("RAY_gcs_rpc_server_connect_timeout_s", str(int(RAY_CONNECT_TIMEOUT_S)))
     os.environ.setdefault("RAY_gcs_rpc_server_reconnect_timeout_s", str(int(RAY_CONNECT_TIMEOUT_S)))
-    if not address.startswith("ray://"):
-        _check_reachable(address)
+    _check_reachable(address)
     try:
         ray.init(address=address, **{k: v for k, v in kwargs.items() if k != "include_dashboard"})
     except Exception as exc:  # noqa: BLE001 - ConnectionError, RuntimeError, TimeoutError ... from Ray
@@ -362,12 +361,13 @@ def _ray_init(ray, address: str):
 
 
 def _check_reachable(address: str) -> None:
-    """Fail fast (bounded wait) when ``host:port`` accepts no TCP connection; ``auto`` is left to Ray."""
+    """Fail fast (bounded wait) when ``[ray://]host:port`` accepts no TCP connection; ``auto`` is left to Ray."""
     import socket
 
-    if address == "auto" or ":" not in address:
+    target = address[len("ray://"):] if address.startswith("ray://") else address
+    if address == "auto" or ":" not in target:
         return
-    host, _, port = address.rpartition(":")
+    host, _, port = target.rpartition(":")
     try:
         port_n = int(port)
     except ValueError:
@@ -391,6 +391,11 @@ class _Counter:
 
 
 def _ray_chunk(fn, chunk, start, what, *args):
+    import ray
+
+    # a task shards its Warp launches over the CPUs Ray gave it, not over the whole node
+    cpus = ray.get_runtime_context().get_assigned_resources().get("CPU", 1)
+    os.environ["PCNTF_THREADS"] = str(max(1, int(cpus)))
     report = _Counter()
     try:
         result = fn(chunk, start, report, *args)
