@@ -37,7 +37,9 @@ def _fail_on_seven(item, index):
 
 
 def _fail_chunk(chunk, start, report):
-    raise ArgumentError("bad chunk")
+    if start > 0:  # only the second chunk fails
+        raise ArgumentError("bad chunk")
+    return chunk
 
 
 def _sleep_forever(chunk, start, report, folder):
