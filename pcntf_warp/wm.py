@@ -46,10 +46,18 @@ from ._src.wm.train import (
     train_from_root,
     train_world_model,
 )
-from ._src.wm.windows import BatchWindows, GlobalBatchSampler, as_windows, collate_windows
+from ._src.wm.windows import (
+    BatchWindows,
+    DatasetWindows,
+    GlobalBatchSampler,
+    as_windows,
+    collate_windows,
+    load_windows,
+)
 
 __all__ = [
     "BatchWindows",
+    "DatasetWindows",
     "CheckpointError",
     "DatasetError",
     "ELWM",
@@ -67,6 +75,7 @@ __all__ = [
     "WMBatch",
     "WorldModel",
     "as_windows",
+    "load_windows",
     "build_model",
     "check_compatible",
     "check_state_dict",

@@ -64,7 +64,14 @@ def test_windows_stay_inside_episodes(dataset):
     steps = 20
     assert len(ds) == 4 * len(range(0, steps - 14 + 1, 3))
     assert np.all(ds.index[:, 1] + 14 <= steps)
-    b = ds.batch([0, len(ds) - 1])
+    b = ds.cut([0, len(ds) - 1])
+    assert b["rgbd"].shape == (2, 14, 4, 24, 32) and b["history"] == 6
+    assert float(b["rgbd"][:, :, :3].max()) <= 1.0
+    e, s = ds.index[-1]
+    np.testing.assert_allclose(b["pose"][1].numpy(), ds.arrays["pose"][e, s:s + 14])
+    from pcntf_warp.wm import as_windows  # the world models' view of the same windows
+
+    b = as_windows(ds).batch([0, len(ds) - 1])
     assert b.rgbd.shape == (2, 14, 4, 24, 32) and b.history == 6 and b.horizon == 8
     assert float(b.rgbd[:, :, :3].max()) <= 1.0
     e, s = ds.index[-1]

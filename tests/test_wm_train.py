@@ -203,10 +203,10 @@ def test_lazy_windows_equal_the_materialised_ones_in_data_loss_and_metrics():
     from pcntf_warp._src.wm.evaluate import evaluate_model
     from pcntf_warp._src.wm.models import build_model
     from pcntf_warp._src.wm.train import adapt_config
-    from pcntf_warp._src.wm.windows import collate_windows
+    from pcntf_warp._src.wm.windows import as_windows, collate_windows
 
-    ds = WindowDataset(_fake_episodes(), history=8, horizon=8, stride=2)
-    full = ds.all()
+    ds = as_windows(WindowDataset(_fake_episodes(), history=8, horizon=8, stride=2))
+    full = ds.batch(np.arange(len(ds)))
     idx = [4, 0, len(ds) - 1]
     one_by_one, vectorised, ref = collate_windows([ds[i] for i in idx]), ds.batch(idx), full.index(torch.tensor(idx))
     for name in ("rgbd", "proprio", "actions", "meta", "pose", "twist", "progress", "scene_id", "config_id"):

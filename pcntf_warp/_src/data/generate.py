@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..errors import ArgumentError
+from .fields import meta_vector
 
 SPLITS = ("train", "val", "heldout_regime", "heldout_scene")
 
@@ -309,9 +310,7 @@ def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) ->
     v_body = np.cos(psi) * states[:, :steps, 3] + np.sin(psi) * states[:, :steps, 4]
     step_len = np.linalg.norm(np.diff(roll.substates[..., :2], axis=1), axis=2)
     progress_m = np.concatenate([np.zeros((n, 1)), roll.per_step(step_len)[:, :-1]], axis=1)
-    meta = np.stack([[robots[i].total_mass, robots[i].payload_mass, robots[i].wheel_base,
-                      robots[i].wheel_radius, robots[i].footprint_radius, robots[i].max_speed,
-                      robots[i].max_yaw_rate, robots[i].max_accel] for i in range(n)])
+    meta = np.stack([meta_vector(robots[i]) for i in range(n)])
     return {
         "rgb": np.clip(np.round(frames[:, :, :3] * 255), 0, 255).astype(np.uint8),
         "depth": frames[:, :, 3].astype(np.float16),
@@ -365,7 +364,7 @@ def _finish(arrays: dict, config: DatasetConfig, split_index: int) -> dict:
     """The split's arrays from its concatenated chunks: the IMU over the whole split, then ``proprio``."""
     from ...sim import Rollout, SimConfig
     from ..sim.sensors import ImuConfig, imu_odometry
-    from ..wm.batch import META_FIELDS
+    from .fields import META_FIELDS
 
     sim, steps = SimConfig(), config.steps
     substates, params, prev_cmd = arrays.pop("substates"), arrays.pop("params"), arrays.pop("prev_cmd")

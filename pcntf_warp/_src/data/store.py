@@ -1,33 +1,14 @@
 """On-disk format of interaction datasets, and windows cut from them for world models.
 
 A dataset folder holds ``manifest.json`` (format version, the :class:`~.generate.DatasetConfig`, the scene list,
-the robot configurations, the held-out ids, per-split episode counts and the field table below) and one
-``<split>.npz`` per split with arrays indexed ``[episode, step, ...]`` (``T`` steps of 0.1 s):
-
-==============  ==========================  ==========================================================
-field           dtype, shape                meaning
-==============  ==========================  ==========================================================
-rgb             uint8 [E, T, 3, H, W]       camera colour (x 1/255 for [0, 1])
-depth           float16 [E, T, H, W]        camera depth along the optical axis [m], 0 = no return
-proprio         float32 [E, T, 7]           IMU ax, ay [m/s^2], yaw rate [rad/s]; odometry v [m/s],
-                                            omega [rad/s]; previous command v, omega
-actions         float32 [E, T, 2]           command issued at the step (held for 0.1 s)
-meta            float32 [E, 8]              robot meta-information (``wm.batch.META_FIELDS``)
-pose            float32 [E, T, 3]           ground-truth x, y [m], yaw [rad] (unwrapped)
-twist           float32 [E, T, 2]           ground-truth body speed [m/s] and yaw rate [rad/s]
-progress        float32 [E, T]              path length [m] of the step ending at the index
-energy          float32 [E, T, 4]           actuator work, slip, rolling, contact dissipation [J]
-                                            during the step that *starts* at the index
-contact         uint8 [E, T]                1 where the robot touched an obstacle during that step
-scene_id        int64 [E]                   index into the manifest's scene list
-surface_id      int64 [E]                   index of the ground modifier
-config_id       int64 [E]                   index of the robot configuration
-episode_seed    int64 [E]                   the episode's seed
-==============  ==========================  ==========================================================
+the robot configurations, the held-out ids, per-split episode counts and the field table) and one ``<split>.npz``
+per split with arrays indexed ``[episode, step, ...]`` (``T`` steps of 0.1 s). The arrays are declared once, in
+:data:`~.fields.SHARD_FIELDS` (name, dtype, shape, meaning, units); the manifest's ``fields`` table is that
+declaration written out, and every shard is checked against it.
 
 A dataset is built in a temporary sibling folder and renamed into place only when complete
-(:func:`~.outputs.atomic_folder`), so an interrupted or killed run leaves the old dataset (or none), never a mix;
-an existing dataset is replaced only with ``force`` (``--force``). Every shard is checked against the manifest when
+(:func:`~pcntf_warp._src.io.atomic_folder`), so an interrupted or killed run leaves the old dataset (or none),
+never a mix; an existing dataset is replaced only with ``force`` (``--force``). Every shard is checked against the manifest when
 it is read (:func:`load_episodes`): the zip's CRC, each array's dtype and shape, finite values in every float
 array, ids inside the manifest's tables; a failure raises :class:`~pcntf_warp._src.errors.DatasetError` naming the
 shard and the array.
@@ -42,9 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ArgumentError, DatasetError
-from ..io import atomic_path, write_json
+from ..io import atomic_folder, atomic_path, write_json
+from .fields import SHARD_FIELDS, shard_shape
 from .generate import SPLITS, DatasetConfig, config_json, plan_episodes, scene_specs, simulate_episodes
-from ..io import atomic_folder
 
 FORMAT_VERSION = 1
 
@@ -74,7 +55,6 @@ def _write_dataset(root: Path, config: DatasetConfig, progress: bool, workers=No
     from tqdm import tqdm
 
     from ..parallel import Workers
-
     from ..scenes.authoring import write_scene
     from ..scenes.loader import load_scene
     from ..scenes.suites import generate
@@ -149,15 +129,8 @@ def _check_manifest(m: dict, path: Path) -> None:
 def shard_layout(manifest: dict, split: str) -> dict:
     """``{field: (dtype, shape)}`` every array of the split's shard must have, from the manifest."""
     cfg = manifest["config"]
-    E, T = manifest["episodes"][split], cfg["steps"]
-    H, W = cfg["camera_height"], cfg["camera_width"]
-    f32, i64, u8 = np.dtype(np.float32), np.dtype(np.int64), np.dtype(np.uint8)
-    return {
-        "rgb": (u8, (E, T, 3, H, W)), "depth": (np.dtype(np.float16), (E, T, H, W)), "proprio": (f32, (E, T, 7)),
-        "actions": (f32, (E, T, 2)), "meta": (f32, (E, 8)), "pose": (f32, (E, T, 3)), "twist": (f32, (E, T, 2)),
-        "progress": (f32, (E, T)), "energy": (f32, (E, T, 4)), "contact": (u8, (E, T)), "scene_id": (i64, (E,)),
-        "surface_id": (i64, (E,)), "config_id": (i64, (E,)), "episode_seed": (i64, (E,)),
-    }
+    sizes = (manifest["episodes"][split], cfg["steps"], cfg["camera_height"], cfg["camera_width"])
+    return {f.name: (np.dtype(f.dtype), shard_shape(f, *sizes)) for f in SHARD_FIELDS}
 
 
 def load_episodes(root, split: str) -> dict:
@@ -221,8 +194,9 @@ class WindowDataset:
     Windows start every ``stride`` steps and never cross episodes. Nothing is materialised up front: the episode
     arrays stay in their stored dtypes (uint8 colour, float16 depth) and a window is cut when it is asked for.
     ``ds[i]`` is one window as a dict of float32 tensors (the window-source protocol of
-    :mod:`pcntf_warp._src.wm.windows`, stacked by its ``collate_windows``), ``batch(idx)`` the selected windows as
-    a :class:`~pcntf_warp._src.wm.batch.WMBatch` (vectorised), ``all()`` every window (materialised).
+    :mod:`pcntf_warp._src.wm.windows`, stacked by its ``collate_windows``), ``cut(idx)`` the selected windows as
+    one dict of batched tensors (vectorised). The dataset knows nothing of world models: ``wm.as_windows`` wraps
+    it into the window source the trainer and evaluator read.
 
     It is a map-style ``torch.utils.data`` dataset (``__len__`` and ``__getitem__``, what ``DataLoader`` reads)
     without subclassing ``torch.utils.data.Dataset``, so that importing :mod:`pcntf_warp.data` does not import
@@ -269,13 +243,11 @@ class WindowDataset:
                 "scene_id": torch.tensor(int(a["scene_id"][e])), "surface_id": torch.tensor(int(a["surface_id"][e])),
                 "config_id": torch.tensor(int(a["config_id"][e])), "history": self.history, "dt": self.dt}
 
-    def batch(self, idx, frames: bool = True):
-        """The windows ``idx`` as one WMBatch; ``frames=False`` leaves ``rgbd`` a zero-stride placeholder (the
-        motion fields only, no image memory)."""
+    def cut(self, idx, frames: bool = True) -> dict:
+        """The windows ``idx`` as a dict of batched tensors (the fields of a world-model batch, with ``history``
+        and ``dt``); ``frames=False`` leaves ``rgbd`` a zero-stride placeholder (the motion fields only, no image
+        memory). ``pcntf_warp.wm.as_windows`` turns this into the world models' batches."""
         import torch
-
-        from ..wm.batch import WMBatch
-        from ..wm.windows import placeholder_frames
 
         e, s = self.index[np.asarray(idx, dtype=np.int64).reshape(-1)].T
         steps = s[:, None] + np.arange(self.history + self.horizon)[None]
@@ -289,15 +261,13 @@ class WindowDataset:
             depth = torch.from_numpy(a["depth"][e[:, None], steps].astype(np.float32))[:, :, None]
             rgbd = torch.cat([rgb, depth], dim=2)
         else:
-            rgbd = placeholder_frames(len(e), steps.shape[1], self.image_hw)
-        return WMBatch(rgbd=rgbd, proprio=cut("proprio"), actions=cut("actions"),
-                       meta=torch.from_numpy(a["meta"][e].astype(np.float32)), pose=cut("pose"), twist=cut("twist"),
-                       progress=cut("progress"), scene_id=torch.from_numpy(a["scene_id"][e]),
-                       surface_id=torch.from_numpy(a["surface_id"][e]), config_id=torch.from_numpy(a["config_id"][e]),
-                       history=self.history, dt=self.dt)
+            rgbd = torch.zeros((), dtype=torch.float32).expand(len(e), steps.shape[1], 4, *self.image_hw)
+        return dict(rgbd=rgbd, proprio=cut("proprio"), actions=cut("actions"),
+                    meta=torch.from_numpy(a["meta"][e].astype(np.float32)), pose=cut("pose"), twist=cut("twist"),
+                    progress=cut("progress"), scene_id=torch.from_numpy(a["scene_id"][e]),
+                    surface_id=torch.from_numpy(a["surface_id"][e]), config_id=torch.from_numpy(a["config_id"][e]),
+                    history=self.history, dt=self.dt)
 
-    def all(self):
-        return self.batch(np.arange(len(self)))
 
 
 def load_split(root, split: str, history: int = 8, horizon: int = 8, stride: int = 4) -> WindowDataset:
@@ -306,29 +276,5 @@ def load_split(root, split: str, history: int = 8, horizon: int = 8, stride: int
     return WindowDataset(load_episodes(root, split), history, horizon, stride, dt=float(manifest["dt"]))
 
 
-#: Field table written into every manifest (mirrors the module docstring).
-_FIELDS = {
-    "rgb": "uint8 [E, T, 3, H, W] camera colour (x 1/255 for [0, 1])",
-    "depth": "float16 [E, T, H, W] camera depth along the optical axis [m], 0 = no return",
-    "proprio": "float32 [E, T, 7] IMU ax, ay [m/s^2], yaw rate [rad/s]; odometry v [m/s], omega [rad/s]; "
-               "previous command v, omega",
-    "actions": "float32 [E, T, 2] command issued at the step (held for dt)",
-    "meta": "float32 [E, 8] robot meta-information (wm.batch.META_FIELDS)",
-    "pose": "float32 [E, T, 3] ground-truth x, y [m], yaw [rad] (unwrapped)",
-    "twist": "float32 [E, T, 2] ground-truth body speed [m/s] and yaw rate [rad/s]",
-    "progress": "float32 [E, T] path length [m] of the step ending at the index",
-    "energy": "float32 [E, T, 4] actuator work, slip, rolling, contact dissipation [J] during the step starting at "
-              "the index (future information: not an input)",
-    "contact": "uint8 [E, T] 1 where the robot touched an obstacle during the step starting at the index",
-    "scene_id": "int64 [E] index into config.scenes",
-    "surface_id": "int64 [E] index into config.ground_modifiers",
-    "config_id": "int64 [E] index into config.configs",
-    "episode_seed": "int64 [E]",
-}
-
-
-def load_windows(root, split: str, history: int = 8, horizon: int = 8, stride: int = 8):
-    """Every window of one split as one in-memory :class:`~pcntf_warp._src.wm.batch.WMBatch` (materialised:
-    about 1 GB of float32 frames for the default training split at ``stride`` 8). The trainer and the evaluator
-    read :func:`load_split` instead, which cuts windows on demand."""
-    return load_split(root, split, history, horizon, stride).all()
+#: Field table written into every manifest.
+_FIELDS = {f.name: f.describe() for f in SHARD_FIELDS}

@@ -11,8 +11,7 @@ Shapes use ``N`` windows, ``S = L + K`` steps, camera ``H x W``. All float32.
   (forward speed [m/s], yaw rate [rad/s]), and the command executed over the previous step (v [m/s], omega
   [rad/s]) -- the ``a_{t-1}`` of the paper's history.
 - ``actions[N, S, 2]``: command ``(v_cmd [m/s], omega_cmd [rad/s])`` issued at each step, held until the next.
-- ``meta[N, 8]``: robot meta-information ``mu_r``: total mass [kg], payload mass [kg], wheel base [m], wheel radius
-  [m], footprint radius [m], speed limit [m/s], yaw-rate limit [rad/s], acceleration limit [m/s^2]. Ground
+- ``meta[N, M]``: robot meta-information ``mu_r`` (``data.fields.META_COLUMNS``: masses, geometry, limits). Ground
   properties, actuation delay and motor lag are *not* in ``meta``: the model must infer them from the history.
 - ``pose[N, S, 3]``: ground-truth world pose ``(x [m], y [m], psi [rad])`` at each step (psi unwrapped).
 - ``twist[N, S, 2]``: ground-truth body twist ``(v [m/s], omega [rad/s])`` at each step.
@@ -26,17 +25,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-META_FIELDS = (
-    "mass_total",
-    "payload_mass",
-    "wheel_base",
-    "wheel_radius",
-    "footprint_radius",
-    "max_speed",
-    "max_yaw_rate",
-    "max_accel",
-)
-PROPRIO_FIELDS = ("imu_ax", "imu_ay", "imu_yaw_rate", "odom_v", "odom_omega", "prev_cmd_v", "prev_cmd_omega")
+from ..data.fields import META_FIELDS, PROPRIO_FIELDS  # noqa: F401  (the dataset's layout, declared there)
 
 
 @dataclass

@@ -13,8 +13,9 @@ A *window source* is any map-style dataset with
 - ``history``, ``horizon``, ``dt`` and ``image_hw``.
 
 :class:`~pcntf_warp._src.data.store.WindowDataset` cuts windows from the episode arrays of a dataset split on
-demand (nothing is materialised beyond a batch); :class:`BatchWindows` serves an in-memory :class:`WMBatch`
-(synthetic windows, tests) through the same protocol. :func:`as_windows` accepts either.
+demand (nothing is materialised beyond a batch), served here by :class:`DatasetWindows`; :class:`BatchWindows`
+serves an in-memory :class:`WMBatch` (synthetic windows, tests) through the same protocol. :func:`as_windows`
+accepts either.
 
 :class:`GlobalBatchSampler` draws the *global* batch of every step from one seeded ``torch.Generator`` (a fresh
 permutation per epoch, incomplete last batches dropped) and hands each rank its contiguous shard, so that the
@@ -76,14 +77,51 @@ class BatchWindows(torch.utils.data.Dataset):
         return light
 
 
+class DatasetWindows(torch.utils.data.Dataset):
+    """A dataset's windows (anything with ``cut(idx, frames)`` returning batched fields, e.g.
+    :class:`~pcntf_warp._src.data.store.WindowDataset`) served through the window-source protocol."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+        self.history, self.horizon, self.dt = dataset.history, dataset.horizon, float(dataset.dt)
+        self.image_hw = tuple(dataset.image_hw)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i) -> dict:
+        return self.dataset[i]
+
+    def __getattr__(self, name):  # labels(), arrays, ... of the dataset
+        if name == "dataset":
+            raise AttributeError(name)
+        return getattr(self.dataset, name)
+
+    def batch(self, idx, frames: bool = True) -> WMBatch:
+        return WMBatch(**self.dataset.cut(idx, frames=frames))
+
+
 def as_windows(data):
-    """A window source for ``data``: a :class:`WMBatch` is wrapped in :class:`BatchWindows`; anything with a
-    ``batch`` method (e.g. :class:`~pcntf_warp._src.data.store.WindowDataset`) is returned as is."""
+    """A window source for ``data``: a :class:`WMBatch` is wrapped in :class:`BatchWindows`, a dataset with
+    ``cut`` (e.g. :class:`~pcntf_warp._src.data.store.WindowDataset`) in :class:`DatasetWindows`; a window source
+    is returned as is."""
     if isinstance(data, WMBatch):
         return BatchWindows(data)
-    if hasattr(data, "batch") and hasattr(data, "__getitem__") and hasattr(data, "__len__"):
+    if isinstance(data, (BatchWindows, DatasetWindows)):
         return data
+    if hasattr(data, "cut") and hasattr(data, "__getitem__") and hasattr(data, "__len__"):
+        return DatasetWindows(data)
     raise ArgumentError(f"expected a WMBatch or a window dataset, got {type(data).__name__}")
+
+
+def load_windows(root, split: str, history: int = 8, horizon: int = 8, stride: int = 8) -> WMBatch:
+    """Every window of one split as one in-memory :class:`WMBatch` (materialised: about 1 GB of float32 frames for
+    the default training split at ``stride`` 8). The trainer and the evaluator read
+    :func:`pcntf_warp.data.load_split` instead, which cuts windows on demand."""
+    from ..data import load_split
+
+    windows = DatasetWindows(load_split(root, split, history, horizon, stride))
+    return windows.batch(np.arange(len(windows)))
 
 
 def first_windows(ds, n: int, frames: bool = True) -> WMBatch:
