@@ -4,7 +4,8 @@
   aspect kept), encoded with fixed Fourier features ``[p, sin(2 pi B p), cos(2 pi B p)]`` (``B`` Gaussian with
   ``fourier_scale`` cycles per unit, seeded) and embedded by a Softplus MLP into ``e(p)``.
 - Start and goal embeddings are combined symmetrically, ``[max(e_s, e_g), min(e_s, e_g)]`` (elementwise), and a
-  second Softplus MLP gives ``y``; ``tau = max_speed * sigmoid(y)`` lies in ``(0, max_speed]``, so
+  second Softplus MLP gives ``y``; ``tau = max_speed * r / (1 + r)`` with ``r = softplus(y)`` (a sigmoid-like
+  squashing that does not saturate exponentially) lies in ``(0, max_speed)``, so
   ``T >= |xg - xs| / max_speed`` (no path beats the straight line at full speed). ``T(xs, xg) == T(xg, xs)``
   holds exactly (max/min commute, ``|a - b| == |b - a|`` in floating point) and ``T(g, g) == 0``.
 - One network per scene, conditioned on any goal in it.
@@ -175,10 +176,14 @@ class TimeField(nn.Module):
         return self.embed(torch.cat([p, torch.sin(a), torch.cos(a)], dim=-1))
 
     def tau(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
-        """The bounded factor ``tau`` in ``(0, max_speed]`` [m/s]."""
+        """The bounded factor ``tau = max_speed * r / (1 + r)``, ``r = softplus(y)``, in ``(0, max_speed)`` [m/s]:
+        a sigmoid-like squashing whose approach to ``max_speed`` is polynomial (``1 - 1/y``), not exponential, so a
+        large ``y`` never saturates to exactly ``max_speed`` in float32 with a zero gradient (a plain sigmoid did,
+        over open space, and then could not learn the slow band along obstacles)."""
         es, eg = self.embedding(xs), self.embedding(xg)
         y = self.head(torch.cat([torch.maximum(es, eg), torch.minimum(es, eg)], dim=-1)).squeeze(-1)
-        return self.max_speed * torch.sigmoid(y)
+        r = nn.functional.softplus(y)
+        return self.max_speed * r / (1.0 + r)
 
     def forward(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
         """``T [N]`` [s] for starts ``xs [N, 2]`` and goals ``xg [N, 2]`` [m]; a single goal ``[2]`` or ``[1, 2]``
