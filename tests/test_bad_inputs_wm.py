@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from badinput import Case, _fingerprint, run_case
 
+from badinput import Case, _fingerprint, run_case
 from pcntf_warp._src.data import DatasetConfig, generate_dataset
 from pcntf_warp.cli import main
 
@@ -271,7 +271,9 @@ CASES = [
 
 
 def _in_ws(case: Case, ws: Path) -> Case:
-    sub = lambda texts: tuple(t.replace("{ws}", str(ws)) for t in texts)
+    def sub(texts):
+        return tuple(t.replace("{ws}", str(ws)) for t in texts)
+
     return replace(case, argv=sub(case.argv), names=sub(case.names), untouched=sub(case.untouched))
 
 
@@ -380,15 +382,16 @@ def test_force_replaces_a_training_folder_whole_and_cleans_stale_temporaries(ws,
 
 
 def test_a_folder_set_aside_by_a_killed_swap_is_restored(tmp_path):
-    from pcntf_warp._src.io import atomic_folder
     from pcntf_warp._src.errors import ArgumentError
+    from pcntf_warp._src.io import atomic_folder
 
     dest = tmp_path / "ds"
     aside = tmp_path / ".ds.x1.old"
     aside.mkdir()
     (aside / "manifest.json").write_text("{}")
-    with pytest.raises(ArgumentError, match="--force"), atomic_folder(dest, False, "dataset folder", ("manifest.json",)):
-        pass
+    with pytest.raises(ArgumentError, match="--force"):
+        with atomic_folder(dest, False, "dataset folder", ("manifest.json",)):
+            pass
     assert (dest / "manifest.json").read_text() == "{}" and _siblings(dest) == []
 
 

@@ -4,11 +4,10 @@ from dataclasses import replace
 
 import pytest
 import torch
+from test_wm_structure import random_inputs, random_structure
 
 from pcntf_warp._src.wm.integrator import discrete_gradient_step, gauss_legendre, integrate_control_step
 from pcntf_warp._src.wm.structure import PortHamiltonian, translation_momentum
-
-from test_wm_structure import random_inputs, random_structure
 
 
 def relative_residual(st):

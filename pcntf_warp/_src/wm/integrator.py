@@ -21,7 +21,8 @@ does ``gbar_Q``, and the translation momenta change only by the projected port a
 Solve: a fixed-point iteration, preconditioned by the part of its Jacobian that makes it stiff,
 ``(h/2) (J - R) diag(0, G^{-1})`` (inertia and dissipation; the curvature of ``U`` is left out), which turns it
 into a quasi-Newton iteration that converges (contraction ~0.15 per iteration, 6-9 iterations to 1e-6) on
-trained models whose learned dissipation makes ``h |R G^{-1}|`` reach ~1.7, where the plain iteration diverges. It runs without gradient until ``|dz|_inf <= rtol (1 + |z|_inf)``, then
+trained models whose learned dissipation makes ``h |R G^{-1}|`` reach ~1.7, where the plain iteration diverges.
+It runs without gradient until ``|dz|_inf <= rtol (1 + |z|_inf)``, then
 ``fp_grad_iters`` more iterations run with gradient. Differentiating only those last iterations is the
 truncated Neumann series of the implicit-function gradient ``(I - dF/dz1)^{-1} dF/dtheta``; with the
 preconditioner, one iteration already applies ``P^{-1} ~ (I - dF/dz1)^{-1}``. Unrolling every iteration
