@@ -302,8 +302,9 @@ def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) ->
     camera = CameraConfig(width=config.camera_width, height=config.camera_height)
     renderer = SceneRenderer(scenes)
     poses = states[:, :steps, :3]  # the frame seen at each step, before its command acts
-    frames = _render(renderer, poses.reshape(-1, 3), np.repeat([p.scene_id for p in plans], steps), camera,
-                     seed + 1, start * steps).reshape(n, steps, 4, camera.height, camera.width)
+    frames = renderer.render(poses.reshape(-1, 3), np.repeat([p.scene_id for p in plans], steps), camera,
+                             seed=seed + 1, frame_offset=start * steps).reshape(n, steps, 4, camera.height,
+                                                                                  camera.width)
     acts = np.stack(actions, axis=1)  # [E, T, 2]: command issued at each step
     prev_cmd = np.concatenate([np.zeros((n, 1, 2), np.float32), acts[:, :-1]], axis=1)
     psi = states[:, :steps, 2]
@@ -329,35 +330,6 @@ def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) ->
         "substates": roll.substates,
         "params": params,
     }
-
-
-def _render(renderer, poses, world, camera, seed: int, frame_offset: int) -> np.ndarray:
-    """:meth:`SceneRenderer.render` of frames ``frame_offset ..`` of a split: the camera noise is keyed by the
-    frame's index in the split (the kernel's ``frame_offset``), so a chunk renders exactly what the whole split
-    would."""
-    from kernels import sensors as k
-
-    from ..runtime import init_warp, run_sharded
-
-    wp = init_warp()
-    poses = np.ascontiguousarray(np.asarray(poses, np.float32).reshape(-1, 3))
-    n = len(poses)
-    world = np.ascontiguousarray(world, np.int32)
-    dev = renderer.device
-    out = wp.empty((n, 4, camera.height, camera.width), dtype=float, device=dev)
-    poses_wp = wp.array(poses, dtype=wp.vec3, device=dev)
-    world_wp = wp.array(world, dtype=int, device=dev)
-    cam = camera.kernel_struct()
-    wp.load_module(k, device=dev)
-
-    def launch(first, count):
-        wp.launch(k.render_rgbd, dim=(count, camera.height, camera.width), device=dev, inputs=[
-            cam, poses_wp[first:first + count], world_wp[first:first + count], renderer.mesh_ids,
-            renderer.face_color, renderer.face_offset, renderer.grids, renderer.ground_color, int(seed),
-            frame_offset + first, out[first:first + count]])
-
-    run_sharded(launch, n, dev)
-    return out.numpy()
 
 
 def _finish(arrays: dict, config: DatasetConfig, split_index: int) -> dict:

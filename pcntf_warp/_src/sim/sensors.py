@@ -140,8 +140,11 @@ class SceneRenderer:
         self.n_worlds = len(scenes)
 
     def render(self, poses, world=0, camera: CameraConfig = CameraConfig(), seed: int = 0,
-               threads: int | None = None) -> np.ndarray:
-        """``[N, 4, H, W]`` RGB-D frames (RGB in [0, 1], depth [m]) for robot poses ``[N, 3]`` = (x, y, psi)."""
+               threads: int | None = None, frame_offset: int = 0) -> np.ndarray:
+        """``[N, 4, H, W]`` RGB-D frames (RGB in [0, 1], depth [m]) for robot poses ``[N, 3]`` = (x, y, psi).
+
+        The noise of frame ``i`` is keyed by ``frame_offset + i``, so rendering a sequence in chunks (with each
+        chunk's offset) gives exactly the frames of one call."""
         wp = init_warp()
         from kernels import sensors as k
 
@@ -159,7 +162,8 @@ class SceneRenderer:
         def launch(first, count):
             wp.launch(k.render_rgbd, dim=(count, camera.height, camera.width), device=self.device, inputs=[
                 cam, poses_wp[first:first + count], world_wp[first:first + count], self.mesh_ids, self.face_color,
-                self.face_offset, self.grids, self.ground_color, int(seed), first, out[first:first + count]])
+                self.face_offset, self.grids, self.ground_color, int(seed), int(frame_offset) + first,
+                out[first:first + count]])
 
         run_sharded(launch, n, self.device, threads)
         return out.numpy()
