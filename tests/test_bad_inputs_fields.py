@@ -13,8 +13,8 @@ import sys
 
 import pytest
 import torch
-from badinput import SCENES, Case, run_case
 
+from badinput import SCENES, Case, run_case
 from pcntf_warp.errors import PcntfError
 
 ROOMS = str(SCENES / "rooms_0.usda")
