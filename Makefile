@@ -17,6 +17,7 @@ demo: $(STAMP)
 	.venv/bin/pcntf demo --out out/demo
 
 test: $(STAMP)
+	.venv/bin/ruff check .
 	$(PY) -m pytest
 
 bench: $(STAMP)
