@@ -1,7 +1,10 @@
 """Golden outputs: refactors must not change what the kernels compute.
 
 The goldens are rollouts (states, energy flows, contacts and adjoint gradients) and Eikonal solutions on a
-hand-built grid (NumPy only, so that they do not depend on the rasteriser), stored in ``tests/golden/kernels.npz``.
+hand-built grid (NumPy only, so that they do not depend on the rasteriser), stored in ``tests/golden/kernels.npz``,
+and a tiny world-model dataset simulated end to end from the procedural suites (scenes, rasteriser, closed-loop
+exploration, sensors, camera), stored in ``tests/golden/dataset.npz`` (motion arrays in full, frames as per-episode
+statistics to keep the file small).
 They are compared to float32 round-off (a different CPU may contract a multiply-add differently); on the build
 machine they match bit for bit, which ``python tests/test_golden.py --check-bitwise`` reports. Regenerate them only
 for an intended change of the physics or the solver, with ``python tests/test_golden.py --regenerate``, and say
@@ -79,11 +82,27 @@ def compute() -> dict[str, np.ndarray]:
     return out
 
 
-def test_kernels_reproduce_their_goldens():
-    want = np.load(GOLDEN)
-    got = compute()
+TINY_DATASET = dict(steps=10, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=3, episodes_val=2,
+                    episodes_heldout_regime=2, episodes_heldout_scene=2)
+
+
+def compute_dataset(root) -> dict[str, np.ndarray]:
+    from pcntf_warp.data import SPLITS, DatasetConfig, generate_dataset, load_episodes
+
+    generate_dataset(root, DatasetConfig(**TINY_DATASET), progress=False)
+    out = {}
+    for split in SPLITS:
+        a = load_episodes(root, split)
+        for name in ("proprio", "actions", "meta", "pose", "twist", "progress", "energy", "contact", "config_id",
+                     "surface_id", "scene_id", "episode_seed"):
+            out[f"{split}/{name}"] = np.asarray(a[name])
+        out[f"{split}/rgb_mean"] = a["rgb"].astype(np.float64).mean(axis=(1, 3, 4))
+        out[f"{split}/depth_mean"] = a["depth"].astype(np.float64).mean(axis=(1, 2, 3))
+    return out
+
+
+def _compare(got: dict, want) -> None:
     assert set(got) == set(want.files)
-    assert want["contact"].max(axis=1).sum() >= 2  # the goldens cover wall contacts too
     for name, value in got.items():
         ref = want[name]
         assert value.shape == ref.shape, name
@@ -93,15 +112,33 @@ def test_kernels_reproduce_their_goldens():
         np.testing.assert_allclose(value[finite], ref[finite], rtol=2e-5, atol=2e-6 * scale, err_msg=name)
 
 
+def test_tiny_dataset_reproduces_its_golden(tmp_path):
+    _compare(compute_dataset(tmp_path / "d"), np.load(GOLDEN.parent / "dataset.npz"))
+
+
+def test_kernels_reproduce_their_goldens():
+    want = np.load(GOLDEN)
+    assert want["contact"].max(axis=1).sum() >= 2  # the goldens cover wall contacts too
+    _compare(compute(), want)
+
+
 if __name__ == "__main__":
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        computed = {GOLDEN: compute(), GOLDEN.parent / "dataset.npz": compute_dataset(Path(tmp) / "d")}
     if "--regenerate" in sys.argv:
         GOLDEN.parent.mkdir(exist_ok=True)
-        np.savez_compressed(GOLDEN, **compute())
-        print(f"wrote {GOLDEN}")
+        for path, arrays in computed.items():
+            np.savez_compressed(path, **arrays)
+            print(f"wrote {path}")
     elif "--check-bitwise" in sys.argv:
-        want, got = np.load(GOLDEN), compute()
-        diffs = {k: int(np.sum(got[k].view(np.uint32) != want[k].view(np.uint32))) for k in got}
-        print(diffs)
-        sys.exit(0 if not any(diffs.values()) else 1)
+        differ = 0
+        for path, got in computed.items():
+            want = np.load(path)
+            diffs = {k: int(np.sum(got[k].tobytes() != want[k].tobytes())) for k in got}
+            print(path.name, diffs)
+            differ += sum(diffs.values())
+        sys.exit(1 if differ else 0)
     else:
         print(__doc__)
