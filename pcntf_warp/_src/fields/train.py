@@ -40,7 +40,7 @@ class FieldTrainConfig:
     pinn_batch: int = 2048
     lr: float = 2e-3
     lr_final: float = 5e-5
-    grad_weight: float = 0.3
+    grad_weight: float = 0.1
     data_weight: float = 1.0
     pinn_weight: float = 0.1
     exclude_cells: float = 2.0
