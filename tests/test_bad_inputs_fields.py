@@ -1,45 +1,15 @@
 """Bad inputs of ``pcntf train field`` and ``pcntf eval field``: each ends in one clear line, exit 2, and nothing
 written (see ``tests/badinput.py``).
-
-Until the two commands are wired into ``pcntf``'s parser, the rows run through :func:`main` below: a parser with
-only ``register_train`` / ``register_eval`` and the same one-line error handling as ``pcntf_warp.cli.main``
-(the fixture puts it in place of ``pcntf_warp.cli.main`` for these tests).
 """
 
 from __future__ import annotations
-
-import argparse
-import sys
 
 import pytest
 import torch
 
 from badinput import SCENES, Case, run_case
-from pcntf_warp.errors import PcntfError
 
 ROOMS = str(SCENES / "rooms_0.usda")
-
-
-def main(argv) -> int:
-    from pcntf_warp._src.cli.field import register_eval, register_train
-
-    parser = argparse.ArgumentParser(prog="pcntf")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register_train(sub.add_parser("train").add_subparsers(dest="train_command", required=True))
-    register_eval(sub.add_parser("eval").add_subparsers(dest="eval_command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (PcntfError, OSError) as exc:
-        print(f"pcntf {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-
-
-@pytest.fixture(autouse=True)
-def _local_main(monkeypatch):
-    import pcntf_warp.cli
-
-    monkeypatch.setattr(pcntf_warp.cli, "main", main)
 
 
 def _checkpoint(folder, *, digest=None, edit=None, scene=ROOMS):
