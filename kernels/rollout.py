@@ -116,14 +116,11 @@ def smooth_positive(z: float, d: float):
 
 
 @wp.func
-def ground_sample(grids: Grids, ground: wp.array[GroundSample], w: int, p: wp.vec2):
-    """Bilinear sample of world ``w``'s ground fields (``GROUND_FIELDS``) at point ``p`` [m] (clamped to the
-    border) and the gradient of the signed distance [-]."""
-    nx = grids.nx[w]
-    ny = grids.ny[w]
-    res = grids.resolution[w]
-    origin = grids.origin[w]
-    offset = grids.offset[w]
+def ground_sample(ground: wp.array[GroundSample], offset: int, nx: int, ny: int, origin: wp.vec2, res: float,
+                  p: wp.vec2):
+    """Bilinear sample of one world's ground fields (``GROUND_FIELDS``; the world's cells start at ``offset``
+    in ``ground``, ``nx x ny`` cells of ``res`` [m] from ``origin``) at point ``p`` [m], clamped to the border,
+    and the gradient of the signed distance [-]."""
     fx = wp.clamp((p[0] - origin[0]) / res - 0.5, 0.0, float(nx - 1))
     fy = wp.clamp((p[1] - origin[1]) / res - 0.5, 0.0, float(ny - 1))
     x0 = wp.min(int(wp.floor(fx)), wp.max(nx - 2, 0))
@@ -349,6 +346,12 @@ def rollout(
     """
     b = wp.tid() + first
     w = world[b]
+    # the world's grid, read once per rollout
+    origin = grids.origin[w]
+    res = grids.resolution[w]
+    nx = grids.nx[w]
+    ny = grids.ny[w]
+    off = grids.offset[w]
 
     m = params[b, P_MASS]
     inertia = params[b, P_INERTIA]
@@ -395,7 +398,7 @@ def rollout(
         ref_r1 = ref_r + smooth_clamp((v_c + 0.5 * base * w_c) / r - ref_r, max_dref, sharp)
 
         # 3-4. ground, then each quasi-static wheel's tyre force at the start of the substep
-        g, _grad = ground_sample(grids, ground, w, wp.vec2(x, y))
+        g, _grad = ground_sample(ground, off, nx, ny, origin, res, wp.vec2(x, y))
         fmax = wp.max(g[G_FRICTION], 0.0) * params[b, P_FRICTION_SCALE] * normal
         c_roll = wp.max(g[G_ROLLING], 0.0) * params[b, P_ROLLING_SCALE] * normal
         # the tyres act in the frame of the heading the substep ends in (explicit in omega), so the stored
@@ -442,7 +445,7 @@ def rollout(
         psi1 = psi + h * om1
 
         # 6. obstacle contact
-        g1, grad1 = ground_sample(grids, ground, w, wp.vec2(x1, y1))
+        g1, grad1 = ground_sample(ground, off, nx, ny, origin, res, wp.vec2(x1, y1))
         gap = g1[G_SDF] - footprint
         touched = float(0.0)
         lost = float(0.0)
