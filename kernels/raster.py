@@ -89,14 +89,10 @@ def paint_layers(
     yaw: wp.array[float],
     half: wp.array[wp.vec2],
     label: wp.array[int],
-    friction: wp.array[float],
-    rolling_resistance: wp.array[float],
     out_label: wp.array2d[int],
-    out_friction: wp.array2d[float],
-    out_rolling_resistance: wp.array2d[float],
 ):
-    """Painter's algorithm: each cell takes the values of the last footprint (in array order) containing its
-    centre; cells covered by none get label -1 and zero coefficients."""
+    """Painter's algorithm: each cell takes the material label of the last footprint (in array order) containing
+    its centre; cells covered by none get label -1. (Ground properties follow from the label's material.)"""
     iy, ix = wp.tid()
     p = cell_center(origin, res, ix, iy)
     hit = int(-1)
@@ -105,12 +101,8 @@ def paint_layers(
             hit = k
     if hit >= 0:
         out_label[iy, ix] = label[hit]
-        out_friction[iy, ix] = friction[hit]
-        out_rolling_resistance[iy, ix] = rolling_resistance[hit]
     else:
         out_label[iy, ix] = -1
-        out_friction[iy, ix] = 0.0
-        out_rolling_resistance[iy, ix] = 0.0
 
 
 # --- binned: tiles visit only the footprints near them ----------------------------------------------------------
@@ -304,11 +296,7 @@ def paint_layers_binned(
     bin_start: wp.array[int],
     bin_items: wp.array[int],
     label: wp.array[int],
-    friction: wp.array[float],
-    rolling_resistance: wp.array[float],
     out_label: wp.array2d[int],
-    out_friction: wp.array2d[float],
-    out_rolling_resistance: wp.array2d[float],
 ):
     """:func:`paint_layers` one thread per tile, over the footprints registered in the tile's bin (those whose
     bounds overlap it, in ascending order): the last footprint containing a cell centre paints it."""
@@ -340,11 +328,6 @@ def paint_layers_binned(
             hit = out_label[iy, ix]
             if hit >= 0:
                 out_label[iy, ix] = label[hit]
-                out_friction[iy, ix] = friction[hit]
-                out_rolling_resistance[iy, ix] = rolling_resistance[hit]
-            else:
-                out_friction[iy, ix] = 0.0
-                out_rolling_resistance[iy, ix] = 0.0
 
 
 # --- occupancy maps: cells to rectangles ---------------------------------------------------------------------

@@ -37,8 +37,7 @@ def _random_footprints(rng, n, extent, size, materials=False):
             rows.append(dict(kind=0, center=tuple(rng.uniform(0, extent, 2)), yaw=rng.uniform(-3.2, 3.2),
                              half=tuple(rng.uniform(0.005, size, 2))))
         if materials:
-            rows[-1].update(friction=rng.uniform(0.2, 1.0), rolling_resistance=rng.uniform(0.0, 0.05),
-                            material=int(rng.integers(0, 2)))
+            rows[-1].update(material=int(rng.integers(0, 2)))
     return Footprints.stack(rows)
 
 
@@ -78,7 +77,7 @@ def test_far_cells_of_a_sparse_hall_are_exact():
     boxes = Footprints.stack([dict(kind=0, center=(0.1, 0.1), half=(0.1, 0.1)),
                               dict(kind=1, center=(9.0, 3.0), half=(0.05, 0.0)),
                               dict(kind=0, center=(4.0, 9.8), yaw=0.3, half=(2.0, 0.05))])
-    ground = Footprints.stack([dict(kind=0, center=(5.0, 5.0), half=(5.0, 5.0), friction=0.5, material=0)])
+    ground = Footprints.stack([dict(kind=0, center=(5.0, 5.0), half=(5.0, 5.0), material=0)])
     new, ref = _both(boxes, ground, Footprints.stack([]), MATS[:1], 0.05)
     assert ref.sdf.max() > 4.0
     _assert_same(new, ref)
@@ -154,6 +153,6 @@ def test_committed_scenes_load_as_the_reference_rasterises_them(name):
 
     path = str(Path(__file__).resolve().parents[1] / "scenes" / f"{name}.usda")
     scene = loader.load_scene(path)
-    obstacles, terrain, unknown = loader._footprints(Usd.Stage.Open(path), scene.model, path)
+    obstacles, terrain, unknown = loader._footprints(Usd.Stage.Open(path), scene.model, scene.grid.materials, path)
     _assert_same(scene.grid, rasterize(obstacles, terrain, unknown, scene.grid.materials, scene.grid.resolution,
                                        reference=True))

@@ -250,7 +250,7 @@ def _unknown_footprints(scene):
     from ..scenes import loader
 
     stage = Usd.Stage.Open(scene.path)
-    return loader._footprints(stage, scene.model, scene.path)[2]
+    return loader._footprints(stage, scene.model, scene.grid.materials, scene.path)[2]
 
 
 def _newton_only(usda: Path):

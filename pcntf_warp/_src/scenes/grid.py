@@ -31,6 +31,11 @@ UNKNOWN = -1
 MAX_FRICTION = 3.0
 
 
+#: The ground properties a :class:`Material` carries and a :class:`SceneGrid` holds per cell (``[-]``), declared
+#: once: the raster paints material labels and every property follows from the label's material.
+GROUND_PROPERTIES = ("friction", "rolling_resistance")
+
+
 @dataclass(frozen=True)
 class Material:
     """A ground material: what a terrain patch is made of.
@@ -154,3 +159,11 @@ def ground_colors(grid) -> np.ndarray:
     colors = table[idx]
     colors[grid.occupancy == UNKNOWN] = UNKNOWN_COLOR
     return colors
+
+
+def ground_property_grids(materials, label: np.ndarray) -> dict[str, np.ndarray]:
+    """``{property: [ny, nx] float32}`` for every name in :data:`GROUND_PROPERTIES`, from the material label of
+    each cell (an index into ``materials``; 0 where a cell has no material)."""
+    index = np.where(label >= 0, label, len(materials)).astype(np.int64)
+    return {name: np.array([getattr(m, name) for m in materials] + [0.0], np.float32)[index]
+            for name in GROUND_PROPERTIES}

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import SceneError, require_finite_nonnegative
 from . import schema
 from .authoring import Episode
-from .grid import FREE, MAX_FRICTION, OBSTACLE, UNKNOWN, Material, SceneGrid
+from .grid import FREE, MAX_FRICTION, OBSTACLE, UNKNOWN, Material, SceneGrid, ground_property_grids
 from .robot import ROBOT_ATTRIBUTES, RobotSpec
 
 FOOTPRINT_BOX, FOOTPRINT_DISC = 0, 1
@@ -27,7 +27,7 @@ FOOTPRINT_BOX, FOOTPRINT_DISC = 0, 1
 class Footprints:
     """2-D footprints of a set of shapes, in the layout the raster kernels take (see ``kernels.raster``).
 
-    Terrain footprints also carry their ground coefficients and material index; others hold zeros and -1.
+    Terrain footprints also carry their material index (their ground properties are the material's); others -1.
     """
 
     kind: np.ndarray  # int32 [n]: 0 box, 1 disc
@@ -36,8 +36,6 @@ class Footprints:
     half: np.ndarray  # float32 [n, 2]: box half extents, or (radius, 0) [m]
     height: np.ndarray  # float32 [n]: top above the ground [m]
     color: np.ndarray  # float32 [n, 3]: display colour
-    friction: np.ndarray  # float32 [n] [-]
-    rolling_resistance: np.ndarray  # float32 [n] [-]
     material: np.ndarray  # int32 [n]: index into the scene's materials, -1 if none
     labels: tuple[str, ...] = ()
 
@@ -64,8 +62,7 @@ class Footprints:
         return Footprints(
             kind=col("kind", np.int32, 0), center=col("center", np.float32, (0, 0), 2), yaw=col("yaw", np.float32, 0),
             half=col("half", np.float32, (0, 0), 2), height=col("height", np.float32, 0),
-            color=col("color", np.float32, (0.5, 0.5, 0.5), 3), friction=col("friction", np.float32, 0),
-            rolling_resistance=col("rolling_resistance", np.float32, 0), material=col("material", np.int32, -1),
+            color=col("color", np.float32, (0.5, 0.5, 0.5), 3), material=col("material", np.int32, -1),
             labels=tuple(r.get("label", "") for r in rows),
         )
 
@@ -141,7 +138,7 @@ def load_scene(source, resolution: float | None = None, device: str = "cpu") -> 
     _check_transforms(stage, path)
     robot, robot_pose = _read_robot(stage, path)
     model = _newton_model(stage, materials, path)
-    obstacles, terrain, unknown = _footprints(stage, model, path)
+    obstacles, terrain, unknown = _footprints(stage, model, tuple(materials.values()), path)
     if len(terrain) == 0:
         raise SceneError(f"the scene has no terrain patches under {schema.TERRAIN}", path=path, prim=schema.TERRAIN)
     grid = rasterize(obstacles, terrain, unknown, tuple(materials.values()), resolution, device, path=path)
@@ -203,7 +200,7 @@ def rasterize(obstacles: Footprints, terrain: Footprints, unknown: Footprints, m
     raster = Raster(origin, float(resolution), nx, ny, device, reference)
     far = float(np.hypot(nx, ny) * resolution + 1.0)
     sdf = raster.sdf(obstacles, far) if len(obstacles) else np.full((ny, nx), far, np.float32)
-    label, mu, crr = raster.paint(terrain)
+    label = raster.paint(terrain)
     occupancy = np.full((ny, nx), FREE, np.int8)
     occupancy[label < 0] = UNKNOWN
     if len(unknown):
@@ -212,8 +209,8 @@ def rasterize(obstacles: Footprints, terrain: Footprints, unknown: Footprints, m
     occupancy[sdf < (0.5 - 1e-3) * resolution] = OBSTACLE
     return SceneGrid(
         origin=(float(origin[0]), float(origin[1])), resolution=float(resolution), occupancy=occupancy,
-        sdf=sdf.astype(np.float32, copy=False), friction=mu, rolling_resistance=crr,
-        material=label.astype(np.int16), materials=materials,
+        sdf=sdf.astype(np.float32, copy=False), material=label.astype(np.int16), materials=materials,
+        **ground_property_grids(materials, label),
     )
 
 
@@ -327,23 +324,20 @@ class Raster:
         self.visits += int(visits.numpy().astype(np.int64).sum())
         return out.numpy()
 
-    def paint(self, terrain: Footprints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Painter's algorithm over the terrain patches: ``(material label, friction, rolling resistance)``."""
+    def paint(self, terrain: Footprints) -> np.ndarray:
+        """Painter's algorithm over the terrain patches: the ``[ny, nx]`` material label (-1 where none)."""
         wp, K, dev = self.wp, self.K, self.device
-        label, mu, crr = (wp.empty((self.ny, self.nx), dtype=t, device=dev) for t in (int, float, float))
-        coeffs = [wp.array(terrain.material, dtype=int, device=dev),
-                  wp.array(terrain.friction, dtype=float, device=dev),
-                  wp.array(terrain.rolling_resistance, dtype=float, device=dev)]
+        label = wp.empty((self.ny, self.nx), dtype=int, device=dev)
+        materials = wp.array(terrain.material, dtype=int, device=dev)
         if self.reference:
             wp.launch(K.paint_layers, dim=(self.ny, self.nx), device=dev,
-                      inputs=[self.o, self.res, *self._arrays(terrain), *coeffs, label, mu, crr])
+                      inputs=[self.o, self.res, *self._arrays(terrain), materials, label])
         else:
             start, items, *_ = self._bins(terrain)
             self._sharded(K.paint_layers_binned, [
                 self.o, self.res, self.tile, self.tiles_x, *self._arrays(terrain),
-                wp.array(start, dtype=int, device=dev), wp.array(items, dtype=int, device=dev), *coeffs,
-                label, mu, crr])
-        return label.numpy(), mu.numpy(), crr.numpy()
+                wp.array(start, dtype=int, device=dev), wp.array(items, dtype=int, device=dev), materials, label])
+        return label.numpy()
 
 
 # --- reading the stage -------------------------------------------------------------------------------------------
@@ -514,10 +508,6 @@ def _newton_model(stage, materials: dict[str, Material], path):
                              attribute="material:binding:physics")
         return index_of[mat]
 
-    def rolling_resistance(_value, ctx):
-        idx = material_index(None, ctx)
-        return None if idx is None else float(list(materials.values())[idx].rolling_resistance)
-
     def display_color(_value, ctx):
         from pxr import UsdGeom
 
@@ -529,7 +519,6 @@ def _newton_model(stage, materials: dict[str, Material], path):
     shape = newton.Model.AttributeFrequency.SHAPE
     builder = newton.ModelBuilder()
     for name, dtype, default, fn in (("material", wp.int32, -1, material_index),
-                                     ("rolling_resistance", wp.float32, 0.0, rolling_resistance),
                                      ("color", wp.vec3, wp.vec3(0.5, 0.5, 0.5), display_color)):
         builder.add_custom_attribute(spec(name=name, dtype=dtype, frequency=shape, namespace="pcntf", default=default,
                                           usd_attribute_name="*", usd_value_transformer=fn))
@@ -542,7 +531,16 @@ def _newton_model(stage, materials: dict[str, Material], path):
     return builder.finalize(device="cpu")
 
 
-def _footprints(stage, model, path) -> tuple[Footprints, Footprints, Footprints]:
+def _check_newton_friction(mu: float, index: int, materials, path, prim: str) -> None:
+    """Newton's material import and the scene's material table read the same attribute; the grid's friction comes
+    from the table, so a disagreement would be a silent change of the physics."""
+    want = np.float32(materials[index].friction)
+    if not np.isclose(np.float32(mu), want, rtol=1e-6, atol=1e-7):
+        raise SceneError(f"Newton imported friction {float(mu)} but the bound material has {float(want)}", path=path,
+                         prim=prim, attribute="material:binding:physics")
+
+
+def _footprints(stage, model, materials, path) -> tuple[Footprints, Footprints, Footprints]:
     """Split the model's shapes into obstacle, terrain (in painting order) and unknown footprints."""
     import newton
 
@@ -552,7 +550,6 @@ def _footprints(stage, model, path) -> tuple[Footprints, Footprints, Footprints]
     scales = model.shape_scale.numpy()
     flags = model.shape_flags.numpy()
     mu = model.shape_material_mu.numpy()
-    crr = model.pcntf.rolling_resistance.numpy()
     mat = model.pcntf.material.numpy()
     color = model.pcntf.color.numpy()
     groups = {"obstacle": [], "terrain": [], "unknown": []}
@@ -580,7 +577,8 @@ def _footprints(stage, model, path) -> tuple[Footprints, Footprints, Footprints]
             raise SceneError(f"collider type {newton.GeoType(t).name} is not supported (use Cube or Cylinder)",
                              path=path, prim=label)
         groups[role].append(dict(kind=kind, center=(p[0], p[1]), yaw=yaw, half=half, height=max(top, 0.0),
-                                 color=tuple(color[i]), friction=mu[i], rolling_resistance=crr[i],
-                                 material=mat[i], label=label))
+                                 color=tuple(color[i]), material=mat[i], label=label))
+        if role == "terrain":
+            _check_newton_friction(mu[i], mat[i], materials, path, label)
     groups["terrain"].sort(key=lambda r: order.get(r["label"], 0))
     return tuple(Footprints.stack(groups[k]) for k in ("obstacle", "terrain", "unknown"))

@@ -114,9 +114,7 @@ def description_grid(desc: SceneDescription, resolution: float | None = None):
                        half=(shape.size[0] / 2, shape.size[1] / 2) if isinstance(shape, Box) else (shape.radius, 0.0),
                        height=getattr(it, "height", 0.0))
             if with_material:
-                m = desc.materials[it.material]
-                row.update(friction=m.friction, rolling_resistance=m.rolling_resistance,
-                           material=list(desc.materials).index(it.material))
+                row.update(material=list(desc.materials).index(it.material))
             out.append(row)
         return Footprints.stack(out)
 
