@@ -5,7 +5,6 @@ use; ``pcntf_warp.wm.load_windows`` materialises them as one batch); ``ensure_da
 that does not exist yet. The field tables (``SHARD_FIELDS``, ``META_COLUMNS``, ``PROPRIO_COLUMNS``) are declared
 once in ``_src/data/fields.py``."""
 
-from ._src.cli.train import DEFAULT_DATA, QUICK_DATA, ensure_dataset
 from ._src.data.fields import (
     META_COLUMNS,
     META_FIELDS,
@@ -16,7 +15,16 @@ from ._src.data.fields import (
     meta_vector,
 )
 from ._src.data.generate import SPLITS, DatasetConfig
-from ._src.data.store import WindowDataset, generate_dataset, load_episodes, load_manifest, load_split
+from ._src.data.store import (
+    DEFAULT_DATA,
+    QUICK_DATA,
+    WindowDataset,
+    ensure_dataset,
+    generate_dataset,
+    load_episodes,
+    load_manifest,
+    load_split,
+)
 
 __all__ = ["DEFAULT_DATA", "META_COLUMNS", "META_FIELDS", "PROPRIO_COLUMNS", "PROPRIO_FIELDS", "QUICK_DATA",
            "SHARD_FIELDS", "SPLITS", "DatasetConfig", "ShardField", "WindowDataset", "ensure_dataset",

@@ -35,9 +35,9 @@ def run(args) -> int:
     import json
     import sys
 
+    from ..data.paths import DEFAULT_DATA
     from ..io import _json_default, claim_output, write_json
     from ..wm.evaluate import check_targets, evaluate_from_dirs, format_tables
-    from .train import DEFAULT_DATA
 
     if args.out:
         claim_output(args.out, args.force, "results file")

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
+from ..data.paths import DEFAULT_DATA, QUICK_DATA
 from .args import add_force, nonnegative_int, positive_float, positive_int, seed
-
-DEFAULT_DATA = "data/wm"
-QUICK_DATA = "data/wm_quick"
 
 
 def register(sub) -> None:
@@ -50,22 +48,6 @@ def register(sub) -> None:
     from .field import register_train as register_field
 
     register_field(ts)
-
-
-def ensure_dataset(root, quick: bool, progress: bool = True):
-    """The dataset at ``root``, simulated first when the folder does not exist or is empty."""
-    from pathlib import Path
-
-    from ..data import DatasetConfig, generate_dataset
-    from ..errors import DatasetError
-
-    r = Path(root)
-    if not (r / "manifest.json").exists():
-        if r.is_dir() and any(r.iterdir()):
-            raise DatasetError(f"dataset folder {str(root)!r} holds no manifest.json (an incomplete or foreign "
-                               f"folder); run `pcntf data generate --out {root} --force` to replace it")
-        generate_dataset(root, DatasetConfig.quick() if quick else DatasetConfig(), progress=progress)
-    return root
 
 
 def _init_distributed(device):
@@ -140,6 +122,8 @@ def run(args) -> int:
         else:
             root = args.data or (QUICK_DATA if args.quick else DEFAULT_DATA)
             if rank == 0:
+                from ..data.store import ensure_dataset
+
                 ensure_dataset(root, args.quick, progress=not args.json)
             if own_group:
                 dist.barrier()

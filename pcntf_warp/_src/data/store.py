@@ -25,6 +25,7 @@ import numpy as np
 from ..errors import ArgumentError, DatasetError
 from ..io import atomic_folder, atomic_path, write_json
 from .fields import SHARD_FIELDS, shard_shape
+from .paths import DEFAULT_DATA, QUICK_DATA  # noqa: F401  (public through pcntf_warp.data)
 from .generate import SPLITS, DatasetConfig, config_json, plan_episodes, scene_specs, simulate_episodes
 
 FORMAT_VERSION = 1
@@ -81,6 +82,17 @@ def _write_dataset(root: Path, config: DatasetConfig, progress: bool, workers=No
                 "dt": SimConfig().dt, "fields": _FIELDS}
     write_json(root / "manifest.json", manifest)  # last: a folder with a manifest is complete
     return manifest
+
+
+def ensure_dataset(root, quick: bool, progress: bool = True):
+    """The dataset at ``root``, simulated first when the folder does not exist or is empty."""
+    r = Path(root)
+    if not (r / "manifest.json").exists():
+        if r.is_dir() and any(r.iterdir()):
+            raise DatasetError(f"dataset folder {str(root)!r} holds no manifest.json (an incomplete or foreign "
+                               f"folder); run `pcntf data generate --out {root} --force` to replace it")
+        generate_dataset(root, DatasetConfig.quick() if quick else DatasetConfig(), progress=progress)
+    return root
 
 
 def load_manifest(root) -> dict:
