@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from pcntf_warp._src.data import DatasetConfig, generate_dataset, load_manifest, load_split
+from pcntf_warp._src.data.generate import SPLITS
 from pcntf_warp._src.data.store import load_episodes
 from pcntf_warp._src.errors import ArgumentError
 
 TINY = DatasetConfig(steps=20, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=8, episodes_val=4,
-                     episodes_heldout_regime=6, episodes_heldout_scene=4)
+                     episodes_extrap=6, episodes_heldout_scene=4)
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,8 @@ def dataset(tmp_path_factory):
 
 def test_manifest_and_arrays(dataset):
     m = load_manifest(dataset)
-    assert m["episodes"] == {"train": 8, "val": 4, "heldout_regime": 6, "heldout_scene": 4}
+    assert m["episodes"] == {"train": 8, "val": 4, "extrap_actuation": 6, "extrap_payload": 6, "extrap_ground": 6,
+                              "heldout_scene": 4}
     assert m["config"]["scenes"] == ["rooms:0", "terrain:0", "heldout:0"]
     a = load_episodes(dataset, "train")
     assert a["rgb"].shape == (8, 20, 3, 24, 32) and a["rgb"].dtype == np.uint8
@@ -41,22 +43,53 @@ def test_manifest_and_arrays(dataset):
 
 
 def test_splits_do_not_leak(dataset):
+    """Every extrapolation split has its factor outside the training range and the other factors inside it."""
     m = load_manifest(dataset)
-    held_cfg = set(m["config"]["heldout_configs"])
-    held_ground = set(m["config"]["heldout_ground_modifiers"])
+    cfg = DatasetConfig(**{k: (tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v)
+                           for k, v in m["config"].items() if k in DatasetConfig.__dataclass_fields__})
     scenes = m["config"]["scenes"]
-    arrays = {s: load_episodes(dataset, s) for s in ("train", "val", "heldout_regime", "heldout_scene")}
-    for split in ("train", "val", "heldout_scene"):
-        a = arrays[split]
-        assert not set(a["config_id"]) & held_cfg, f"{split} uses a held-out robot configuration"
-        assert not set(a["surface_id"]) & held_ground, f"{split} uses a held-out ground modifier"
-    hr = arrays["heldout_regime"]
-    assert all(c in held_cfg or g in held_ground for c, g in zip(hr["config_id"], hr["surface_id"]))
+    arrays = {s: load_episodes(dataset, s) for s in SPLITS}
+    payload, delay, tau, friction, rolling = arrays["train"]["regime"].T
+    inside = {"payload": payload.max(), "delay": delay.max(), "tau": tau.max()}
+    assert inside["payload"] <= 32 and inside["delay"] <= 0.1 + 1e-6 and inside["tau"] <= 0.18 + 1e-6
+    assert friction.min() >= 0.5 - 1e-6 and rolling.max() <= 1.8 + 1e-6
+    train_grounds = {tuple(np.round(g, 4)) for g in cfg.ground_modifiers}
+    for split in ("val", "heldout_scene"):
+        r = arrays[split]["regime"]
+        assert r[:, 0].max() <= 32 and r[:, 1].max() <= 0.1 + 1e-6 and r[:, 2].max() <= 0.18 + 1e-6
+        assert {tuple(np.round(g, 4)) for g in r[:, 3:].astype(np.float64)} <= train_grounds
+    act = arrays["extrap_actuation"]["regime"]
+    assert np.all((act[:, 1] >= 0.2 - 1e-6) | (act[:, 2] >= 0.35 - 1e-6)) and act[:, 0].max() <= 32
+    pay = arrays["extrap_payload"]["regime"]
+    assert np.all(pay[:, 0] >= 48) and pay[:, 1].max() <= 0.1 + 1e-6 and pay[:, 2].max() <= 0.18 + 1e-6
+    gr = arrays["extrap_ground"]["regime"]
+    from pcntf_warp._src.scenes.materials import MATERIALS
+    from pcntf_warp.scenes import RobotSpec
+
+    max_mu = max(mat.friction for mat in MATERIALS.values())
+    binds = gr[:, 3] * max_mu * 9.81 < RobotSpec().max_accel
+    assert np.all(binds | (gr[:, 4] >= 2.0)) and gr[:, 0].max() <= 32 and gr[:, 1].max() <= 0.1 + 1e-6
     train_scenes = set(arrays["train"]["scene_id"]) | set(arrays["val"]["scene_id"])
     assert all(scenes[i].startswith("heldout") for i in arrays["heldout_scene"]["scene_id"])
     assert not train_scenes & set(arrays["heldout_scene"]["scene_id"])
     seeds = [set(a["episode_seed"]) for a in arrays.values()]
     assert sum(len(s) for s in seeds) == len(set().union(*seeds)), "an episode appears in two splits"
+    for a in arrays.values():
+        np.testing.assert_array_equal(a["episode_id"], np.arange(len(a["episode_id"])))
+        # the regime vector is the one of the episode's config and surface ids
+        np.testing.assert_allclose(a["regime"], [cfg.regime(c, g) for c, g in zip(a["config_id"], a["surface_id"])],
+                                   rtol=1e-6)
+
+
+def test_kinetic_energy_closes_the_recorded_energy_balance(dataset):
+    """KE(t+1) - KE(t) = actuator work - slip - rolling - contact dissipation of step t (the simulator's
+    bookkeeping, which the world model's physical energy loss is trained on)."""
+    a = load_episodes(dataset, "train")
+    d_ke = np.diff(a["kinetic"], axis=1)
+    e = a["energy"][:, :-1]
+    flow = e[..., 0] - e[..., 1:].sum(-1)
+    assert np.abs(d_ke - flow).max() <= 1e-4 * max(1.0, np.abs(a["kinetic"]).max())
+    assert np.abs(d_ke).max() > 0.1
 
 
 def test_windows_stay_inside_episodes(dataset):
@@ -82,7 +115,7 @@ def test_windows_stay_inside_episodes(dataset):
 
 def test_generation_is_deterministic(tmp_path):
     tiny = DatasetConfig(steps=6, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=2,
-                         episodes_val=1, episodes_heldout_regime=1, episodes_heldout_scene=1)
+                         episodes_val=1, episodes_extrap=1, episodes_heldout_scene=1)
     generate_dataset(tmp_path / "a", tiny, progress=False)
     generate_dataset(tmp_path / "b", tiny, progress=False)
     for split in ("train", "heldout_scene"):
@@ -103,7 +136,7 @@ def test_not_a_dataset(tmp_path):
 
 def test_regeneration_needs_force_and_swaps_the_folder_whole(tmp_path):
     tiny = DatasetConfig(steps=6, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=2,
-                         episodes_val=1, episodes_heldout_regime=1, episodes_heldout_scene=1)
+                         episodes_val=1, episodes_extrap=1, episodes_heldout_scene=1)
     root = tmp_path / "ds"
     generate_dataset(root, tiny, progress=False)
     (root / "stray.txt").write_text("from an older run")

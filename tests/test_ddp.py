@@ -136,7 +136,7 @@ def test_torchrun_cli_matches_a_single_process(tmp_path):
 
     data = tmp_path / "q"
     generate_dataset(data, DatasetConfig(steps=24, train_rooms=1, train_terrain=1, heldout_scenes=1,
-                                         episodes_train=16, episodes_val=4, episodes_heldout_regime=6,
+                                         episodes_train=16, episodes_val=4, episodes_extrap=6,
                                          episodes_heldout_scene=4), progress=False)
     args = ["train", "wm", "--model", "generic", "--quick", "--steps", "4", "--data", str(data), "--json",
             "--threads", "1"]

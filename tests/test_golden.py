@@ -83,7 +83,7 @@ def compute() -> dict[str, np.ndarray]:
 
 
 TINY_DATASET = dict(steps=10, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=3, episodes_val=2,
-                    episodes_heldout_regime=2, episodes_heldout_scene=2)
+                    episodes_extrap=2, episodes_heldout_scene=2)
 
 
 def compute_dataset(root) -> dict[str, np.ndarray]:
@@ -94,7 +94,7 @@ def compute_dataset(root) -> dict[str, np.ndarray]:
     for split in SPLITS:
         a = load_episodes(root, split)
         for name in ("proprio", "actions", "meta", "pose", "twist", "progress", "energy", "contact", "config_id",
-                     "surface_id", "scene_id", "episode_seed"):
+                     "surface_id", "scene_id", "episode_seed", "kinetic", "regime", "episode_id"):
             out[f"{split}/{name}"] = np.asarray(a[name])
         out[f"{split}/rgb_mean"] = a["rgb"].astype(np.float64).mean(axis=(1, 3, 4))
         out[f"{split}/depth_mean"] = a["depth"].astype(np.float64).mean(axis=(1, 2, 3))

@@ -132,7 +132,7 @@ def test_ctrl_c_stops_every_worker(tmp_path):
 # --- dataset generation ---------------------------------------------------------------------------------------
 
 SMALL = DatasetConfig(steps=8, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=7, episodes_val=3,
-                      episodes_heldout_regime=3, episodes_heldout_scene=2, seed=5)
+                      episodes_extrap=3, episodes_heldout_scene=2, seed=5)
 
 
 def _files(root: Path) -> dict:

@@ -60,12 +60,11 @@ def _info(args) -> int:
         a = load_episodes(args.root, split)
         stats[split] = {"episodes": int(len(a["config_id"])), "steps": int(a["actions"].shape[1]),
                         "scenes": sorted(int(s) for s in set(a["scene_id"])),
-                        "configs": len(set(a["config_id"])), "ground_modifiers": sorted(int(s) for s in
-                                                                                       set(a["surface_id"])),
+                        "configs": len(set(a["config_id"])), "surfaces": sorted(int(s) for s in set(a["surface_id"])),
                         "mean_speed_m_s": float(abs(a["twist"][..., 0]).mean()),
                         "contact_fraction": float(a["contact"].mean())}
     out = {"root": str(args.root), "scenes": m["config"]["scenes"], "splits": stats}
     emit(out, args.json, lambda o: [f"{k:15s} {v['episodes']:5d} episodes x {v['steps']} steps, scenes "
-                                    f"{v['scenes']}, {v['configs']} configs, grounds {v['ground_modifiers']}, "
+                                    f"{v['scenes']}, {v['configs']} configs, grounds {v['surfaces']}, "
                                     f"mean speed {v['mean_speed_m_s']:.2f} m/s" for k, v in o["splits"].items()])
     return 0

@@ -3,7 +3,7 @@
 generator writes and the world models' input layout are all views of these tuples. Torch-free.
 
 Shape entries are ints or the names ``E`` (episodes), ``T`` (steps), ``H``/``W`` (camera), ``P`` (proprio
-channels), ``M`` (meta entries) and ``F`` (energy flows).
+channels), ``M`` (meta entries), ``F`` (energy flows) and ``R`` (regime values).
 """
 
 from __future__ import annotations
@@ -45,6 +45,12 @@ PROPRIO_COLUMNS = (
 )
 PROPRIO_FIELDS = tuple(c[0] for c in PROPRIO_COLUMNS)
 
+#: (name, unit) of the per-episode regime vector (the ``regime`` array): simulator ground truth for the reference
+#: rows, the probes and the losses' bookkeeping, never a world-model input.
+REGIME_COLUMNS = (("payload_mass", "kg"), ("actuation_delay", "s"), ("motor_time_constant", "s"),
+                  ("friction_scale", "-"), ("rolling_scale", "-"))
+REGIME_FIELDS = tuple(c[0] for c in REGIME_COLUMNS)
+
 SHARD_FIELDS = (
     ShardField("rgb", "uint8", ("E", "T", 3, "H", "W"), "camera colour (x 1/255 for [0, 1])"),
     ShardField("depth", "float16", ("E", "T", "H", "W"), "camera depth along the optical axis [m], 0 = no return"),
@@ -57,12 +63,16 @@ SHARD_FIELDS = (
     ShardField("progress", "float32", ("E", "T"), "path length [m] of the step ending at the index"),
     ShardField("energy", "float32", ("E", "T", "F"), "actuator work, slip, rolling, contact dissipation [J] during "
                "the step starting at the index (future information: not an input)"),
+    ShardField("kinetic", "float32", ("E", "T"), "kinetic energy of the body [J] at the index (before its step)"),
     ShardField("contact", "uint8", ("E", "T"), "1 where the robot touched an obstacle during the step starting at "
                "the index"),
     ShardField("scene_id", "int64", ("E",), "index into config.scenes"),
-    ShardField("surface_id", "int64", ("E",), "index into config.ground_modifiers"),
+    ShardField("surface_id", "int64", ("E",), "index into config.surfaces (training ground modifiers, then extrapolation ones)"),
     ShardField("config_id", "int64", ("E",), "index into config.configs"),
     ShardField("episode_seed", "int64", ("E",), "the episode's seed"),
+    ShardField("episode_id", "int64", ("E",), "the episode's index in its split"),
+    ShardField("regime", "float32", ("E", "R"), "the episode's regime values (REGIME_FIELDS; ground truth, not an "
+               "input)"),
 )
 
 
@@ -73,5 +83,5 @@ def meta_vector(robot) -> list[float]:
 
 def shard_shape(field: ShardField, episodes: int, steps: int, height: int, width: int) -> tuple[int, ...]:
     sizes = {"E": episodes, "T": steps, "H": height, "W": width, "P": len(PROPRIO_FIELDS), "M": len(META_FIELDS),
-             "F": len(ENERGY_FIELDS)}
+             "F": len(ENERGY_FIELDS), "R": len(REGIME_FIELDS)}
     return tuple(sizes[d] if isinstance(d, str) else d for d in field.shape)

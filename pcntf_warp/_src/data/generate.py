@@ -3,17 +3,23 @@
 Each *episode* is one robot driving for ``steps`` control steps through a scene under one physical regime, with a
 reactive exploration policy (smoothly varying commands that turn away from walls it is about to hit). The episode
 records what the robot senses (RGB-D frames, IMU, odometry, its own commands, its meta-information) and what
-really happened (pose, twist, path length, energy flows, contacts).
-
-Splits (whole episodes, so no window ever straddles two splits):
-
-- ``train`` / ``val``: training scenes (rooms and terrain suites) under training regimes;
-- ``heldout_regime``: the training scenes under held-out physical regimes (robot configurations and ground
-  modifiers never used in training): unseen physics, seen geometry;
-- ``heldout_scene``: held-out geometry (the ``heldout`` suite's corridors, loops and halls) under training regimes.
+really happened (pose, twist, path length, kinetic energy, energy flows, contacts, the regime's values).
 
 A regime is a robot configuration (payload, actuation delay, motor time constant) and a ground modifier (scales of
-friction and rolling resistance applied to the scene's materials). The on-disk format is in :mod:`.store`.
+friction and rolling resistance applied to the scene's materials). Splits (whole episodes, so no window ever
+straddles two splits):
+
+- ``train`` / ``val``: training scenes (rooms and terrain suites) under training regimes (payload <= 32 kg,
+  delay <= 0.10 s, motor time constant <= 0.18 s, friction scale >= 0.5, rolling scale <= 1.8);
+- ``extrap_actuation``: the training scenes with a delay >= 0.2 s or a motor time constant >= 0.35 s (or both),
+  the payload and ground from training;
+- ``extrap_payload``: payloads of 48-80 kg, actuation and ground from training;
+- ``extrap_ground``: grounds on which traction binds (friction scales that put ``mu g`` below the robot's
+  ``max_accel`` on every material) or rolling scales >= 2, the robot configuration from training;
+- ``heldout_scene``: held-out geometry (the ``heldout`` suite's corridors, loops and halls) under training regimes.
+
+No extrapolation split shares a regime value of its factor with training: each tests one factor outside the
+training range, the other factors inside it. The on-disk format is in :mod:`.store`.
 """
 
 from __future__ import annotations
@@ -24,14 +30,21 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..errors import ArgumentError
-from .fields import meta_vector
+from .fields import REGIME_COLUMNS, meta_vector
 
-SPLITS = ("train", "val", "heldout_regime", "heldout_scene")
+SPLITS = ("train", "val", "extrap_actuation", "extrap_payload", "extrap_ground", "heldout_scene")
+#: The extrapolation splits, one physical factor outside the training range each.
+EXTRAP_SPLITS = ("extrap_actuation", "extrap_payload", "extrap_ground")
+
 
 
 @dataclass(frozen=True)
 class DatasetConfig:
-    """What to simulate. Sizes are numbers of episodes; each episode has ``steps`` control steps of 0.1 s."""
+    """What to simulate. Sizes are numbers of episodes; each episode has ``steps`` control steps of 0.1 s.
+
+    The robot configurations (``configs``) and ground modifiers (``surfaces``) are tables whose indices the shards
+    store (``config_id``, ``surface_id``); training values come first, then the extrapolation values.
+    """
 
     seed: int = 0
     steps: int = 48
@@ -40,23 +53,26 @@ class DatasetConfig:
     heldout_scenes: int = 6  # heldout-suite scenes
     episodes_train: int = 1200
     episodes_val: int = 150
-    episodes_heldout_regime: int = 200
+    episodes_extrap: int = 200  # per extrapolation split
     episodes_heldout_scene: int = 200
     payloads: tuple[float, ...] = (0.0, 8.0, 16.0, 24.0, 32.0)  # [kg]
-    delays: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15)  # [s]
-    motor_time_constants: tuple[float, ...] = (0.1, 0.18, 0.26)  # [s]
+    delays: tuple[float, ...] = (0.0, 0.05, 0.1)  # [s]
+    motor_time_constants: tuple[float, ...] = (0.1, 0.14, 0.18)  # [s]
     ground_modifiers: tuple[tuple[float, float], ...] = (  # (friction scale, rolling-resistance scale)
-        (1.0, 1.0), (0.7, 1.0), (1.2, 0.8), (0.5, 1.3), (0.85, 1.6), (0.35, 0.9))
-    heldout_config_fraction: float = 0.2
-    heldout_ground_modifiers: tuple[int, ...] = (4, 5)  # indices into ground_modifiers
+        (1.0, 1.0), (0.7, 1.0), (1.2, 0.8), (0.5, 1.3), (0.85, 1.6), (0.6, 1.8))
+    extrap_payloads: tuple[float, ...] = (48.0, 64.0, 80.0)  # [kg]
+    extrap_delays: tuple[float, ...] = (0.2, 0.3)  # [s]
+    extrap_motor_time_constants: tuple[float, ...] = (0.35, 0.45)  # [s]
+    # friction x0.12-0.16 puts mu g below max_accel (1.5 m/s^2) on every material (carpet 0.9 -> 1.41 m/s^2)
+    extrap_ground_modifiers: tuple[tuple[float, float], ...] = ((0.12, 1.0), (0.16, 1.2), (1.0, 2.2), (0.7, 2.6))
     camera_width: int = 32
     camera_height: int = 24
 
     @staticmethod
     def quick() -> "DatasetConfig":
         """A tiny dataset for tests and smoke runs (seconds to generate)."""
-        return DatasetConfig(steps=24, train_rooms=2, train_terrain=1, heldout_scenes=2, episodes_train=48,
-                             episodes_val=12, episodes_heldout_regime=16, episodes_heldout_scene=16)
+        return DatasetConfig(steps=44, train_rooms=2, train_terrain=1, heldout_scenes=2, episodes_train=40,
+                             episodes_val=10, episodes_extrap=8, episodes_heldout_scene=8)
 
     def __post_init__(self):
         seed_ok = isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool)
@@ -64,23 +80,71 @@ class DatasetConfig:
             raise ArgumentError(f"DatasetConfig.seed must be an integer in [0, 2**32), got {self.seed!r}")
         if self.steps < 4:
             raise ArgumentError(f"DatasetConfig.steps must be >= 4, got {self.steps}")
-        for name in ("episodes_train", "episodes_val", "episodes_heldout_regime", "episodes_heldout_scene"):
+        for name in ("episodes_train", "episodes_val", "episodes_extrap", "episodes_heldout_scene"):
             if getattr(self, name) < 1:
                 raise ArgumentError(f"DatasetConfig.{name} must be >= 1")
-        if not set(self.heldout_ground_modifiers) < set(range(len(self.ground_modifiers))):
-            raise ArgumentError("heldout_ground_modifiers must index a proper subset of ground_modifiers")
+        for name, train, extrap in (("payloads", self.payloads, self.extrap_payloads),
+                                    ("delays", self.delays, self.extrap_delays),
+                                    ("motor_time_constants", self.motor_time_constants,
+                                     self.extrap_motor_time_constants)):
+            if not train or not extrap or min(extrap) <= max(train):
+                raise ArgumentError(f"DatasetConfig.extrap_{name} must all exceed every value of {name}, "
+                                    f"got {extrap} against {train}")
+        if not self.ground_modifiers or not self.extrap_ground_modifiers:
+            raise ArgumentError("DatasetConfig.ground_modifiers and extrap_ground_modifiers must be non-empty")
+        if set(self.ground_modifiers) & set(self.extrap_ground_modifiers):
+            raise ArgumentError("DatasetConfig.extrap_ground_modifiers must not repeat a training ground modifier")
 
     @property
     def configs(self) -> list[tuple[float, float, float]]:
-        """All robot configurations ``(payload, delay, motor time constant)``; the config id is the index."""
+        """All robot configurations ``(payload, delay, motor time constant)``; the config id is the index.
+
+        Training configurations first, then those of ``extrap_actuation`` (a delay or a time constant, or both,
+        beyond training), then those of ``extrap_payload``."""
+        return [*self.train_configs(), *self.actuation_configs(), *self.payload_configs()]
+
+    def train_configs(self) -> list[tuple[float, float, float]]:
         return [(p, d, t) for p in self.payloads for d in self.delays for t in self.motor_time_constants]
 
-    def heldout_configs(self) -> set[int]:
-        """Config ids reserved for the held-out regime split (a seeded random subset)."""
-        rng = np.random.default_rng([self.seed, 17])
-        n = len(self.configs)
-        k = max(1, int(round(self.heldout_config_fraction * n)))
-        return set(int(i) for i in rng.choice(n, size=k, replace=False))
+    def actuation_configs(self) -> list[tuple[float, float, float]]:
+        delays, taus = (*self.delays, *self.extrap_delays), (*self.motor_time_constants,
+                                                              *self.extrap_motor_time_constants)
+        return [(p, d, t) for p in self.payloads for d in delays for t in taus
+                if d in self.extrap_delays or t in self.extrap_motor_time_constants]
+
+    def payload_configs(self) -> list[tuple[float, float, float]]:
+        return [(p, d, t) for p in self.extrap_payloads for d in self.delays for t in self.motor_time_constants]
+
+    @property
+    def surfaces(self) -> list[tuple[float, float]]:
+        """All ground modifiers ``(friction scale, rolling scale)``: training first; the surface id is the index."""
+        return [*self.ground_modifiers, *self.extrap_ground_modifiers]
+
+    def regime_pools(self, split: str) -> tuple[list[int], list[int]]:
+        """``(config ids, surface ids)`` the episodes of ``split`` draw from."""
+        n_train, n_act = len(self.train_configs()), len(self.actuation_configs())
+        train_c = list(range(n_train))
+        train_s = list(range(len(self.ground_modifiers)))
+        if split == "extrap_actuation":
+            return list(range(n_train, n_train + n_act)), train_s
+        if split == "extrap_payload":
+            return list(range(n_train + n_act, len(self.configs))), train_s
+        if split == "extrap_ground":
+            return train_c, list(range(len(self.ground_modifiers), len(self.surfaces)))
+        return train_c, train_s
+
+    def split_size(self, split: str) -> int:
+        if split in EXTRAP_SPLITS:
+            return self.episodes_extrap
+        return getattr(self, f"episodes_{split}")
+
+    def max_delay(self) -> float:
+        """The longest actuation delay of any regime [s] (the command history the simulator keeps)."""
+        return max(d for _, d, _ in self.configs)
+
+    def regime(self, config_id: int, surface_id: int) -> list[float]:
+        """The regime vector (``REGIME_COLUMNS``) of a config and a surface."""
+        return [*self.configs[config_id], *self.surfaces[surface_id]]
 
 
 @dataclass
@@ -119,10 +183,6 @@ def plan_episodes(config: DatasetConfig, scenes) -> list[EpisodePlan]:
     specs = scene_specs(config)
     train_scenes = [i for i, (suite, _) in enumerate(specs) if suite != "heldout"]
     heldout_scenes = [i for i, (suite, _) in enumerate(specs) if suite == "heldout"]
-    held_configs = config.heldout_configs()
-    train_configs = [i for i in range(len(config.configs)) if i not in held_configs]
-    held_grounds = list(config.heldout_ground_modifiers)
-    train_grounds = [i for i in range(len(config.ground_modifiers)) if i not in held_grounds]
     free_points = {}
     for i, scene in enumerate(scenes):
         g = scene.grid
@@ -132,18 +192,11 @@ def plan_episodes(config: DatasetConfig, scenes) -> list[EpisodePlan]:
         free_points[i] = np.stack([xs[ix], ys[iy]], axis=1)
 
     plans = []
-    for split, count in (("train", config.episodes_train), ("val", config.episodes_val),
-                         ("heldout_regime", config.episodes_heldout_regime),
-                         ("heldout_scene", config.episodes_heldout_scene)):
-        for _ in range(count):
-            scene_pool = heldout_scenes if split == "heldout_scene" else train_scenes
-            if split == "heldout_regime":
-                # unseen physics: a held-out robot configuration, a held-out ground, or both
-                kind = int(rng.integers(3))
-                config_id = int(rng.choice(sorted(held_configs))) if kind != 1 else int(rng.choice(train_configs))
-                surface_id = int(rng.choice(held_grounds)) if kind != 0 else int(rng.choice(train_grounds))
-            else:
-                config_id, surface_id = int(rng.choice(train_configs)), int(rng.choice(train_grounds))
+    for split in SPLITS:
+        configs, surfaces = config.regime_pools(split)
+        scene_pool = heldout_scenes if split == "heldout_scene" else train_scenes
+        for _ in range(config.split_size(split)):
+            config_id, surface_id = int(rng.choice(configs)), int(rng.choice(surfaces))
             scene_id = int(rng.choice(scene_pool))
             pts = free_points[scene_id]
             x, y = pts[int(rng.integers(len(pts)))]
@@ -267,7 +320,7 @@ def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) ->
     params = np.stack([_params(p, scenes[p.scene_id].robot, config) for p in plans])
     robots = [_robot(p, scenes[p.scene_id].robot, config) for p in plans]
     # the command history reaches back as far as the longest actuation delay
-    history = max(1, math.ceil(max(config.delays) / sim.dt - 1e-9))
+    history = max(1, math.ceil(config.max_delay() / sim.dt - 1e-9))
     engine = RolloutEngine(worlds, n, 1, sim, history=history)
     state = np.stack([initial_state(*p.start) for p in plans])
     past = np.zeros((n, history, 2), np.float32)
@@ -312,6 +365,7 @@ def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) ->
     step_len = np.linalg.norm(np.diff(roll.substates[..., :2], axis=1), axis=2)
     progress_m = np.concatenate([np.zeros((n, 1)), roll.per_step(step_len)[:, :-1]], axis=1)
     meta = np.stack([meta_vector(robots[i]) for i in range(n)])
+    kinetic = roll.kinetic_energy()[:, :: sim.substeps][:, :steps]
     return {
         "rgb": np.clip(np.round(frames[:, :, :3] * 255), 0, 255).astype(np.uint8),
         "depth": frames[:, :, 3].astype(np.float16),
@@ -322,11 +376,14 @@ def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) ->
         "twist": np.stack([v_body, states[:, :steps, 5]], axis=2).astype(np.float32),
         "progress": progress_m.astype(np.float32),
         "energy": roll.step_energy[:, :steps].astype(np.float32),  # during the step that starts at the index
+        "kinetic": kinetic.astype(np.float32),
         "contact": roll.step_contact[:, :steps].astype(np.uint8),
         "scene_id": np.array([p.scene_id for p in plans], np.int64),
         "surface_id": np.array([p.surface_id for p in plans], np.int64),
         "config_id": np.array([p.config_id for p in plans], np.int64),
         "episode_seed": np.array([p.seed for p in plans], np.int64),
+        "episode_id": np.arange(start, start + n, dtype=np.int64),
+        "regime": np.array([config.regime(p.config_id, p.surface_id) for p in plans], np.float32),
         "substates": roll.substates,
         "params": params,
     }
@@ -359,13 +416,16 @@ def _robot(plan: EpisodePlan, base, config: DatasetConfig):
 def _params(plan: EpisodePlan, base, config: DatasetConfig) -> np.ndarray:
     from ...sim import robot_params
 
-    mu, crr = config.ground_modifiers[plan.surface_id]
+    mu, crr = config.surfaces[plan.surface_id]
     return robot_params(_robot(plan, base, config), friction_scale=mu, rolling_scale=crr)
 
 
 def config_json(config: DatasetConfig) -> dict:
     d = asdict(config)
     d["configs"] = config.configs
-    d["heldout_configs"] = sorted(config.heldout_configs())
+    d["surfaces"] = config.surfaces
+    d["regime_columns"] = [name for name, _ in REGIME_COLUMNS]
+    d["splits"] = {split: {"configs": c, "surfaces": s} for split in SPLITS
+                   for c, s in [config.regime_pools(split)]}
     d["scenes"] = [f"{suite}:{seed}" for suite, seed in scene_specs(config)]
     return d

@@ -28,7 +28,7 @@ from .fields import SHARD_FIELDS, shard_shape
 from .paths import DEFAULT_DATA, QUICK_DATA  # noqa: F401  (public through pcntf_warp.data)
 from .generate import SPLITS, DatasetConfig, config_json, plan_episodes, scene_specs, simulate_episodes
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: extrapolation splits, kinetic energy, regime values, episode ids
 
 #: Files of which an existing folder must hold at least one to be replaced by a new dataset.
 DATASET_MARKERS = ("manifest.json", "scenes", *(f"{s}.npz" for s in SPLITS))
@@ -130,7 +130,7 @@ def _check_manifest(m: dict, path: Path) -> None:
         v = cfg.get(key)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             bad(f"config.{key}", "an integer >= 1")
-    for key in ("scenes", "configs", "ground_modifiers"):
+    for key in ("scenes", "configs", "surfaces"):
         if not isinstance(cfg.get(key), list) or not cfg[key]:
             bad(f"config.{key}", "a non-empty list")
     dt = m.get("dt")
@@ -187,7 +187,7 @@ def load_episodes(root, split: str) -> dict:
                                    "regenerate the dataset")
             out[name] = a
     cfg = manifest["config"]
-    for name, table in (("scene_id", "scenes"), ("config_id", "configs"), ("surface_id", "ground_modifiers")):
+    for name, table in (("scene_id", "scenes"), ("config_id", "configs"), ("surface_id", "surfaces")):
         ids = out[name]
         if ids.size and (ids.min() < 0 or ids.max() >= len(cfg[table])):
             raise DatasetError(f"{where}: array {name!r} holds ids outside [0, {len(cfg[table])}) "
@@ -198,6 +198,10 @@ def load_episodes(root, split: str) -> dict:
 def _why(exc: BaseException) -> str:
     text = str(exc).splitlines()[0] if str(exc) else ""
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+#: Per-episode integer labels every window carries.
+LABELS = ("scene_id", "surface_id", "config_id", "episode_id")
 
 
 class WindowDataset:
@@ -233,7 +237,7 @@ class WindowDataset:
         return len(self.index)
 
     def labels(self, name: str) -> np.ndarray:
-        """Per-window label (``scene_id``, ``surface_id``, ``config_id``)."""
+        """Per-window label (``LABELS``, or any per-episode array such as ``regime``)."""
         return self.arrays[name][self.index[:, 0]]
 
     def __getitem__(self, i) -> dict:
@@ -251,9 +255,9 @@ class WindowDataset:
         depth = torch.from_numpy(a["depth"][e, sl].astype(np.float32))[:, None]
         return {"rgbd": torch.cat([rgb, depth], dim=1), "proprio": cut("proprio"), "actions": cut("actions"),
                 "meta": torch.from_numpy(a["meta"][e].astype(np.float32)), "pose": cut("pose"),
-                "twist": cut("twist"), "progress": cut("progress"),
-                "scene_id": torch.tensor(int(a["scene_id"][e])), "surface_id": torch.tensor(int(a["surface_id"][e])),
-                "config_id": torch.tensor(int(a["config_id"][e])), "history": self.history, "dt": self.dt}
+                "twist": cut("twist"), "progress": cut("progress"), "kinetic": cut("kinetic"), "energy": cut("energy"),
+                "contact": cut("contact"), "regime": torch.from_numpy(a["regime"][e].astype(np.float32)),
+                **{k: torch.tensor(int(a[k][e])) for k in LABELS}, "history": self.history, "dt": self.dt}
 
     def cut(self, idx, frames: bool = True) -> dict:
         """The windows ``idx`` as a dict of batched tensors (the fields of a world-model batch, with ``history``
@@ -276,10 +280,9 @@ class WindowDataset:
             rgbd = torch.zeros((), dtype=torch.float32).expand(len(e), steps.shape[1], 4, *self.image_hw)
         return dict(rgbd=rgbd, proprio=cut("proprio"), actions=cut("actions"),
                     meta=torch.from_numpy(a["meta"][e].astype(np.float32)), pose=cut("pose"), twist=cut("twist"),
-                    progress=cut("progress"), scene_id=torch.from_numpy(a["scene_id"][e]),
-                    surface_id=torch.from_numpy(a["surface_id"][e]), config_id=torch.from_numpy(a["config_id"][e]),
-                    history=self.history, dt=self.dt)
-
+                    progress=cut("progress"), kinetic=cut("kinetic"), energy=cut("energy"),
+                    contact=cut("contact"), regime=torch.from_numpy(a["regime"][e].astype(np.float32)),
+                    **{k: torch.from_numpy(a[k][e]) for k in LABELS}, history=self.history, dt=self.dt)
 
 
 def load_split(root, split: str, history: int = 8, horizon: int = 8, stride: int = 4) -> WindowDataset:
