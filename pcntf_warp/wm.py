@@ -15,26 +15,44 @@ Training and evaluation (``train`` / ``val``: a ``WMBatch`` or a window dataset 
     result = wm.train_world_model("elwm", train, val, "runs/elwm", *wm.quick_config(), stop_after=10)
     result = wm.resume_training("runs/elwm", train, val)            # continues from runs/elwm/last.pt
     loss = model(batch, train_cfg, generator).loss                  # forward() is the training objective
-    tables = wm.evaluate_world_models(elwm, generic, {"heldout_regime": w1, "heldout_scene": w2})
+    tables = wm.evaluate_benchmark({"elwm": [elwm], "generic": [generic]}, {"val": w1, "extrap": w2})
+    tables = wm.evaluate_from_dirs({"elwm": ["runs/elwm"], "generic": ["runs/generic"]}, "data/wm")
+
+Reference rows (no latent, no images): ``wm.train_reference(windows, wm.ReferenceConfig(kind="mlp" | "oracle"))``.
 """
 
 from ._src.errors import CheckpointError, DatasetError
 from ._src.io import claim_output, write_json
 from ._src.wm.batch import META_FIELDS, PROPRIO_FIELDS, WMBatch
+from ._src.wm.benchmark import (
+    ABLATIONS,
+    BENCH_MODELS,
+    BENCH_SPLITS,
+    benchmark_targets,
+    benchmark_windows,
+    discrimination,
+    evaluate_benchmark,
+    evaluate_from_dirs,
+    format_tables,
+    probe_slow_latent,
+)
 from ._src.wm.checkpoint import check_compatible, check_state_dict, load_checkpoint, read_checkpoint, save_checkpoint
 from ._src.wm.config import ELWMConfig, TrainConfig, default_config, quick_config
 from ._src.wm.decoders import Motion, compose_increments, motion_targets, relative_pose
-from ._src.wm.evaluate import (
-    check_targets,
-    evaluate_from_dirs,
-    evaluate_model,
-    evaluate_world_models,
-    format_tables,
-    random_init_like,
-)
+from ._src.wm.evaluate import LONG_HORIZON, evaluate_model, random_init_like
 from ._src.wm.integrator import StepTerms, discrete_gradient_step, integrate_control_step
 from ._src.wm.losses import gather_windows, wm_objective
 from ._src.wm.models import ELWM, GenericWM, LatentRollout, LatentState, WorldModel, build_model
+from ._src.wm.physics import (
+    PhysicsDecoderConfig,
+    PhysicsDecoders,
+    SceneSpeeds,
+    consequence_targets,
+    evaluate_physics_decoders,
+    train_physics_decoders,
+    window_latents,
+)
+from ._src.wm.reference import ReferenceConfig, ReferenceMLP, load_reference, save_reference, train_reference
 from ._src.wm.sigreg import sigreg
 from ._src.wm.synthetic import synthetic_windows
 from ._src.wm.train import (
@@ -56,6 +74,27 @@ from ._src.wm.windows import (
 )
 
 __all__ = [
+    "PhysicsDecoderConfig",
+    "PhysicsDecoders",
+    "SceneSpeeds",
+    "consequence_targets",
+    "evaluate_physics_decoders",
+    "train_physics_decoders",
+    "window_latents",
+    "ABLATIONS",
+    "BENCH_MODELS",
+    "BENCH_SPLITS",
+    "LONG_HORIZON",
+    "ReferenceConfig",
+    "ReferenceMLP",
+    "benchmark_targets",
+    "benchmark_windows",
+    "discrimination",
+    "evaluate_benchmark",
+    "load_reference",
+    "probe_slow_latent",
+    "save_reference",
+    "train_reference",
     "BatchWindows",
     "DatasetWindows",
     "CheckpointError",
@@ -79,7 +118,6 @@ __all__ = [
     "build_model",
     "check_compatible",
     "check_state_dict",
-    "check_targets",
     "check_training_folder",
     "claim_output",
     "collate_windows",
@@ -89,7 +127,6 @@ __all__ = [
     "discrete_gradient_step",
     "evaluate_from_dirs",
     "evaluate_model",
-    "evaluate_world_models",
     "format_tables",
     "gather_windows",
     "integrate_control_step",

@@ -56,7 +56,7 @@ def _nan_first(a):
 
 
 #: Dataset variants: name -> function(folder) corrupting the copy of the good dataset in place. Each corrupts
-#: train.npz (read first by `data info` and by `train wm`) and heldout_regime.npz (read first by `eval wm`).
+#: train.npz (read first by `data info` and by `train wm`) and extrap_payload.npz (read first by `eval wm`).
 SHARD_VARIANTS = {
     "trunc": lambda f, s: (f / s).write_bytes((f / s).read_bytes()[: (f / s).stat().st_size // 2]),
     "flip": lambda f, s: _flip_in_largest_member(f / s, f / s),
@@ -70,8 +70,8 @@ SHARD_VARIANTS = {
 
 #: Smaller than ``DatasetConfig.quick()`` (which test_cli.py runs through the CLI): 2 windows per episode, enough
 #: for one quick-preset batch of 16.
-TINY = DatasetConfig(steps=24, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=16, episodes_val=4,
-                     episodes_heldout_regime=6, episodes_heldout_scene=4)
+TINY = DatasetConfig(steps=40, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=16, episodes_val=4,
+                     episodes_extrap=6, episodes_heldout_scene=4)
 
 
 @pytest.fixture(scope="module")
@@ -122,12 +122,21 @@ def ws(tmp_path_factory):
     variant("dt", config={"dt": 0.2})
     shutil.copy(root / "elwm" / "checkpoint.pt", ck / "elwm_copy.pt")
     (root / "nockpt").mkdir()
+    # reference MLPs given to `eval wm --mlp / --oracle`
+    from pcntf_warp._src.data import load_split
+    from pcntf_warp._src.wm.reference import ReferenceConfig, save_reference, train_reference
+
+    long = load_split(root / "q", "train", history=8, horizon=32, stride=4)
+    save_reference(root / "oracle", *train_reference(long, ReferenceConfig(kind="oracle", steps=2)))
+    shutil.copytree(root / "oracle", root / "ref_trunc")
+    ref = root / "ref_trunc" / "reference.pt"
+    ref.write_bytes(ref.read_bytes()[:100])
 
     # corrupted datasets
     dw = root / "dw"
     for name, corrupt in SHARD_VARIANTS.items():
         shutil.copytree(root / "q", dw / name)
-        for shard in ("train.npz", "heldout_regime.npz"):
+        for shard in ("train.npz", "extrap_payload.npz"):
             corrupt(dw / name, shard)
     for name, text in (("manifest_json", "{not json"), ("manifest_keys", None)):
         shutil.copytree(root / "q", dw / name)
@@ -204,9 +213,9 @@ CASES = [
     # shards and manifests, through `data info`, `eval wm` and `train wm`
     *[Case(f"info_shard_{v}", ("data", "info", f"{{ws}}/dw/{v}"), (f"dw/{v}/train.npz", *names))
       for v, names in (("trunc", ("cannot be read",)), ("flip", ("'rgb'", "CRC")),
-                       ("wrongshape", ("'pose'", "[16, 24, 2]", "[16, 24, 3]")), ("dtype", ("'twist'", "float64")),
+                       ("wrongshape", ("'pose'", "[16, 40, 2]", "[16, 40, 3]")), ("dtype", ("'twist'", "float64")),
                        ("nan", ("'pose'", "non-finite")), ("ids", ("'scene_id'",)), ("missing", ("missing",)))],
-    *[Case(f"eval_shard_{v}", _eval(data=f"{{ws}}/dw/{v}"), (f"dw/{v}/heldout_regime.npz", *names),
+    *[Case(f"eval_shard_{v}", _eval(data=f"{{ws}}/dw/{v}"), (f"dw/{v}/extrap_payload.npz", *names),
            untouched=NO_EVAL_OUT)
       for v, names in (("trunc", ("cannot be read",)), ("flip", ("'rgb'", "CRC")), ("wrongshape", ("'pose'",)),
                        ("nan", ("'pose'", "non-finite")), ("missing", ("missing",)))],
@@ -267,6 +276,22 @@ CASES = [
     Case("eval_out_exists", ("eval", "wm", "--elwm", "{ws}/elwm", "--generic", "{ws}/gen", "--data", "{ws}/q",
                              "--out", "{ws}/existing.json"), ("existing.json", "--force"),
          untouched=("{ws}/existing.json",)),
+    Case("eval_bad_split", _eval("{ws}/elwm", "{ws}/gen", "{ws}/q", "--splits", "val,nope"), ("--splits", "nope"),
+         untouched=NO_EVAL_OUT),
+    Case("eval_same_elwm_twice", ("eval", "wm", "--elwm", "{ws}/elwm", "{ws}/elwm", "--generic", "{ws}/gen",
+                                  "--data", "{ws}/q", "--json", *EVAL_OUT), ("--elwm", "same checkpoint"),
+         untouched=NO_EVAL_OUT),
+    Case("eval_mlp_no_reference", _eval("{ws}/elwm", "{ws}/gen", "{ws}/q", "--mlp", "{ws}/elwm"),
+         ("--mlp", "elwm/reference.pt", "does not exist"), untouched=NO_EVAL_OUT),
+    Case("eval_mlp_is_oracle", _eval("{ws}/elwm", "{ws}/gen", "{ws}/q", "--mlp", "{ws}/oracle"),
+         ("--mlp", "oracle/reference.pt", "'oracle'", "'mlp'"), untouched=NO_EVAL_OUT),
+    Case("eval_reference_truncated", _eval("{ws}/elwm", "{ws}/gen", "{ws}/q", "--oracle", "{ws}/ref_trunc"),
+         ("--oracle", "ref_trunc/reference.pt", "cannot be read"), untouched=NO_EVAL_OUT),
+    Case("bench_no_out", ("bench", "wm", "--quick", "--data", "{ws}/q"), ("--out",)),
+    Case("bench_bad_ablation", ("bench", "wm", "--data", "{ws}/q", "--out", "{tmp}/bench", "--ablations", "nope"),
+         ("--ablations", "nope"), untouched=("{tmp}/bench",)),
+    Case("bench_zero_seeds", ("bench", "wm", "--out", "{tmp}/bench", "--seeds", "0"), ("--seeds",),
+         untouched=("{tmp}/bench",)),
 ]
 
 
@@ -298,7 +323,7 @@ def test_good_checkpoints_and_data_pass_the_checks(ws):
     assert len(raw["sha256"]) == 64 and raw["truncated_by_time_limit"] is False and raw["steps_run"] == 1
     assert load_checkpoint(ws / "gen", expect="generic").kind == "generic"
     assert load_checkpoint(ws / "ck" / "dt.pt").kind == "elwm"  # no hash (older checkpoints) still loads
-    for split in ("train", "val", "heldout_regime", "heldout_scene"):
+    for split in ("train", "val", "extrap_payload", "heldout_scene"):
         assert load_episodes(ws / "q", split)["pose"].dtype == np.float32
 
 

@@ -109,7 +109,7 @@ def test_train_and_eval_world_models_quick(tmp_path, capsys):
     data = tmp_path / "data"
     assert main(["data", "generate", "--out", str(data), "--quick", "--json"]) == 0
     manifest = json.loads(capsys.readouterr().out)
-    assert manifest["episodes"]["train"] == 48
+    assert manifest["episodes"]["train"] == 40
     for model in ("elwm", "generic"):
         summary = run_json(capsys, "train", "wm", "--model", model, "--quick", "--data", str(data), "--out",
                            str(tmp_path / model), "--steps", "20")
@@ -117,11 +117,13 @@ def test_train_and_eval_world_models_quick(tmp_path, capsys):
         assert (tmp_path / model / "checkpoint.pt").exists() and (tmp_path / model / "loss_curves.png").exists()
     results = run_json(capsys, "eval", "wm", "--elwm", str(tmp_path / "elwm"), "--generic", str(tmp_path / "generic"),
                        "--data", str(data))
-    assert set(results) == {"heldout_regime", "heldout_scene"}
+    assert set(results) == {"val", "extrap_actuation", "extrap_payload", "extrap_ground", "extrap", "heldout_scene"}
+    assert results["extrap"]["elwm"]["windows"] == sum(results[s]["elwm"]["windows"] for s in
+                                                       ("extrap_actuation", "extrap_payload", "extrap_ground"))
     for split in results.values():
         assert set(split) == {"elwm", "generic", "random_init"}
-        for key in ("nrmse_0p8s", "pose_error", "twist_error", "action_intervention", "params"):
-            assert key in split["elwm"]
+        for key in ("nrmse_0p8s", "nrmse_3p2s", "pose_error", "twist_error", "action_intervention", "params"):
+            assert key in split["elwm"] and f"{key}_sd" in split["elwm"]
         assert split["elwm"]["energy_residual"] < 1e-6
         assert split["elwm"]["dissipation_nonneg_fraction"] == 1.0
         assert abs(split["elwm"]["params"] - split["generic"]["params"]) <= 0.1 * split["elwm"]["params"]

@@ -100,3 +100,50 @@ def test_centering_is_an_orthogonal_projector():
     assert torch.allclose(translation_momentum(r, 4), torch.zeros(10, 2, dtype=torch.float64), atol=1e-12)
     g = torch.randn(10, 8, dtype=torch.float64)
     assert torch.allclose((centered(q, 4) * g).sum(), (q * centered(g, 4)).sum())  # self-adjoint
+
+
+def test_control_port_sees_exactly_the_command_history():
+    """u_k depends on a_k .. a_{k-D} (D = command_history, 0.3 s) and on no earlier command: a delay of up to D
+    steps can be represented by the port, the commands before the window cannot leak in."""
+    from pcntf_warp._src.wm.config import ELWMConfig
+    from pcntf_warp._src.wm.structure import ControlEncoder
+
+    cfg = ELWMConfig(command_history=3)
+    torch.manual_seed(0)
+    enc = ControlEncoder(cfg)
+    past, acts = torch.randn(2, 3, 2), torch.randn(2, 6, 2)
+    obs, meta = torch.randn(2, cfg.proprio_dim), torch.randn(2, cfg.meta_dim)
+    u = enc(acts, past, obs, meta)
+    for j in range(6):  # perturb a_j: only u_j .. u_{j+3} may move
+        a2 = acts.clone()
+        a2[:, j] += 1.0
+        moved = (enc(a2, past, obs, meta) - u).abs().amax((0, 2)) > 1e-6
+        assert moved.tolist() == [j <= k <= j + 3 for k in range(6)]
+    p2 = past.clone()
+    p2[:, 0] += 1.0  # a_{-3}: reaches u_0 only
+    moved = (enc(acts, p2, obs, meta) - u).abs().amax((0, 2)) > 1e-6
+    assert moved.tolist() == [True] + [False] * 5
+
+
+def test_physical_energy_terms_vanish_when_the_latent_energy_matches_the_simulator():
+    from types import SimpleNamespace
+
+    from pcntf_warp._src.wm.losses import energy_targets, physical_energy_terms, slow_drift
+    from pcntf_warp._src.wm.synthetic import synthetic_windows
+
+    b = synthetic_windows(16, seed=0)
+    K = 8
+    d_ke, work, losses = energy_targets(b, K)
+    # the synthetic flows close the balance: dKE = work - losses
+    torch.testing.assert_close(d_ke, work - losses, rtol=1e-4, atol=1e-4)
+    c = torch.tensor(2.0)
+    H0 = torch.rand(16, K)
+    log = SimpleNamespace(H0=H0, H1=H0 + d_ke / c, work=work / c, dissipated=losses / c)
+    norm = SimpleNamespace(flow_std=torch.ones(3))
+    terms = physical_energy_terms(c, log, b, norm)
+    assert all(float(v) < 1e-10 for v in terms.values())
+    off = physical_energy_terms(2 * c, log, b, norm)
+    assert all(float(v) > 1e-3 for v in off.values())
+    M = torch.randn(16, 4)
+    assert float(slow_drift(M, M.unsqueeze(1).expand(-1, K, -1))) == 0.0
+    assert float(slow_drift(M, M.unsqueeze(1) + torch.randn(16, K, 4))) > 0.1

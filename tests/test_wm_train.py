@@ -7,9 +7,17 @@ from dataclasses import replace
 import pytest
 import torch
 
+from pcntf_warp._src.wm.benchmark import (
+    BENCH_MODELS,
+    aggregate,
+    benchmark_targets,
+    discrimination,
+    evaluate_benchmark,
+    format_tables,
+)
 from pcntf_warp._src.wm.checkpoint import load_checkpoint, read_checkpoint
 from pcntf_warp._src.wm.config import quick_config
-from pcntf_warp._src.wm.evaluate import MODEL_NAMES, SPLITS, check_targets, evaluate_world_models, format_tables
+from pcntf_warp._src.wm.reference import ReferenceConfig, train_reference
 from pcntf_warp._src.wm.synthetic import synthetic_split, synthetic_windows
 from pcntf_warp._src.wm.train import train_from_root, train_world_model
 
@@ -19,7 +27,7 @@ def splits():
     return {
         "train": synthetic_windows(96, seed=0, split="train"),
         "val": synthetic_windows(32, seed=0, split="val"),
-        "heldout_regime": synthetic_windows(32, seed=0, split="heldout_regime"),
+        "extrap_payload": synthetic_windows(32, seed=0, split="extrap_payload"),
         "heldout_scene": synthetic_windows(32, seed=0, split="heldout_scene"),
     }
 
@@ -40,7 +48,7 @@ def test_quick_training_lowers_validation_loss_and_writes_outputs(kind, trained)
     result, d = trained[kind]
     first, best = result.history[0]["val"], result.best_val
     assert best["loss"] < 0.9 * first["loss"]  # measured: about 0.82x after 40 steps for both models
-    assert best["decoder"] < 0.95 * first["decoder"]
+    assert best["motion_nrmse"] < 0.95 * first["motion_nrmse"]  # what the checkpoint is selected on
     for name in ("checkpoint.pt", "last.pt", "history.json", "loss_curves.png", "config.json"):
         assert (d / name).is_file()
     cfg = json.loads((d / "config.json").read_text())
@@ -59,26 +67,44 @@ def test_training_is_deterministic(splits, trained, tmp_path):
 
 
 def test_evaluation_is_keyed_by_split_model_and_metric(splits, trained):
+    """The benchmark's shape: {split: {model: {metric, metric_sd}}} with every model row, 0.8 s and 3.2 s."""
     elwm = load_checkpoint(trained["elwm"][1])
     generic = load_checkpoint(trained["generic"][1])
-    res = evaluate_world_models(elwm, generic, {s: splits[s] for s in SPLITS}, batch_size=16)
-    assert set(res) == set(SPLITS)
-    required = ("nrmse_0p8s", "pose_error", "twist_error", "action_intervention", "slow_m_intervention",
-                "latent_mse", "energy_residual", "dissipation_nonneg_fraction", "params")
-    for split in SPLITS:
-        assert set(res[split]) == set(MODEL_NAMES)
-        for name in MODEL_NAMES:
-            assert all(k in res[split][name] for k in required)
-        e, g = res[split]["elwm"], res[split]["generic"]
+    long = {s: synthetic_windows(24, horizon=32, seed=1, split=s) for s in ("val", "extrap_payload", "heldout_scene")}
+    refs = {k: [train_reference(synthetic_windows(64, horizon=32, seed=2), ReferenceConfig(kind=k, steps=20))[0]]
+            for k in ("mlp", "oracle")}
+    res = evaluate_benchmark({"elwm": [elwm], "generic": [generic], **refs}, long,
+                             probe_train=synthetic_windows(64, seed=3))
+    assert set(res) == set(long)
+    required = ("nrmse_0p8s", "nrmse_3p2s", "pose_error", "twist_error", "params")
+    wm_only = ("action_intervention", "slow_m_intervention", "latent_mse", "energy_residual",
+               "dissipation_nonneg_fraction", "slow_m_drift", "kinetic_nrmse")
+    for split, models in res.items():
+        assert set(models) == set(BENCH_MODELS)
+        for name, m in models.items():
+            assert all(k in m and f"{k}_sd" in m for k in required), name
+            assert m["nrmse_3p2s"] > 0 and m["seeds"] == 1
+            if name not in ("mlp", "oracle"):
+                assert all(k in m for k in wm_only)
+        e, g = models["elwm"], models["generic"]
         assert e["energy_residual"] <= 1e-6 and e["dissipation_nonneg_fraction"] == 1.0
-        assert res[split]["random_init"]["dissipation_nonneg_fraction"] == 1.0
-        assert g["energy_residual"] is None
-        assert abs(e["params"] - g["params"]) <= 0.1 * e["params"]
-        assert e["nrmse_0p8s"] > 0 and e["action_intervention"] > 0
+        assert models["random_init"]["dissipation_nonneg_fraction"] == 1.0
+        assert g["energy_residual"] is None and g["kinetic_nrmse"] is None
+        assert abs(e["params"] - g["params"]) <= 0.001 * e["params"]
+    for name in ("elwm", "generic"):
+        assert -10 < res["val"][name]["probe_r2_delay"] <= 1.0
     json.dumps(res)  # JSON-serialisable as is
     text = format_tables(res)
-    assert "Table 1" in text and "Table 2" in text
-    assert set(check_targets(res)) == set(SPLITS)
+    assert "NRMSE@3.2s" in text and "oracle" in text and "probes" in text
+    assert set(benchmark_targets(res)) >= {"val", "heldout_scene", "structure"}
+    assert discrimination(res)["extrap"]["generic_over_val"] is None  # no extrap split here: not claimed
+
+
+def test_aggregate_means_and_sample_deviations():
+    agg = aggregate([{"a": 1.0, "b": None, "c": "x"}, {"a": 3.0, "b": 2.0, "c": "y"}])
+    assert agg["a"] == 2.0 and agg["a_sd"] == pytest.approx(2**0.5) and agg["seeds"] == 2
+    assert agg["b"] is None and agg["c"] == "x"
+    assert aggregate([{"a": 5.0}])["a_sd"] == 0.0
 
 
 def test_train_from_root_uses_the_loader(tmp_path):
@@ -193,7 +219,9 @@ def _fake_episodes(E=3, T=20, hw=(8, 8), seed=0):
             "depth": rng.uniform(0, 5, (E, T, H, W)).astype(np.float16), "proprio": f(E, T, 7),
             "actions": f(E, T, 2), "meta": np.abs(f(E, 8)) + 1, "pose": np.cumsum(f(E, T, 3), 1) * 0.1,
             "twist": f(E, T, 2), "progress": np.abs(f(E, T)) * 0.1, "scene_id": np.arange(E, dtype=np.int64),
-            "surface_id": np.zeros(E, np.int64), "config_id": np.ones(E, np.int64)}
+            "surface_id": np.zeros(E, np.int64), "config_id": np.ones(E, np.int64),
+            "episode_id": np.arange(E, dtype=np.int64), "kinetic": np.abs(f(E, T)), "energy": np.abs(f(E, T, 4)),
+            "contact": rng.integers(0, 2, (E, T), dtype=np.uint8), "regime": np.abs(f(E, 5))}
 
 
 def test_lazy_windows_equal_the_materialised_ones_in_data_loss_and_metrics():
@@ -209,7 +237,8 @@ def test_lazy_windows_equal_the_materialised_ones_in_data_loss_and_metrics():
     full = ds.batch(np.arange(len(ds)))
     idx = [4, 0, len(ds) - 1]
     one_by_one, vectorised, ref = collate_windows([ds[i] for i in idx]), ds.batch(idx), full.index(torch.tensor(idx))
-    for name in ("rgbd", "proprio", "actions", "meta", "pose", "twist", "progress", "scene_id", "config_id"):
+    for name in ("rgbd", "proprio", "actions", "meta", "pose", "twist", "progress", "scene_id", "config_id",
+                 "episode_id", "kinetic", "energy", "contact", "regime"):
         assert torch.equal(getattr(one_by_one, name), getattr(ref, name)), name
         assert torch.equal(getattr(vectorised, name), getattr(ref, name)), name
     assert ds.batch(idx, frames=False).rgbd.shape == ref.rgbd.shape

@@ -3,8 +3,9 @@
 Run: ``.venv/bin/python train/train_world_models.py [--quick] [--out runs/wm] [--force] [--max-minutes M]``
 
 Success looks like: both training folders hold checkpoint.pt and loss_curves.png; ``eval.json`` holds
-``{split: {model: {metric: value}}}`` for ``heldout_regime`` and ``heldout_scene``, with ELWM's energy residual
-near 1e-7 and its dissipated power non-negative on every step.
+``{split: {model: {metric: value}}}`` for ``val``, the extrapolation splits and ``heldout_scene``, with ELWM's
+energy residual near 1e-7 and its dissipated power non-negative on every step. (One seed and no reference rows:
+``pcntf bench wm`` runs the whole benchmark protocol.)
 
 Existing outputs (``OUT/elwm``, ``OUT/generic``, ``OUT/eval.json``) are replaced only with ``--force``; all three are
 checked before anything runs. Training is bounded by steps; ``--max-minutes`` is an opt-in per-model time limit,
@@ -22,7 +23,7 @@ from pathlib import Path
 from pcntf_warp.data import DEFAULT_DATA, QUICK_DATA, ensure_dataset
 from pcntf_warp.errors import PcntfError
 from pcntf_warp.wm import (
-    check_targets,
+    benchmark_targets,
     check_training_folder,
     claim_output,
     evaluate_from_dirs,
@@ -63,16 +64,16 @@ def main(argv=None) -> int:
             if r.truncated_by_time_limit:
                 print(f"note: --max-minutes ended {kind} training after {r.steps_run} of {r.steps_planned} steps",
                       file=sys.stderr)
-        results = evaluate_from_dirs(out / "elwm", out / "generic", root)
+        results = evaluate_from_dirs({"elwm": [out / "elwm"], "generic": [out / "generic"]}, root)
     except PcntfError as exc:
         print(f"train_world_models: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("train_world_models: interrupted; partial outputs were removed", file=sys.stderr)
         return 130
-    write_json(out / "eval.json", {"results": results, "targets": check_targets(results)})
+    write_json(out / "eval.json", {"results": results, "targets": benchmark_targets(results)})
     print(format_tables(results))
-    print(json.dumps(check_targets(results), indent=2))
+    print(json.dumps(benchmark_targets(results), indent=2))
     return 0
 
 

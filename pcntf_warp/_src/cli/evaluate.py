@@ -1,26 +1,37 @@
-"""``pcntf eval wm``: the paper's world-model tables on the held-out splits."""
+"""``pcntf eval wm``: the world-model benchmark tables on the dataset's splits."""
 
 from __future__ import annotations
 
-from .args import add_force, seed
+from .args import add_force, device, seed
 
 
 def register(sub) -> None:
+    from ..wm.benchmark import BENCH_SPLITS
+
     p = sub.add_parser("eval", help="evaluate models", description="Evaluate the project's models.")
     es = p.add_subparsers(dest="eval_command", metavar="MODEL", required=True)
-    w = es.add_parser("wm", help="ELWM vs the generic world model on the held-out splits",
-                      description="Evaluate trained ELWM and generic checkpoints (and a randomly initialised ELWM) on "
-                      "the heldout_regime and heldout_scene splits: NRMSE@0.8s, pose and twist errors, action and "
-                      "slow-M intervention ratios, latent MSE, energy-balance residual, dissipation sign, params. "
-                      "Checkpoints are verified (readable, content hash, kind, shapes, finite weights) and shards "
-                      "checked against the manifest before anything is evaluated; each model's results say whether "
-                      "its training was cut by --max-minutes (truncated_by_time_limit).")
-    w.add_argument("--elwm", required=True, help="ELWM training folder or checkpoint")
-    w.add_argument("--generic", required=True, help="generic-WM training folder or checkpoint")
+    w = es.add_parser("wm", help="world models against the floor and ceiling rows on every split",
+                      description="Evaluate trained ELWM and generic checkpoints (several folders each: seeds), the "
+                      "reference MLPs (--mlp: proprioception only, the floor; --oracle: given the true regime, the "
+                      "ceiling) and a randomly initialised ELWM on the splits val, extrap_actuation, extrap_payload, "
+                      "extrap_ground, extrap (the three together) and heldout_scene: NRMSE at 0.8 s and 3.2 s (a "
+                      "32-step open-loop rollout), pose and twist errors, intervention ratios, latent MSE, energy "
+                      "residual, dissipation sign, physical energy errors, slow-latent drift and probes, params; "
+                      "mean and sd over seeds. Checkpoints are verified (readable, content hash, kind, shapes, "
+                      "finite weights) and shards checked against the manifest before anything is evaluated; each "
+                      "model's results say whether its training was cut by --max-minutes (truncated_by_time_limit).")
+    w.add_argument("--elwm", nargs="+", required=True, metavar="DIR", help="ELWM training folders or checkpoints")
+    w.add_argument("--generic", nargs="+", required=True, metavar="DIR",
+                   help="generic-WM training folders or checkpoints")
+    w.add_argument("--mlp", nargs="+", default=(), metavar="DIR", help="proprioception-only reference MLP folders "
+                   "(written by `pcntf bench wm`)")
+    w.add_argument("--oracle", nargs="+", default=(), metavar="DIR", help="oracle reference MLP folders")
+    w.add_argument("--splits", default=",".join(BENCH_SPLITS),
+                   help=f"comma-separated splits (default: {','.join(BENCH_SPLITS)})")
     w.add_argument("--data", default=None, help="dataset folder (default data/wm)")
     w.add_argument("--seed", type=seed, default=0,
                    help="seed of the random-init reference and of the permutations, an integer in [0, 2**32)")
-    w.add_argument("--device", default="cpu", help="torch device, cpu or cuda:N")
+    w.add_argument("--device", type=device, default="cpu", help="torch device, cpu or cuda:N")
     w.add_argument("--out", default=None, help="also write the JSON results to this file")
     add_force(w)
     w.add_argument("--json", action="store_true", help="print {split: {model: {metric: value}}} as JSON")
@@ -36,24 +47,32 @@ def run(args) -> int:
     import sys
 
     from ..data.paths import DEFAULT_DATA
+    from ..errors import ArgumentError
     from ..io import _json_default, claim_output, write_json
-    from ..wm.evaluate import check_targets, evaluate_from_dirs, format_tables
+    from ..wm.benchmark import BENCH_SPLITS, benchmark_targets, discrimination, evaluate_from_dirs, format_tables
 
+    splits = [s.strip() for s in args.splits.split(",") if s.strip()]
+    bad = [s for s in splits if s not in BENCH_SPLITS]
+    if bad or not splits:
+        raise ArgumentError(f"--splits: unknown split(s) {bad or splits!r}; choose from {','.join(BENCH_SPLITS)}")
     if args.out:
         claim_output(args.out, args.force, "results file")
-    results = evaluate_from_dirs(args.elwm, args.generic, args.data or DEFAULT_DATA, device=args.device,
-                                 seed=args.seed, labels=("--elwm", "--generic"))
-    for name, label in (("elwm", args.elwm), ("generic", args.generic)):
+    folders = {"elwm": args.elwm, "generic": args.generic, "mlp": list(args.mlp), "oracle": list(args.oracle)}
+    results = evaluate_from_dirs(folders, args.data or DEFAULT_DATA, splits=splits, device=args.device,
+                                 seed=args.seed)
+    for name in ("elwm", "generic"):
         m = next(iter(results.values()), {}).get(name, {})
         if m.get("truncated_by_time_limit"):
-            print(f"pcntf eval: note: the {name} model ({label}) was cut by its training time limit after "
-                  f"{m.get('trained_steps')} steps (truncated_by_time_limit); its metrics are not those of a full run",
-                  file=sys.stderr)
+            print(f"pcntf eval: note: a {name} model ({' '.join(folders[name])}) was cut by its training time limit "
+                  f"after {m.get('trained_steps')} steps (truncated_by_time_limit); its metrics are not those of a "
+                  "full run", file=sys.stderr)
     if args.out:
-        write_json(args.out, {"results": results, "targets": check_targets(results)})
+        write_json(args.out, {"results": results, "discrimination": discrimination(results),
+                              "targets": benchmark_targets(results)})
     if args.json:
         print(json.dumps(results, indent=2, default=_json_default))
     else:
         print(format_tables(results))
-        print("targets:", json.dumps(check_targets(results), indent=2))
+        print("discrimination:", json.dumps(discrimination(results), indent=2))
+        print("targets:", json.dumps(benchmark_targets(results), indent=2))
     return 0

@@ -16,7 +16,13 @@ Shapes use ``N`` windows, ``S = L + K`` steps, camera ``H x W``. All float32.
 - ``pose[N, S, 3]``: ground-truth world pose ``(x [m], y [m], psi [rad])`` at each step (psi unwrapped).
 - ``twist[N, S, 2]``: ground-truth body twist ``(v [m/s], omega [rad/s])`` at each step.
 - ``progress[N, S]``: ground-truth path length [m] travelled during the step that ends at each step index.
-- ``scene_id[N]``, ``surface_id[N]``, ``config_id[N]`` (int64): labels used for the held-out splits.
+- ``scene_id[N]``, ``surface_id[N]``, ``config_id[N]``, ``episode_id[N]`` (int64): labels of the splits and
+  the episode (its index in its split).
+- ``kinetic[N, S]``: ground-truth kinetic energy of the body [J] at each step; ``energy[N, S, 4]``: the energy
+  flows [J] during the step starting at each index (actuator work, slip, rolling and contact dissipation,
+  ``kernels.layout.ENERGY_FIELDS``); ``contact[N, S]``: 1 where the robot touched an obstacle during the step
+  starting at each index; ``regime[N, 5]``: the episode's regime values (``data.fields.REGIME_FIELDS``).
+  All four are simulator ground truth: training targets and probes, never inputs.
 """
 
 from __future__ import annotations
@@ -42,6 +48,11 @@ class WMBatch:
     scene_id: torch.Tensor
     surface_id: torch.Tensor
     config_id: torch.Tensor
+    episode_id: torch.Tensor
+    kinetic: torch.Tensor
+    energy: torch.Tensor
+    contact: torch.Tensor
+    regime: torch.Tensor
     history: int  # L
     dt: float  # control period [s]
 

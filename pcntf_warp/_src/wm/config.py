@@ -38,6 +38,9 @@ class ELWMConfig:
     slow_dim: int = 8  # M
     q_points: int = 4  # Q = q_points planar points, n = 2 * q_points
     control_dim: int = 8  # u = E_u(a, o, mu_r); B u is a rank-m separable force, so m bounds its expressivity
+    # commands before a_k the control port sees (a_{k-1} .. a_{k-D}): D dt = 0.3 s covers actuation delays up
+    # to 0.3 s (a longer delay cannot be represented by the port; the dataset's longest is 0.3 s)
+    command_history: int = 3
     # encoder
     conv_channels: tuple[int, ...] = (16, 32, 32)
     frame_features: int = 32  # per-frame image feature size
@@ -80,6 +83,8 @@ class ELWMConfig:
             raise ArgumentError("quad_nodes >= 1, fp_grad_iters >= 0 and fp_max_iters >= 0 are required")
         if self.fp_grad_iters + self.fp_max_iters < 1:
             raise ArgumentError("the fixed-point solve needs at least one iteration")
+        if self.command_history < 1 or self.command_history > self.history:
+            raise ArgumentError(f"command_history must be in [1, history={self.history}], got {self.command_history}")
         if self.q_points < 1:
             raise ArgumentError(f"q_points must be >= 1, got {self.q_points}")
         return self
@@ -89,9 +94,10 @@ class ELWMConfig:
 class TrainConfig:
     """Objective and optimisation.
 
-    Loss = prediction + ``lambda_sig`` * SIGReg + ``lambda_dec`` * decoder loss
+    Loss = prediction + ``lambda_sig`` * SIGReg + ``lambda_dec`` * decoder loss + ``lambda_slow`` * slow-M drift
+    + ``lambda_phys`` * physical energy loss (ELWM only)
     (+ ``lambda_energy`` * target energy residual + ``lambda_momentum`` * target momentum residual, both 0 by
-    default: putting them in the loss is the paper's ablation).
+    default: putting them in the loss is the paper's ablation). See :mod:`.losses` for each term.
     """
 
     steps: int = 2500
@@ -103,14 +109,23 @@ class TrainConfig:
     horizon_gamma: float = 1.0  # w_k proportional to gamma^(k-1), normalised to mean 1
     lambda_sig: float = 0.05
     sig_slices: int = 256
+    sig_on: str = "current"  # SIGReg on the "current" latents only, or on "all" (current, targets, rollout)
+    # prediction error over the targets' per-dimension variance (an NMSE); off: with unclipped targets it dwarfed the
+    # decoder loss at the start, gradient clipping then starved the decoders and training stalled (measured)
+    normalized_prediction: bool = False
     lambda_dec: float = 1.0
+    lambda_slow: float = 0.1  # M is an episode constant: its drift over the K + 1 histories of a window
+    lambda_phys: float = 0.1  # ELWM: c dH, c y^T u h, c gbar^T R gbar h against the simulated KE change, work, losses
     decoder_to_encoder: bool = True  # decoder-loss gradients reach the rollout and the encoder
     stop_grad_targets: bool = False  # LeWorldModel style: no stop-gradient on the same-encoder targets
     lambda_energy: float = 0.0
     lambda_momentum: float = 0.0
     eval_every: int = 100
     val_windows: int = 256  # validation windows evaluated at each evaluation (a fixed subset)
-    select_max_energy_residual: float = 1e-5  # checkpoints above this rollout residual are not selected
+    select_on: str = "motion_nrmse"  # validation metric the checkpoint is selected on (or "loss")
+    # checkpoints whose validation rollout energy residual (per window the largest step residual over the largest
+    # |H|, averaged over windows: the README's definition) exceeds this are not selected
+    select_max_energy_residual: float = 1e-6
     seed: int = 0
     device: str = "cpu"
     threads: int = 0  # torch intra-op threads while training (restored afterwards); 0 = leave torch's default
@@ -121,6 +136,12 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         if self.steps < 1 or self.batch_size < 2:
             raise ArgumentError(f"steps >= 1 and batch_size >= 2 are required, got {self.steps}, {self.batch_size}")
+        if self.select_on not in ("motion_nrmse", "loss"):
+            raise ArgumentError(f"select_on must be 'motion_nrmse' or 'loss', got {self.select_on!r}")
+        if self.sig_on not in ("current", "all"):
+            raise ArgumentError(f"sig_on must be 'current' or 'all', got {self.sig_on!r}")
+        if min(self.lambda_sig, self.lambda_dec, self.lambda_slow, self.lambda_phys) < 0:
+            raise ArgumentError("the loss weights lambda_sig, lambda_dec, lambda_slow and lambda_phys must be >= 0")
         if self.lr <= 0 or self.eval_every < 1 or self.val_windows < 2:
             raise ArgumentError("lr > 0, eval_every >= 1 and val_windows >= 2 are required")
         if self.max_minutes is not None and not (isinstance(self.max_minutes, (int, float))

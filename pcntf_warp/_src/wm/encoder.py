@@ -45,6 +45,7 @@ class Normalizer(nn.Module):
             self.register_buffer(f"{name}_std", torch.ones(d))
         self.register_buffer("progress_scale", torch.ones(()))
         self.register_buffer("pose_std", torch.ones(k, 3))  # relative pose at t + k, per component
+        self.register_buffer("flow_std", torch.ones(3))  # per-step KE change, actuator work, losses [J]
         self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
 
     @staticmethod
@@ -59,9 +60,10 @@ class Normalizer(nn.Module):
         b = batch.index(slice(0, max_windows))
         rgbd = b.rgbd.float()
         self._set("rgbd", *self._stats(rgbd.transpose(2, -1).reshape(-1, 4), 0))
-        self._fit_motion(b)
+        self.fit_motion(b)
 
-    def _fit_motion(self, b: WMBatch) -> None:
+    def fit_motion(self, b: WMBatch) -> None:
+        """Fit the statistics of everything but the frames on a batch (its ``rgbd`` may be a placeholder)."""
         from .decoders import motion_targets
 
         self._set("proprio", *self._stats(b.proprio.reshape(-1, b.proprio.shape[-1]), 0))
@@ -72,6 +74,10 @@ class Normalizer(nn.Module):
         self._set("inc", *self._stats(tgt.increments.reshape(-1, 3), 0))
         self.progress_scale.copy_(tgt.progress.abs().mean().clamp_min(1e-3))
         self.pose_std.copy_(torch.maximum(tgt.pose.std(0), torch.full_like(self.pose_std, 1e-3)))
+        from .losses import energy_targets
+
+        flows = torch.stack(energy_targets(b, self.pose_std.shape[0]), -1).reshape(-1, 3)
+        self.flow_std.copy_(flows.std(0).clamp_min(1e-3))  # [J]; a flow that is ~0 in training
         self.fitted.fill_(True)
 
     @torch.no_grad()
@@ -97,7 +103,7 @@ class Normalizer(nn.Module):
             sq += (x - mean).square().sum(0)
         std = (sq / max(1, count - 1)).sqrt()
         mean, std = mean.float(), std.float()
-        self._fit_motion(light)
+        self.fit_motion(light)
         self._set("rgbd", mean, torch.maximum(std, 1e-3 + 0.05 * mean.abs()))
 
     def _set(self, name, mean, std):

@@ -1,4 +1,5 @@
-"""Evaluation of trained world models on the held-out splits (the paper's Tables 1 and 2).
+"""Evaluation of one trained world model on one split (the metrics of the paper's Tables 1 and 2, and more);
+the benchmark over splits, models and seeds is :mod:`.benchmark`.
 
 Definitions (all over the windows of one split, horizon ``K = 8`` steps = 0.8 s, recorded actions):
 
@@ -19,23 +20,26 @@ Definitions (all over the windows of one split, horizon ``K = 8`` steps = 0.8 s,
   ``None`` for the Generic WM, which has no energy.
 - ``target_energy_residual`` / ``target_momentum_residual``: the one-step balance residuals along the encoder's
   own target trajectory (what the paper logs for checkpoint selection).
+- ``nrmse_3p2s``: ``nrmse_0p8s`` over the steps up to 3.2 s (``LONG_HORIZON`` = 32) of an open-loop rollout of
+  the same model (trained on 8 steps), on windows long enough (``None`` otherwise).
+- ``slow_m_drift``: mean ``|M_{t+k} - M_t|^2`` over the ``K + 1`` histories of each window, over the variance of
+  ``M`` across windows (0 for an episode constant).
+- ``kinetic_nrmse`` / ``work_nrmse`` / ``losses_nrmse`` (ELWM): RMSE of ``c dH``, ``c h y^T u`` and
+  ``c h gbar^T R gbar`` against the simulated kinetic-energy change, actuator work and slip + rolling + contact
+  losses of each step, over the standard deviation of the simulated flow (``c``: the model's energy scale).
 - ``params``: trainable parameters.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import fields
 
 import torch
 
-from ..errors import CheckpointError
 from .decoders import motion_targets
 from .losses import latent_mse, rollout_energy_stats
 from .models import LatentState, WorldModel, build_model
 
-SPLITS = ("heldout_regime", "heldout_scene")
-MODEL_NAMES = ("elwm", "generic", "random_init")
 COMPONENTS = ("x", "y", "psi", "v", "omega")
 
 
@@ -90,11 +94,12 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
     m_perm = derangement(n, gen)
     chunks = [slice(s, min(n, s + batch_size)) for s in range(0, n, batch_size)]
 
-    states, targets = [], []
+    states, targets, target_m = [], [], []
     for sl in chunks:
         enc = model.encode_windows(data.batch(np.arange(sl.start, sl.stop)).to(device))
         states.append(enc.current)
         targets.append(enc.target_z)
+        target_m.append(enc.target_M)
     state, target_z = _cat_states(states), torch.cat(targets)
     motion_data = data.batch(np.arange(n), frames=False)  # every window's motion fields, no frames
     actions = model.future_actions(motion_data).to(device)
@@ -120,6 +125,8 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
         slow.append(observable(model.predict_motion(st_m, actions[sl])))
 
     pred = torch.cat(pred_obs)
+    long = _long_horizon_nrmse(model, state, data, batch_size, device)
+    drift = slow_m_drift(state.M, torch.cat(target_m))
     std = obs_true.reshape(-1, 5).double().std(0)
     comp = nrmse(pred, obs_true, std)
     base = comp.mean().item()
@@ -143,6 +150,8 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
         "latent_nmse": torch.cat(lat).double().mean().item() / _latent_variance(target_z),
         "params": model.num_parameters(),
         "windows": n,
+        "nrmse_3p2s": long,
+        "slow_m_drift": drift,
     }
     energy_keys = ("energy_residual", "energy_residual_max", "energy_residual_abs_max",
                    "dissipation_nonneg_fraction", "momentum_residual", "fp_converged_fraction", "fp_iterations")
@@ -152,9 +161,59 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
         e, m, h = torch.cat(e_res), torch.cat(m_res), torch.cat(h_abs)
         out["target_energy_residual"] = (e.double().square().mean().sqrt() / h.double().mean()).item()
         out["target_momentum_residual"] = m.double().square().mean().sqrt().item()
+        out.update(_physical_energy_nrmse(model.energy_scale, merged, motion_data))
     else:
         out.update({k: None for k in energy_keys})
         out["target_energy_residual"] = out["target_momentum_residual"] = None
+        out.update({k: None for k in PHYSICAL_ENERGY_KEYS})
+    return out
+
+
+#: The benchmark's long horizon [steps]: 3.2 s, an open-loop rollout of the same model past its 8 training steps.
+LONG_HORIZON = 32
+PHYSICAL_ENERGY_KEYS = ("kinetic_nrmse", "work_nrmse", "losses_nrmse")
+
+
+def _long_horizon_nrmse(model, state: LatentState, data, batch_size: int, device) -> float | None:
+    """``nrmse_3p2s``: the motion NRMSE over the steps up to ``LONG_HORIZON`` (None when the windows are
+    shorter), each window rolled out open loop from its encoded state under its recorded commands."""
+    import numpy as np
+
+    if data.horizon < LONG_HORIZON:
+        return None
+    light = data.batch(np.arange(len(data)), frames=False)
+    L = model.cfg.history
+    actions = light.actions[:, L - 1 : L - 1 + LONG_HORIZON].to(device)
+    preds = []
+    for s in range(0, len(data), batch_size):
+        sl = slice(s, min(len(data), s + batch_size))
+        preds.append(observable(model.predict_motion(state.index(sl), actions[sl])))
+    truth = observable(motion_targets(light, LONG_HORIZON)).to(device)
+    return nrmse(torch.cat(preds), truth).mean().item()
+
+
+def slow_m_drift(M: torch.Tensor, M_targets: torch.Tensor) -> float:
+    """Mean ``|M_{t+k} - M_t|^2`` over the windows' ``K + 1`` histories, over the variance of ``M`` across
+    windows (0: ``M`` is constant within a window; 1: it drifts as much as it varies between windows)."""
+    from .losses import slow_drift
+
+    return slow_drift(M.double(), M_targets.double()).item()
+
+
+def _physical_energy_nrmse(scale: torch.Tensor, energy, batch) -> dict:
+    """RMSE of ``c dH``, ``c h y^T u`` and ``c h gbar^T R gbar`` against the simulated kinetic-energy change,
+    actuator work and slip + rolling + contact losses, over each target's standard deviation."""
+    from .losses import energy_targets
+
+    K = energy.H0.shape[1]
+    targets = energy_targets(batch, K)
+    c = scale.detach().double().cpu()
+    preds = (energy.H1 - energy.H0, energy.work, energy.dissipated)
+    out = {}
+    for key, p, t in zip(PHYSICAL_ENERGY_KEYS, preds, targets):
+        t = t.double()
+        err = (c * p.double().cpu() - t).square().mean().sqrt()
+        out[key] = (err / t.std().clamp_min(1e-12)).item()
     return out
 
 
@@ -171,107 +230,3 @@ def _merge_energy(logs):
            ("H0", "H1", "work", "dissipated", "residual", "momentum_residual", "momentum", "converged")},
         iterations=[i for e in logs for i in e.iterations],
     )
-
-
-def evaluate_world_models(elwm: WorldModel, generic: WorldModel, splits: dict,
-                          random_init: WorldModel | None = None, seed: int = 0, batch_size: int = 256,
-                          device="cpu") -> dict:
-    """``{split: {"elwm" | "generic" | "random_init": metrics}}`` for every split in ``splits``."""
-    random_init = random_init if random_init is not None else random_init_like(elwm, seed)
-    models = {"elwm": elwm, "generic": generic, "random_init": random_init}
-    return {split: {name: evaluate_model(m, data, batch_size, seed, device) for name, m in models.items()}
-            for split, data in splits.items()}
-
-
-def evaluate_from_dirs(elwm_dir, generic_dir, root, loader=None, splits=SPLITS, device="cpu", seed: int = 0,
-                       batch_size: int = 256, labels: tuple[str, str] = ("ELWM", "generic")) -> dict:
-    """Load both checkpoints (files or training folders) and evaluate them on ``splits`` of the dataset at
-    ``root`` (``loader(root, split)`` returns a window dataset or a WMBatch; the default,
-    :func:`~.train.default_loader`, cuts the windows of ``load_windows`` on demand).
-
-    Raises :class:`~pcntf_warp._src.errors.CheckpointError` (naming the argument by ``labels``) when a checkpoint
-    is corrupted or of the wrong kind (the two swapped), when both name the same checkpoint, and when a model does
-    not fit the dataset's windows. Each model's metrics carry ``truncated_by_time_limit``
-    (from its checkpoint: ``--max-minutes`` ended its training early) and ``trained_steps``.
-    """
-    from .checkpoint import check_compatible, load_checkpoint, read_checkpoint, resolve_checkpoint
-    from .train import torch_device
-    from .windows import as_windows, first_windows
-
-    if loader is None:
-        from .train import default_loader as loader
-    dev = torch_device(device)
-    paths = (resolve_checkpoint(elwm_dir), resolve_checkpoint(generic_dir))
-    if paths[0].resolve() == paths[1].resolve():
-        raise CheckpointError(f"{labels[0]} and {labels[1]} name the same checkpoint {str(paths[0])!r}; give the "
-                              "two trained models")
-    elwm = load_checkpoint(paths[0], dev, expect="elwm", label=labels[0])
-    generic = load_checkpoint(paths[1], dev, expect="generic", label=labels[1])
-    raw = [read_checkpoint(p) for p in paths]
-    data = {s: as_windows(loader(root, s)) for s in splits}
-    for (label, path), model in zip(zip(labels, paths), (elwm, generic)):
-        for s, windows in data.items():
-            check_compatible(model, first_windows(windows, 1, frames=False), f"{label} checkpoint {str(path)!r}",
-                             f"split {s!r} of {str(root)!r}")
-    results = evaluate_world_models(elwm, generic, data, seed=seed, batch_size=batch_size, device=dev)
-    info = {name: {"truncated_by_time_limit": bool(r.get("truncated_by_time_limit", False)),
-                   "trained_steps": int(r.get("steps_run", r["step"]))} for name, r in zip(("elwm", "generic"), raw)}
-    info["random_init"] = {"truncated_by_time_limit": False, "trained_steps": 0}
-    for models in results.values():
-        for name, metrics in models.items():
-            metrics.update(info[name])
-    return results
-
-
-def _fmt(v, spec=".3f") -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float) and (abs(v) < 1e-3 and v != 0):
-        return f"{v:.2e}"
-    return format(v, spec) if isinstance(v, float) else str(v)
-
-
-def format_tables(results: dict) -> str:
-    """Plain-text mirror of the paper's Table 1 (per split) and Table 2, plus the structural metrics."""
-    lines = []
-    for split, models in results.items():
-        lines.append(f"Table 1 - world-model physical consistency ({split})")
-        lines.append(f"{'method':<12}{'NRMSE@0.8s':>12}{'pose':>9}{'twist':>9}{'action int.':>13}{'slow-M int.':>13}")
-        for name in ("generic", "elwm"):
-            m = models.get(name)
-            if m:
-                lines.append(f"{name:<12}{_fmt(m['nrmse_0p8s']):>12}{_fmt(m['pose_error']):>9}"
-                             f"{_fmt(m['twist_error']):>9}{_fmt(m['action_intervention']):>13}"
-                             f"{_fmt(m['slow_m_intervention']):>13}")
-        lines.append("")
-    splits = list(results)
-    lines.append("Table 2 - comparison with random initialisation")
-    lines.append(f"{'metric':<16}{'setting':<13}" + "".join(f"{s:>16}" for s in splits))
-    for metric, label in (("nrmse_0p8s", "motion NRMSE"), ("latent_mse", "latent MSE"), ("latent_nmse", "latent NMSE")):
-        for name in ("random_init", "elwm"):
-            vals = "".join(f"{_fmt(results[s].get(name, {}).get(metric), '.4f'):>16}" for s in splits)
-            lines.append(f"{label:<16}{name:<13}{vals}")
-    lines.append("")
-    lines.append("Energy structure (ELWM)")
-    for metric in ("energy_residual", "energy_residual_max", "dissipation_nonneg_fraction", "momentum_residual",
-                   "target_energy_residual", "params"):
-        vals = "".join(f"{_fmt(results[s].get('elwm', {}).get(metric), '.4f'):>16}" for s in splits)
-        lines.append(f"{metric:<29}{vals}")
-    lines.append(f"{'params (generic)':<29}" + "".join(
-        f"{_fmt(results[s].get('generic', {}).get('params')):>16}" for s in splits))
-    return "\n".join(lines)
-
-
-def check_targets(results: dict) -> dict:
-    """The issue's acceptance targets, per split: ``{split: {target: bool}}`` (paper: 0.29 vs 0.36, ~1e-7, 1.193)."""
-    out = {}
-    for split, m in results.items():
-        e, g = m.get("elwm", {}), m.get("generic", {})
-        out[split] = {
-            "nrmse_ratio_le_0p8": e.get("nrmse_0p8s", math.inf) <= 0.8 * g.get("nrmse_0p8s", math.nan),
-            "energy_residual_le_1e-6": (e.get("energy_residual_max") or math.inf) <= 1e-6,
-            "dissipation_nonneg_all_steps": e.get("dissipation_nonneg_fraction") == 1.0,
-            "action_intervention_ge_1p19": e.get("action_intervention", 0.0) >= 1.19,
-            "params_within_10pct": abs(e.get("params", 0) - g.get("params", 0)) <= 0.1 * max(1, e.get("params", 1)),
-        }
-    return out

@@ -1,12 +1,28 @@
 """Training objective of the world models (paper Eq. 7) plus the supervised decoder loss.
 
-    L = (1/K) sum_k (w_k / d_z) |Zhat_{t+k} - Z+_{t+k}|^2  +  lambda_sig * SIGReg  +  lambda_dec * L_dec
+    L = (1/K) sum_k w_k |Zhat_{t+k} - Z+_{t+k}|^2 / (d_z var)  +  lambda_sig * SIGReg  +  lambda_dec * L_dec
+        + lambda_slow * L_slow  +  lambda_phys * L_phys (ELWM)
         [+ lambda_energy * eps_energy + lambda_momentum * eps_momentum]   (ablation, 0 by default)
 
 - ``Z+_{t+k}`` are same-encoder encodings of the histories at ``t + k``; no stop-gradient by default
-  (LeWorldModel), SIGReg prevents the collapse.
-- SIGReg is applied to ``s = [M, Z]`` of the current latents, of the targets and of the rolled-out latents
-  (with the current ``M``), one statistic per time index (samples = the windows of the batch), averaged.
+  (LeWorldModel), SIGReg prevents the collapse. ``TrainConfig.normalized_prediction`` (off by default) divides
+  the error of each latent dimension by that dimension's variance over the batch's targets (detached), an NMSE;
+  measured, it dwarfed the decoder loss early in training and, through gradient clipping, stalled it (motion
+  NRMSE 0.96 after 400 steps against 0.22), so the prediction term is rebalanced by SIGReg's placement instead.
+- SIGReg is applied to ``s = [M, Z]``, one statistic per time index (samples = the windows of the batch),
+  averaged: by default (``sig_on="current"``) on the current latents only, which is where the isotropy the planner
+  relies on is needed; ``sig_on="all"`` adds the targets and the rolled-out latents (with the current ``M``), the
+  earlier placement under which SIGReg was about 85% of the validation loss.
+- ``L_slow`` (beyond the paper's text, which calls ``M`` the slow physical regularities): the drift of ``M`` over
+  the ``K + 1`` histories of a window, ``mean_k |M_{t+k} - M_t|^2`` (SIGReg keeps ``M`` near unit variance;
+  dividing by the batch variance of ``M`` instead made the encoder shrink that variance and stalled training),
+  so that ``M`` is trained to be an episode constant: a regime, not a state.
+- ``L_phys`` (ELWM; beyond the paper): the energy structure tied to the simulator's recorded energy flows. With
+  a learned scale ``c`` [J per unit of H] (:attr:`~.models.ELWM.energy_scale`), over the rollout steps:
+  ``c (H_{k+1} - H_k)`` against the body's kinetic-energy change, ``c h y^T u`` against the actuator work and
+  ``c h gbar^T R gbar`` against the slip + rolling + contact losses, each a mean square error over the flow's
+  standard deviation on the training split (:func:`energy_targets`). The discrete balance makes the three
+  consistent (``dH = work - dissipated`` exactly), so the port is the actuator and ``R`` the physical losses.
 - ``L_dec``, the decoder loss, is not in the paper (which is silent on how its decoders are fitted). It is the
   mean of four standardised mean-square errors: twist at ``t .. t+K``, relative pose at ``t+1 .. t+K``
   (per-horizon standard deviations), body-frame step increments and step progress. With
@@ -34,10 +50,44 @@ def horizon_weights(horizon: int, gamma: float, device="cpu") -> torch.Tensor:
     return w / w.mean()
 
 
-def prediction_loss(z_hat: torch.Tensor, z_target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """``(1/K) sum_k w_k / d_z |z_hat_k - z_target_k|^2`` averaged over windows; ``z [N, K, d_z]``."""
-    per_step = (z_hat - z_target).square().mean(-1).mean(0)  # [K]
+def prediction_loss(z_hat: torch.Tensor, z_target: torch.Tensor, weights: torch.Tensor,
+                    normalized: bool = False) -> torch.Tensor:
+    """``(1/K) sum_k w_k / d_z |z_hat_k - z_target_k|^2`` averaged over windows; ``z [N, K, d_z]``. With
+    ``normalized`` each dimension's error is divided by its variance over the targets (detached)."""
+    err = (z_hat - z_target).square()
+    if normalized:
+        err = err / z_target.detach().flatten(0, 1).var(0).clamp_min(1e-8)
+    per_step = err.mean(-1).mean(0)  # [K]
     return (weights * per_step).mean()
+
+
+def slow_drift(M: torch.Tensor, M_targets: torch.Tensor, relative: bool = True) -> torch.Tensor:
+    """``mean_k |M_{t+k} - M_t|^2 / m``: the slow latent's drift within windows (``M [N, m]``,
+    ``M_targets [N, K, m]``); ``relative`` divides each dimension by its variance across windows (detached)."""
+    err = (M_targets - M.unsqueeze(1)).square()
+    if relative:
+        err = err / M.detach().var(0).clamp_min(1e-8)
+    return err.mean()
+
+
+def energy_targets(batch, horizon: int | None = None):
+    """The simulated energy flows of the ``K`` steps after the history: ``(dKE, work, losses)``, each ``[N, K]``
+    [J]: the body's kinetic-energy change, the actuator work and slip + rolling + contact dissipation."""
+    L = batch.history
+    K = batch.horizon if horizon is None else horizon
+    ke = batch.kinetic[:, L - 1 : L + K]
+    flows = batch.energy[:, L - 1 : L - 1 + K]
+    return ke[:, 1:] - ke[:, :-1], flows[..., 0], flows[..., 1:].sum(-1)
+
+
+def physical_energy_terms(scale: torch.Tensor, energy, batch, norm) -> dict:
+    """Standardised squared errors of ``c dH``, ``c work`` and ``c dissipated`` of an ELWM rollout's
+    :class:`~.models.EnergyLog` against :func:`energy_targets` (tensors; see the module docstring)."""
+    K = energy.H0.shape[1]
+    d_ke, work, losses = energy_targets(batch, K)
+    pred = (scale * (energy.H1 - energy.H0), scale * energy.work, scale * energy.dissipated)
+    return {name: ((p - t) / s).square().mean()
+            for name, p, t, s in zip(("kinetic", "work", "losses"), pred, (d_ke, work, losses), norm.flow_std)}
 
 
 def latent_mse(z_hat: torch.Tensor, z_target: torch.Tensor) -> torch.Tensor:
@@ -145,13 +195,14 @@ def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,
     roll = model.rollout(enc.current, model.future_actions(batch))
     target_z = enc.target_z.detach() if tcfg.stop_grad_targets else enc.target_z
     w = horizon_weights(K, tcfg.horizon_gamma, batch.actions.device)
-    pred = prediction_loss(roll.z, target_z, w)
+    pred = prediction_loss(roll.z, target_z, w, normalized=tcfg.normalized_prediction)
 
     cur = enc.current
-    s_cur = torch.cat([cur.M, cur.z], -1).unsqueeze(0)  # [1, N, D]
-    s_tgt = torch.cat([enc.target_M, enc.target_z], -1).transpose(0, 1)  # [K, N, D]
-    s_roll = torch.cat([cur.M.unsqueeze(1).expand(-1, K, -1), roll.z], -1).transpose(0, 1)
-    emb = torch.cat([s_cur, s_tgt, s_roll], 0)  # [K', N, D]
+    emb = torch.cat([cur.M, cur.z], -1).unsqueeze(0)  # [1, N, D]
+    if tcfg.sig_on == "all":
+        s_tgt = torch.cat([enc.target_M, enc.target_z], -1).transpose(0, 1)  # [K, N, D]
+        s_roll = torch.cat([cur.M.unsqueeze(1).expand(-1, K, -1), roll.z], -1).transpose(0, 1)
+        emb = torch.cat([emb, s_tgt, s_roll], 0)  # [2K + 1, N, D]
     if gather:
         emb = gather_windows(emb, 1)
     sig = sigreg(emb, slices=tcfg.sig_slices, generator=generator)
@@ -159,9 +210,16 @@ def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,
     motion = model.decode(cur, roll, detach=not tcfg.decoder_to_encoder)
     dec, dec_parts = decoder_loss(motion, motion_targets(batch, K), model.norm)
 
-    loss = pred + tcfg.lambda_sig * sig + tcfg.lambda_dec * dec
-    logs = {"pred": pred.item(), "sigreg": sig.item(), "decoder": dec.item()}
+    slow = slow_drift(cur.M, enc.target_M, relative=False)  # SIGReg holds M near unit variance
+    loss = pred + tcfg.lambda_sig * sig + tcfg.lambda_dec * dec + tcfg.lambda_slow * slow
+    logs = {"pred": pred.item(), "sigreg": sig.item(), "decoder": dec.item(), "slow_drift": slow.item()}
     logs.update({f"dec_{k}": v.item() for k, v in dec_parts.items()})
+    if roll.energy is not None:
+        phys = physical_energy_terms(model.energy_scale, roll.energy, batch, model.norm)
+        phys_loss = sum(phys.values()) / len(phys)
+        loss = loss + tcfg.lambda_phys * phys_loss
+        logs["phys"] = phys_loss.item()
+        logs.update({f"phys_{k}": v.item() for k, v in phys.items()})
 
     wants_res = tcfg.lambda_energy > 0 or tcfg.lambda_momentum > 0
     if model.kind == "elwm" and (with_residuals or wants_res):

@@ -34,14 +34,20 @@ from .structure import ControlEncoder, PortHamiltonian, translation_momentum
 @dataclass
 class LatentState:
     """The encoded state at ``t``: ``M [N, m]``, ``z [N, d_z]``, normalised ``meta_n [N, 8]``, the normalised
-    latest proprio vector ``obs_n [N, 7]`` (the ``o_t`` of the control encoder) and the command executed over
-    the step before ``t``, ``prev_action [N, 2]`` (physical units; the first "previous command" of a rollout)."""
+    latest proprio vector ``obs_n [N, 7]`` (the ``o_t`` of the control encoder) and the commands executed over
+    the ``D`` steps before ``t``, ``past_actions [N, D, 2]`` (physical units, oldest first; the last is the
+    command of the step just before ``t``), which the control port sees at the start of a rollout."""
 
     M: torch.Tensor
     z: torch.Tensor
     meta_n: torch.Tensor
     obs_n: torch.Tensor
-    prev_action: torch.Tensor
+    past_actions: torch.Tensor
+
+    @property
+    def prev_action(self) -> torch.Tensor:
+        """The command executed over the step before ``t``, ``[N, 2]``."""
+        return self.past_actions[:, -1]
 
     @property
     def ctx(self) -> torch.Tensor:
@@ -146,10 +152,6 @@ class WorldModel(nn.Module):
         M, Q, V = self.encoder.aggregate(feats, meta_n)
         return M, Q, V, meta_n
 
-    def _state(self, M, Q, V, meta_n, proprio_t) -> LatentState:
-        return LatentState(M=M, z=self.to_latent(M, Q, V, meta_n), meta_n=meta_n,
-                           obs_n=self.norm.normalize("proprio", proprio_t), prev_action=_prev_command(proprio_t))
-
     def encode(self, rgbd: torch.Tensor, proprio: torch.Tensor, meta: torch.Tensor) -> LatentState:
         """History ``rgbd [N, T, 4, H, W]``, ``proprio [N, T, 7]`` (the last ``L`` steps are used), ``meta [N, 8]``
         -> the :class:`LatentState` at the last step."""
@@ -157,7 +159,10 @@ class WorldModel(nn.Module):
         if rgbd.shape[1] < L or proprio.shape[1] < L:
             raise ArgumentError(f"a history of at least L={L} steps is needed, got {rgbd.shape[1]}")
         M, Q, V, meta_n = self._encode_steps(rgbd[:, -L:], proprio[:, -L:], meta)
-        return self._state(M[:, 0], Q[:, 0], V[:, 0], meta_n, proprio[:, -1])
+        M, Q, V = M[:, 0], Q[:, 0], V[:, 0]
+        return LatentState(M=M, z=self.to_latent(M, Q, V, meta_n), meta_n=meta_n,
+                           obs_n=self.norm.normalize("proprio", proprio[:, -1]),
+                           past_actions=_past_commands(proprio[:, -L:], self.cfg.command_history))
 
     def encode_windows(self, batch: WMBatch) -> WindowEncoding:
         """Current state and same-encoder targets of each window (per-step features computed once)."""
@@ -167,7 +172,7 @@ class WorldModel(nn.Module):
         z = self.to_latent(M, Q, V, meta_n.unsqueeze(1).expand(-1, K + 1, -1))  # [N, K+1, d_z]
         proprio_t = batch.proprio[:, L - 1]
         current = LatentState(M=M[:, 0], z=z[:, 0], meta_n=meta_n, obs_n=self.norm.normalize("proprio", proprio_t),
-                              prev_action=_prev_command(proprio_t))
+                              past_actions=_past_commands(batch.proprio[:, :L], self.cfg.command_history))
         return WindowEncoding(current=current, target_z=z[:, 1:], target_M=M[:, 1:])
 
     def _check_batch(self, batch: WMBatch) -> None:
@@ -186,15 +191,14 @@ class WorldModel(nn.Module):
         return batch.actions[:, L - 1 : L - 1 + K]
 
     def control_input(self, state: LatentState, actions: torch.Tensor) -> torch.Tensor:
-        """``u_k = E_u(a_k, o_k, mu_r)`` for commands ``actions [N, K', 2]`` (physical units).
+        """``u_k = E_u(a_k, a_{k-1} .. a_{k-D}, o_t, mu_r)`` for commands ``actions [N, K', 2]`` (physical units).
 
-        ``o_k`` is the observation at ``t`` with its previous-command part advanced along the rollout: the
-        command before ``a_k`` is known when planning (``a_{k-1}``, or the executed one for ``k = 0``), the
-        sensor readings after ``t`` are not. This lets the port represent an actuation delay of a step.
+        The commands before ``a_k`` are known when planning (planned ones, or the executed ones of
+        ``state.past_actions`` before ``t``); the sensor readings after ``t`` are not, so ``o_t`` is held. This
+        lets the port represent an actuation delay of up to ``D = command_history`` steps.
         """
-        prev = torch.cat([state.prev_action.unsqueeze(1), actions[:, :-1]], 1)
         norm = lambda a: self.norm.normalize("action", a)  # noqa: E731
-        return self.control(norm(actions), norm(prev), state.obs_n, state.meta_n)
+        return self.control(norm(actions), norm(state.past_actions), state.obs_n, state.meta_n)
 
     def rollout(self, state_or_batch, actions: torch.Tensor | None = None) -> LatentRollout:
         """Roll the latent forward under ``actions [N, K', 2]`` (``K'`` any length; default: a batch's own
@@ -238,9 +242,10 @@ class WorldModel(nn.Module):
 _PREV_CMD = PROPRIO_FIELDS.index("prev_cmd_v")
 
 
-def _prev_command(proprio_t: torch.Tensor) -> torch.Tensor:
-    """The command executed over the step before ``t`` from the proprio vector at ``t``: ``[N, 2]``."""
-    return proprio_t[..., _PREV_CMD : _PREV_CMD + 2]
+def _past_commands(proprio: torch.Tensor, count: int) -> torch.Tensor:
+    """The ``count`` commands executed before ``t`` from the history's proprio vectors ``[N, T, 7]`` (``t`` the
+    last step; the vector at step ``j`` holds the command of step ``j - 1``): ``[N, count, 2]``, oldest first."""
+    return proprio[:, -count:, _PREV_CMD : _PREV_CMD + 2]
 
 
 class ELWM(WorldModel):
@@ -251,6 +256,14 @@ class ELWM(WorldModel):
     def __init__(self, cfg: ELWMConfig):
         super().__init__(cfg)
         self.ph = PortHamiltonian(cfg)
+        # log of c [J per unit of H]: c H is read as the body's mechanical energy, c y^T u h as actuator work and
+        # c gbar^T R gbar h as the slip + rolling + contact losses (the physical energy loss ties them, see .losses)
+        self.energy_log_scale = nn.Parameter(torch.zeros(()))
+
+    @property
+    def energy_scale(self) -> torch.Tensor:
+        """``c`` [J per unit of H] (positive)."""
+        return self.energy_log_scale.exp()
 
     def to_latent(self, M, Q, V, meta_n):
         ctx = torch.cat([M, meta_n], -1)

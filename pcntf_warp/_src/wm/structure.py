@@ -183,20 +183,27 @@ class PortHamiltonian(nn.Module):
 
 
 class ControlEncoder(nn.Module):
-    """``u = E_u(a, o, mu_r)``: latent control input from the command, the observation and the meta-information.
+    """``u_k = E_u(a_k, a_{k-1} .. a_{k-D}, o, mu_r)``: latent control input from the command, the ``D``
+    commands before it (``ELWMConfig.command_history``), the observation and the meta-information.
 
     The observation is the proprioceptive vector at the current time ``t`` (sensor readings after ``t`` are not
-    available when planning), held over the rollout, plus the previous command, which *is* known at every step
-    of a rollout. All inputs are normalised by the caller.
+    available when planning), held over the rollout; the earlier commands *are* known at every step of a rollout
+    (executed ones before ``t``, planned ones after), so the port can represent an actuation delay of up to
+    ``D`` steps. All inputs are normalised by the caller.
     """
 
     def __init__(self, cfg):
         super().__init__()
-        d_in = 2 * cfg.action_dim + cfg.proprio_dim + cfg.meta_dim
+        self.command_history = cfg.command_history
+        d_in = (1 + cfg.command_history) * cfg.action_dim + cfg.proprio_dim + cfg.meta_dim
         self.net = TanhMLP([d_in, cfg.control_hidden, cfg.control_dim])
 
-    def forward(self, actions, prev_actions, obs, meta) -> torch.Tensor:
-        """actions and prev_actions ``[N, K, a]``, obs ``[N, o]``, meta ``[N, mu]`` -> ``u [N, K, m]``."""
-        k = actions.shape[1]
+    def forward(self, actions, past_actions, obs, meta) -> torch.Tensor:
+        """actions ``[N, K, a]``, the ``D`` commands before the first one ``past_actions [N, D, a]`` (oldest
+        first), obs ``[N, o]``, meta ``[N, mu]`` -> ``u [N, K, m]``."""
+        k, d = actions.shape[1], self.command_history
+        seq = torch.cat([past_actions[:, -d:], actions], 1)  # [N, D + K, a]
+        window = seq.unfold(1, d + 1, 1)[:, :k]  # [N, K, a, D + 1]: a_{k-D} .. a_k
+        cmds = window.flip(-1).transpose(-1, -2).flatten(-2)  # a_k, a_{k-1}, .., a_{k-D}
         ctx = torch.cat([obs, meta], -1).unsqueeze(1).expand(-1, k, -1)
-        return self.net(torch.cat([actions, prev_actions, ctx], -1))
+        return self.net(torch.cat([cmds, ctx], -1))

@@ -10,8 +10,11 @@ the simulator through ``pcntf_warp._src.data.load_split``). Each window draws it
 - the camera looks into an axis-aligned box room: depth of each image column is the ray distance to the wall
   (planar depth), rows below the horizon see the floor; RGB is the wall colour shaded by distance.
 
-Splits: ``train`` / ``val`` share a distribution (different seeds), ``heldout_regime`` uses heavier payloads,
-lower traction and slower actuators, ``heldout_scene`` larger rooms with other wall colours.
+Splits: ``train`` / ``val`` share a distribution (different seeds); ``extrap_actuation`` has slower actuators,
+``extrap_payload`` heavier payloads, ``extrap_ground`` lower traction (the dataset's extrapolation splits, one factor
+each), ``heldout_scene`` larger rooms with other wall colours. The kinetic energy is the body's ``1/2 m v^2`` plus
+a rotational term; the losses are a slip term growing with ``1 - traction`` and a rolling term, both proportional
+to speed, and the actuator work closes the balance.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ import torch
 from ..errors import ArgumentError
 from .batch import WMBatch
 
-SPLITS = ("train", "val", "heldout_regime", "heldout_scene")
-_SPLIT_SEED = {"train": 0, "val": 1, "heldout_regime": 2, "heldout_scene": 3}
+SPLITS = ("train", "val", "extrap_actuation", "extrap_payload", "extrap_ground", "heldout_scene")
+_SPLIT_SEED = {split: i for i, split in enumerate(SPLITS)}
 _WALL_RGB = np.array([[0.8, 0.3, 0.3], [0.3, 0.7, 0.3], [0.3, 0.3, 0.8], [0.8, 0.8, 0.3]])
 _WALL_RGB_HELDOUT = np.array([[0.6, 0.2, 0.7], [0.2, 0.7, 0.7], [0.9, 0.5, 0.1], [0.5, 0.5, 0.5]])
 
@@ -66,13 +69,12 @@ def synthetic_windows(n: int, history: int = 8, horizon: int = 8, dt: float = 0.
     rng = np.random.default_rng([seed, _SPLIT_SEED[split]])
     S, pre = history + horizon, 4
     T = pre + S
-    regime = split == "heldout_regime"
     scene = split == "heldout_scene"
 
-    payload = rng.uniform(15.0, 25.0, n) if regime else rng.uniform(0.0, 15.0, n)
+    payload = rng.uniform(15.0, 25.0, n) if split == "extrap_payload" else rng.uniform(0.0, 15.0, n)
     mass = 20.0 + payload
-    traction = rng.uniform(0.55, 0.75, n) if regime else rng.uniform(0.75, 1.0, n)
-    tau_base = rng.uniform(0.3, 0.45, n) if regime else rng.uniform(0.1, 0.3, n)
+    traction = rng.uniform(0.55, 0.75, n) if split == "extrap_ground" else rng.uniform(0.75, 1.0, n)
+    tau_base = rng.uniform(0.3, 0.45, n) if split == "extrap_actuation" else rng.uniform(0.1, 0.3, n)
     tau_v, tau_w = tau_base * mass / 25.0, 0.7 * tau_base * mass / 25.0
     delay = rng.integers(0, 2, n)
     max_speed, max_yaw, max_acc = rng.uniform(0.8, 1.2, n), rng.uniform(1.0, 2.0, n), rng.uniform(1.0, 2.5, n)
@@ -124,6 +126,15 @@ def synthetic_windows(n: int, history: int = 8, horizon: int = 8, dt: float = 0.
     ], -1)
     sl = slice(pre, pre + S)
     rgbd = _render(pose[:, sl], half, palette, image_hw)
+    inertia = 0.5 * mass * 0.2**2
+    kinetic = 0.5 * mass[:, None] * twist[:, :, 0] ** 2 + 0.5 * inertia[:, None] * twist[:, :, 1] ** 2
+    energy = np.zeros((n, T, 4))
+    # slip and rolling losses grow with speed and with the slip (1 - traction); the actuator supplies the rest
+    speed = np.abs(twist[:, :, 0])
+    energy[:, :-1, 1] = (1.0 - traction[:, None]) * mass[:, None] * 9.81 * 0.05 * speed[:, :-1] * dt
+    energy[:, :-1, 2] = 0.02 * mass[:, None] * 9.81 * speed[:, :-1] * dt
+    energy[:, :-1, 0] = np.diff(kinetic, axis=1) + energy[:, :-1, 1] + energy[:, :-1, 2]
+    regime = np.stack([payload, delay * dt, tau_base, traction, np.ones(n)], 1)
     f32 = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
     i64 = lambda a: torch.as_tensor(a, dtype=torch.int64)  # noqa: E731
     return WMBatch(
@@ -131,7 +142,9 @@ def synthetic_windows(n: int, history: int = 8, horizon: int = 8, dt: float = 0.
         pose=f32(pose[:, sl]), twist=f32(twist[:, sl]), progress=f32(progress[:, sl]),
         scene_id=i64(np.floor(half[:, 0]).astype(np.int64) + 100 * scene),
         surface_id=i64(np.floor(traction * 10).astype(np.int64)),
-        config_id=i64(np.floor(payload / 5).astype(np.int64)),
+        config_id=i64(np.floor(payload / 5).astype(np.int64)), episode_id=i64(np.arange(n)),
+        kinetic=f32(kinetic[:, sl]), energy=f32(energy[:, sl]),
+        contact=f32(np.zeros((n, S))), regime=f32(regime),
         history=history, dt=dt,
     )
 

@@ -2,11 +2,12 @@
 
 Outputs in ``out_dir``:
 
-- ``checkpoint.pt``: the selected checkpoint (lowest validation loss among evaluations whose ELWM rollout
-  energy residual is at most ``TrainConfig.select_max_energy_residual``; the paper selects with the logged
-  energy and momentum residuals); ``last.pt``: the final weights with the training state a resumed run
-  continues from (optimizer, step, RNG states of torch / numpy / python / the SIGReg and DataLoader generators,
-  the sampler position, history, best weights so far; :func:`resume_training`, ``--resume``);
+- ``checkpoint.pt``: the selected checkpoint (lowest validation motion NRMSE, ``TrainConfig.select_on``, among
+  evaluations whose ELWM rollout energy residual (mean over windows) is at most
+  ``TrainConfig.select_max_energy_residual``; the paper
+  selects with the logged energy and momentum residuals); ``last.pt``: the final weights with the training state a
+  resumed run continues from (optimizer, step, RNG states of torch / numpy / python / the SIGReg and DataLoader
+  generators, the sampler position, history, best weights so far; :func:`resume_training`, ``--resume``);
 - ``history.json``: per evaluation, the mean training terms since the previous one and the validation terms
   (prediction, SIGReg, decoder, rollout energy residual, dissipation sign, target energy / momentum residuals);
 - ``loss_curves.png``; ``config.json``: model kind, both configurations and the selection.
@@ -98,24 +99,31 @@ def validate(model: WorldModel, val, tcfg: TrainConfig, device, seed: int = 1234
     all) in chunks of the training batch size (SIGReg scales with the batch)."""
     import numpy as np
 
+    from .decoders import motion_targets
+    from .evaluate import nrmse, observable
     from .windows import as_windows
 
     val = as_windows(val)
     model.eval()
     gen = torch.Generator().manual_seed(seed)
-    logs = []
+    logs, pred, truth = [], [], []
     n = len(val) if n is None else min(n, len(val))
     for start in range(0, n - tcfg.batch_size + 1 if n >= tcfg.batch_size else 1, tcfg.batch_size):
         chunk = val.batch(np.arange(start, min(n, start + tcfg.batch_size))).to(device)
-        logs.append(wm_objective(model, chunk, tcfg, gen, with_residuals=True).logs)
+        out = wm_objective(model, chunk, tcfg, gen, with_residuals=True)
+        logs.append(out.logs)
+        pred.append(observable(out.motion))
+        truth.append(observable(motion_targets(chunk, model.cfg.horizon)))
     model.train()
-    return _mean_logs(logs)
+    result = _mean_logs(logs)
+    result["motion_nrmse"] = nrmse(torch.cat(pred), torch.cat(truth)).mean().item()
+    return result
 
 
 def _selectable(kind: str, val_logs: dict, tcfg: TrainConfig) -> bool:
     if kind != "elwm":
         return True
-    return val_logs.get("energy_residual_max", math.inf) <= tcfg.select_max_energy_residual
+    return val_logs.get("energy_residual", math.inf) <= tcfg.select_max_energy_residual
 
 
 def plot_loss_curves(history: list[dict], dest, title: str = "") -> None:
@@ -354,10 +362,11 @@ def _train_inner(kind, train, val, out, model_cfg, train_cfg, stop_after, resume
         history.append(rec)
         window_logs.clear()
         snap = lambda: {k: t.detach().cpu().clone() for k, t in model.state_dict().items()}  # noqa: E731
-        if v["loss"] < best_any[0]:
-            best_any = (v["loss"], step, snap())
-        if _selectable(kind, v, tcfg) and v["loss"] < best[0]:
-            best = (v["loss"], step, snap())
+        score = v[tcfg.select_on]
+        if score < best_any[0]:
+            best_any = (score, step, snap())
+        if _selectable(kind, v, tcfg) and score < best[0]:
+            best = (score, step, snap())
         if out is not None:
             write_json(out / "history.json", history)
             if len(history) >= 2:
@@ -424,7 +433,8 @@ def _train_inner(kind, train, val, out, model_cfg, train_cfg, stop_after, resume
         }
         save_checkpoint(out / LAST_NAME, model, tcfg, step, history[-1]["val"], resume=state, **run_info)
     chosen = best if best[2] is not None else best_any
-    note = "selected" if best[2] is not None else "no evaluation met the energy-residual bound; lowest val loss"
+    note = (f"lowest validation {tcfg.select_on} under the energy-residual bound" if best[2] is not None else
+            f"no evaluation met the energy-residual bound; lowest validation {tcfg.select_on}")
     model.load_state_dict(chosen[2])
     model.eval()
     best_val = next(h["val"] for h in history if h["step"] == chosen[1])
@@ -441,25 +451,28 @@ def _train_inner(kind, train, val, out, model_cfg, train_cfg, stop_after, resume
 
 
 def default_loader(root, split: str):
-    """The windows of ``split`` at ``root`` that training and evaluation read: cut on demand (``load_split``,
-    history 8, horizon 8, stride 8 -- the windows ``load_windows`` would materialise)."""
+    """The windows of ``split`` at ``root`` that training reads: cut on demand (``load_split``, history 8,
+    horizon 8, stride 4)."""
     from ..data import load_split
 
-    return load_split(root, split, history=8, horizon=8, stride=8)
+    return load_split(root, split, history=8, horizon=8, stride=4)
 
 
 def train_from_root(kind: str, root, out_dir, quick: bool = False, loader=None, device: str | None = None,
-                    force: bool = False, stop_after: int | None = None, **overrides) -> TrainResult:
+                    force: bool = False, stop_after: int | None = None, model_overrides: dict | None = None,
+                    **overrides) -> TrainResult:
     """Train on the ``train`` / ``val`` splits of the dataset at ``root`` with the quick or default preset.
 
     ``loader(root, split)`` returns a window dataset or a ``WMBatch`` and defaults to :func:`default_loader`
     (windows cut on demand); ``overrides`` replace fields of the :class:`TrainConfig` preset (e.g.
-    ``steps=100``). ``force`` lets an existing ``out_dir`` be replaced; it is checked before the data are loaded.
-    ``stop_after``: see :func:`train_world_model`.
+    ``steps=100``), ``model_overrides`` fields of the :class:`ELWMConfig` preset. ``force`` lets an existing
+    ``out_dir`` be replaced; it is checked before the data are loaded. ``stop_after``: see
+    :func:`train_world_model`.
     """
     if loader is None:
         loader = default_loader
     mcfg, tcfg = preset(quick)
+    mcfg = replace(mcfg, **(model_overrides or {})).validate()
     if device is not None:
         overrides["device"] = device
     tcfg = replace(tcfg, **overrides).validate()

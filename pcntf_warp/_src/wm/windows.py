@@ -33,7 +33,7 @@ from .batch import WMBatch
 
 #: Tensor fields of a window, in WMBatch order.
 WINDOW_FIELDS = ("rgbd", "proprio", "actions", "meta", "pose", "twist", "progress", "scene_id", "surface_id",
-                 "config_id")
+                 "config_id", "episode_id", "kinetic", "energy", "contact", "regime")
 
 
 def collate_windows(items: list[dict]) -> WMBatch:

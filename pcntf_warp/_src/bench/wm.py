@@ -1,0 +1,110 @@
+"""``pcntf bench wm``: the whole world-model protocol in one command, printing one JSON report.
+
+1. the dataset (``--data``, default ``data/wm``; simulated when absent) with its extrapolation splits;
+2. for each of ``--seeds`` seeds: ELWM and the generic world model (``pcntf train wm``'s default preset, bounded by
+   steps), the proprioception-only MLP (floor) and the oracle MLP given the true regime (ceiling);
+3. :func:`~pcntf_warp._src.wm.benchmark.evaluate_benchmark` on every split, with a randomly initialised ELWM;
+4. the report: ``results`` (``{split: {model: {metric, metric_sd}}}``, the shape of ``pcntf eval wm --json``),
+   ``discrimination`` (can the splits tell models apart), ``targets``, per-stage times and the folders.
+
+Training folders live in ``--out`` (``elwm_seed0``, ``generic_seed0``, ``mlp_seed0``, ...); a folder that already
+holds a finished model is reused (so an interrupted benchmark continues where it stopped), ``--force`` retrains
+everything. ``--quick`` uses the quick dataset and presets (a smoke test in about a minute).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+#: ``--out`` names the benchmark's folder (training folders and ``bench.json``), not a report file.
+OUT_FOLDER = "bench.json"
+
+
+def add_arguments(b) -> None:
+    from ..cli.args import add_force, positive_int
+
+    b.add_argument("--seeds", type=positive_int, default=3, help="trained instances per model (default 3)")
+    b.add_argument("--data", default=None, help="dataset folder (default data/wm, or data/wm_quick with --quick); "
+                   "simulated if absent")
+    b.add_argument("--quick", action="store_true", help="quick dataset and presets (smoke test)")
+    b.add_argument("--steps", type=positive_int, default=None, help="override the world models' training steps")
+    b.add_argument("--reference-steps", type=positive_int, default=None,
+                   help="override the reference MLPs' training steps (default 3000; quick 300)")
+    b.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
+    b.add_argument("--ablations", default="", help="comma-separated ELWM ablations to train and evaluate as rows "
+                   "elwm:<name> (from: paper_objective, no_command_history, sig_all, no_slow, no_phys; 'all' for "
+                   "every one); default none")
+    b.add_argument("--ablation-seeds", type=positive_int, default=1,
+                   help="seeds per ablation (the first N of --seeds; default 1)")
+    add_force(b)
+
+
+def run_benchmark(args) -> dict:
+    import torch
+
+    from ..data.paths import DEFAULT_DATA, QUICK_DATA
+    from ..data.store import ensure_dataset, load_split
+    from ..errors import ArgumentError
+    from ..wm.benchmark import ABLATIONS, benchmark_targets, discrimination, evaluate_from_dirs
+    from ..wm.checkpoint import CHECKPOINT_NAME
+    from ..wm.reference import REFERENCE_NAME, ReferenceConfig, save_reference, train_reference
+    from ..wm.train import train_from_root
+
+    if not args.out:
+        raise ArgumentError("pcntf bench wm needs --out DIR (its training folders and report go there)")
+    ablations = [a.strip() for a in args.ablations.split(",") if a.strip()]
+    if ablations == ["all"]:
+        ablations = list(ABLATIONS)
+    bad = [a for a in ablations if a not in ABLATIONS]
+    if bad:
+        raise ArgumentError(f"--ablations: unknown {bad}; choose from {', '.join(ABLATIONS)} or all")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    root = args.data or (QUICK_DATA if args.quick else DEFAULT_DATA)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    times, folders = {}, {k: [] for k in ("elwm", "generic", "mlp", "oracle", *(f"elwm:{a}" for a in ablations))}
+    start = time.monotonic()
+    try:
+        t0 = time.monotonic()
+        ensure_dataset(root, args.quick)
+        times["data_s"] = time.monotonic() - t0
+        ref_train = None
+        for seed in range(args.seeds):
+            runs = [("elwm", "elwm", {}, {}), ("generic", "generic", {}, {})]
+            if seed < args.ablation_seeds:
+                runs += [(f"elwm:{a}", "elwm", *ABLATIONS[a]) for a in ablations]
+            for row, kind, model_overrides, train_overrides in runs:
+                folder = out / f"{row.replace(':', '_')}_seed{seed}"
+                folders[row].append(str(folder))
+                if (folder / CHECKPOINT_NAME).is_file() and not args.force:
+                    continue
+                t0 = time.monotonic()
+                overrides = {"seed": seed, "threads": args.threads, **train_overrides}
+                if args.steps:
+                    overrides["steps"] = args.steps
+                train_from_root(kind, root, folder, quick=args.quick, force=True, model_overrides=model_overrides,
+                                **overrides)
+                times[f"train_{folder.name}_s"] = time.monotonic() - t0
+            for kind in ("mlp", "oracle"):
+                folder = out / f"{kind}_seed{seed}"
+                folders[kind].append(str(folder))
+                if (folder / REFERENCE_NAME).is_file() and not args.force:
+                    continue
+                if ref_train is None:
+                    ref_train = load_split(root, "train", history=8, horizon=32, stride=2)
+                steps = args.reference_steps or (300 if args.quick else 3000)
+                t0 = time.monotonic()
+                model, record = train_reference(ref_train, ReferenceConfig(kind=kind, seed=seed, steps=steps))
+                save_reference(folder, model, record)
+                times[f"train_{folder.name}_s"] = time.monotonic() - t0
+        t0 = time.monotonic()
+        results = evaluate_from_dirs(folders, root)
+        times["eval_s"] = time.monotonic() - t0
+    finally:
+        torch.set_num_threads(previous)
+    times["total_s"] = time.monotonic() - start
+    return {"benchmark": "wm", "data": str(root), "seeds": args.seeds, "quick": bool(args.quick),
+            "results": results, "discrimination": discrimination(results), "targets": benchmark_targets(results),
+            "times": times, "folders": folders}

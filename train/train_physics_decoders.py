@@ -1,0 +1,75 @@
+"""Fit the physics decoders (``s_eff``, ``dT_WM``, ``rho``) on frozen ELWM and generic latents and compare them.
+
+Run: ``.venv/bin/python train/train_physics_decoders.py --elwm runs/bench_wm/elwm_seed0
+--generic runs/bench_wm/generic_seed0 [--data data/wm] [--out runs/physics] [--steps N] [--force]``
+
+Success looks like: ``OUT/physics.json`` holds, for each world model and each evaluated split (``val``, the three
+extrapolation splits, ``heldout_scene``), the ``s_eff`` error against the simulator's envelope ``s*`` (MAE,
+median relative error), the consequence heads' errors, and the decoded against the true mean speed per payload
+and per friction scale; ``OUT/<model>_physics.pt`` the decoders (state_dict + configuration).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from pcntf_warp.data import DEFAULT_DATA, load_manifest, load_split
+from pcntf_warp.errors import PcntfError
+from pcntf_warp.wm import (
+    PhysicsDecoderConfig,
+    SceneSpeeds,
+    claim_output,
+    evaluate_physics_decoders,
+    load_checkpoint,
+    train_physics_decoders,
+    window_latents,
+    write_json,
+)
+
+SPLITS = ("val", "extrap_actuation", "extrap_payload", "extrap_ground", "heldout_scene")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--elwm", required=True, help="ELWM training folder or checkpoint")
+    parser.add_argument("--generic", required=True, help="generic-WM training folder or checkpoint")
+    parser.add_argument("--data", default=DEFAULT_DATA, help="dataset folder (default data/wm)")
+    parser.add_argument("--out", default="runs/physics", help="output folder (default runs/physics)")
+    parser.add_argument("--steps", type=int, default=2000, help="decoder training steps (default 2000)")
+    parser.add_argument("--force", action="store_true", help="replace existing outputs")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    try:
+        claim_output(out / "physics.json", args.force, "results file")
+        torch.set_num_threads(2)
+        manifest = load_manifest(args.data)
+        speeds = SceneSpeeds(args.data, manifest)
+        windows = {s: load_split(args.data, s, history=8, horizon=8, stride=8) for s in ("train", *SPLITS)}
+        results = {}
+        for name, folder in (("elwm", args.elwm), ("generic", args.generic)):
+            model = load_checkpoint(folder, expect=name, label=f"--{name}")
+            lat = {s: window_latents(model, w) for s, w in windows.items()}
+            max_speed = float(speeds.scenes[0].robot.max_speed)
+            cfg = PhysicsDecoderConfig(steps=args.steps)
+            dec = train_physics_decoders(lat["train"], speeds, max_speed, cfg)
+            out.mkdir(parents=True, exist_ok=True)
+            torch.save({"config": asdict(cfg), "state_dict": dec.state_dict(), "world_model": str(folder)},
+                       out / f"{name}_physics.pt")
+            results[name] = {s: evaluate_physics_decoders(dec, lat[s], speeds) for s in SPLITS}
+            print(name, json.dumps({s: {k: round(v, 4) for k, v in r.items() if isinstance(v, float)}
+                                    for s, r in results[name].items()}), flush=True)
+    except PcntfError as exc:
+        print(f"train_physics_decoders: error: {exc}", file=sys.stderr)
+        return 2
+    write_json(out / "physics.json", results)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
