@@ -8,28 +8,44 @@ Example::
     scene = load_scene("scenes/rooms_0.usda")
     result = train_field(scene)
     save_field("out/field/field.pt", result.model, speed=GeoSpeed.for_robot(scene.robot), grid=scene.grid)
+
+Active NTF (an empty map, built from the depth camera; the field updated every cycle within a step budget)::
+
+    from pcntf_warp.fields import ActiveField, ActiveConfig, OnlineMap
+    active = ActiveField(model, speed, OnlineMap.like(scene.grid), ActiveConfig(steps_per_cycle=20))
+    active.observe(poses, depth, rgb)      # frames of this cycle
+    record = active.update(goal)           # {'steps': ..., 'seconds': ..., 'eikonal': ...}
 """
 
 from ._src.fields import (
     CHECKPOINT_NAME,
+    ActiveConfig,
+    ActiveField,
     FieldConfig,
     FieldTrainConfig,
     FieldTrainResult,
     GeoSpeed,
+    OnlineMap,
+    OnlineMapConfig,
     TimeField,
     evaluate_field,
     follow_paths,
     load_field,
     ntf_speed_loss,
+    optimistic_grid,
     save_field,
     save_plots,
     scene_box,
     scene_hash,
+    tour_poses,
     train_field,
+    train_online,
+    truncated_sdf,
 )
 
 __all__ = [
-    "CHECKPOINT_NAME", "FieldConfig", "FieldTrainConfig", "FieldTrainResult", "GeoSpeed", "TimeField",
+    "ActiveConfig", "ActiveField", "OnlineMap", "OnlineMapConfig", "optimistic_grid", "tour_poses", "train_online",
+    "truncated_sdf", "CHECKPOINT_NAME", "FieldConfig", "FieldTrainConfig", "FieldTrainResult", "GeoSpeed", "TimeField",
     "evaluate_field", "follow_paths", "load_field", "ntf_speed_loss", "save_field", "save_plots", "scene_box",
     "scene_hash", "train_field",
 ]

@@ -74,3 +74,19 @@ def available_devices() -> list[str]:
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+
+
+@pytest.fixture(scope="session")
+def render_views():
+    """``render(scene, poses [F, 3], seed)``: RGB-D frames ``[F, 4, H, W]`` from robot poses (default camera)."""
+    from pcntf_warp._src.sim.sensors import CameraConfig, SceneRenderer
+
+    return lambda scene, poses, seed: SceneRenderer([scene]).render(poses, 0, CameraConfig(), seed=seed)
+
+
+@pytest.fixture(scope="session")
+def rooms_scene():
+    """The committed ``scenes/rooms_0.usda``, loaded."""
+    from pcntf_warp.scenes import load_scene
+
+    return load_scene("scenes/rooms_0.usda")

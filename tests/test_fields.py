@@ -230,3 +230,49 @@ def test_cli_train_and_eval(tmp_path, flat_scene_path, capsys, monkeypatch):
         assert key in res and np.isfinite(res[key]), key
     assert (out / "residual_map.png").stat().st_size > 0 and (out / "time_field.png").stat().st_size > 0
     assert (out / "eval.json").exists()
+
+
+def test_cli_train_online_map_reports_its_cycle_budget(tmp_path, capsys):
+    """``--map online``: the field is built from an empty map over an observation tour, every cycle within its
+    step budget, and the folder says so."""
+    import json
+
+    out = tmp_path / "online"
+    args = _parser().parse_args(["train", "field", "scenes/rooms_0.usda", "--out", str(out), "--quick", "--map",
+                                 "online", "--tour-spots", "3", "--cycle-steps", "4", "--json"])
+    assert args.func(args) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["map"] == "online" and s["cycles"] == 15 and s["cycle_steps_max"] == 4 and s["steps_run"] <= 60
+    assert 0.1 < s["known_fraction"] < 1.0 and s["cycle_seconds_max"] > 0
+    summary = json.loads((out / "train.json").read_text())
+    assert summary["map"] == "online" and summary["active_config"]["steps_per_cycle"] == 4
+    assert (out / "field.pt").exists()
+
+
+def test_cli_train_eff_speed_records_the_regime_and_round_trips(tmp_path, capsys):
+    """``--speed eff``: the field trains on the simulator's envelope of one regime; the checkpoint records it and
+    loads back with the same speed model, slower under a heavy payload on slippery ground."""
+    import json
+
+    from pcntf_warp._src.fields import load_field
+    from pcntf_warp._src.fields.model import EffSpeed
+    from pcntf_warp.scenes import load_scene
+
+    out = tmp_path / "eff"
+    args = _parser().parse_args(["train", "field", "scenes/rooms_0.usda", "--out", str(out), "--quick", "--steps",
+                                 "5", "--speed", "eff", "--payload", "40", "--friction-scale", "0.3", "--json"])
+    assert args.func(args) == 0
+    capsys.readouterr()
+    _, info = load_field(out / "field.pt")
+    speed = info["speed_model"]
+    assert isinstance(speed, EffSpeed) and speed.robot["payload_mass"] == 40.0 and speed.friction_scale == 0.3
+    assert json.loads((out / "train.json").read_text())["speed"]["kind"] == "eff"
+    scene = load_scene("scenes/rooms_0.usda")
+    light = EffSpeed.for_robot(scene.robot, 0.0)
+    g = scene.grid
+    free = g.free
+    assert (speed.grid(g)[free] <= light.grid(g)[free] + 1e-6).all() and speed.grid(g)[free].mean() < light.grid(g)[
+        free].mean()
+    pts = np.argwhere(free)[:50][:, ::-1] * g.resolution + np.asarray(g.origin) + 0.5 * g.resolution
+    s = speed.at(g, pts)
+    assert (s > 0).all() and (s <= speed.max_speed).all()

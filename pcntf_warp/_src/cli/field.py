@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from .args import add_force, device, positive_int, seed
+from .args import add_force, device, nonnegative_float, positive_float, positive_int, seed
 
 FIELD_MARKERS = ("field.pt",)
 SUMMARY_NAME = "train.json"
@@ -26,7 +26,23 @@ def register_train(ts) -> None:
         "Training runs a fixed number of steps (never a time limit).")
     p.add_argument("scene", help="scene file (.usda / .usd)")
     p.add_argument("--out", required=True, help="training folder")
-    p.add_argument("--speed", choices=("geo",), default="geo", help="speed model (default: geo, the clearance speed)")
+    p.add_argument("--speed", choices=("geo", "eff"), default="geo",
+                   help="speed model: geo (default), the clearance speed; eff, the simulator's physics-conditioned "
+                   "envelope s_eff of one regime (--payload, --friction-scale, --rolling-scale)")
+    p.add_argument("--payload", type=nonnegative_float, default=None, help="--speed eff: payload [kg] (default: the "
+                   "scene robot's)")
+    p.add_argument("--friction-scale", type=positive_float, default=1.0,
+                   help="--speed eff: ground friction multiplier (default 1)")
+    p.add_argument("--rolling-scale", type=positive_float, default=1.0,
+                   help="--speed eff: rolling-resistance multiplier (default 1)")
+    p.add_argument("--map", choices=("known", "online"), default="known",
+                   help="known (default): train on the scene's grid; online: start from an empty map and build it "
+                   "from the robot's depth camera over an observation tour, updating the field every cycle with a "
+                   "bounded budget (Active NTF; unknown space planned through optimistically)")
+    p.add_argument("--tour-spots", type=positive_int, default=12,
+                   help="--map online: places the robot observes from (8 headings each; default 12)")
+    p.add_argument("--cycle-steps", type=positive_int, default=None,
+                   help="--map online: gradient steps per update cycle (default 20; quick 10)")
     p.add_argument("--quick", action="store_true", help="tiny network and few steps, trains in seconds (tests)")
     p.add_argument("--steps", type=positive_int, default=None,
                    help="override the number of optimisation steps (split between the phases as in the preset)")
@@ -69,12 +85,17 @@ def run_train(args) -> int:
     from dataclasses import asdict
     from pathlib import Path
 
+    import numpy as np
+
     from ...scenes import load_scene
+    from ..errors import ArgumentError
     from ..fields import FieldConfig, FieldTrainConfig, GeoSpeed, save_field, scene_hash, train_field
     from ..fields.checkpoint import CHECKPOINT_NAME, torch_device
     from ..io import atomic_folder, claim_folder, write_json
     from . import emit
 
+    if args.speed != "eff" and (args.payload is not None or args.friction_scale != 1.0 or args.rolling_scale != 1.0):
+        raise ArgumentError("--payload, --friction-scale and --rolling-scale need --speed eff")
     claim_folder(args.out, args.force, "time-field folder", FIELD_MARKERS)  # before any work
     torch_device(args.device)
     scene = load_scene(args.scene)
@@ -85,25 +106,51 @@ def run_train(args) -> int:
         train = train.with_steps(args.steps)
     if args.seed is not None:
         train = FieldTrainConfig(**{**asdict(train), "seed": args.seed})
-    speed = GeoSpeed.for_robot(scene.robot)
+    if args.speed == "eff":
+        from ..fields.model import EffSpeed
+
+        speed = EffSpeed.for_robot(scene.robot, args.payload, args.friction_scale, args.rolling_scale)
+    else:
+        speed = GeoSpeed.for_robot(scene.robot)
 
     def progress(step, rec):
         if not args.json:
             extra = f", eikonal {rec['eikonal']:.4f}" if "eikonal" in rec else ""
             print(f"step {step}/{train.steps}: data {rec['data']:.4f}{extra}", file=sys.stderr)
 
-    result = train_field(scene, config, train, speed=speed, device=args.device, progress=progress)
     digest = scene_hash(scene.grid)
+    if args.map == "online":
+        import time
+
+        from ..fields.active import ActiveConfig, train_online
+
+        active_cfg = ActiveConfig(steps_per_cycle=args.cycle_steps or (10 if args.quick else 20),
+                                  batch=256 if args.quick else 1024, seed=train.seed)
+        start = time.perf_counter()
+        field = train_online(scene, config, active_cfg, spots=args.tour_spots, speed=speed)
+        steps = [r["steps"] for r in field.history]
+        seconds = [r["seconds"] for r in field.history]
+        result = type("Result", (), {"model": field.model, "history": field.history,
+                                     "train_s": time.perf_counter() - start, "steps_run": int(sum(steps))})
+        online = {"map": "online", "tour_spots": args.tour_spots, "cycles": len(field.history),
+                  "steps_per_cycle": active_cfg.steps_per_cycle, "cycle_steps_max": max(steps, default=0),
+                  "cycle_seconds_median": float(np.median(seconds)) if seconds else 0.0,
+                  "cycle_seconds_max": max(seconds, default=0.0), "known_fraction": field.map.known_fraction(),
+                  "active_config": asdict(active_cfg)}
+    else:
+        result = train_field(scene, config, train, speed=speed, device=args.device, progress=progress)
+        online = {"map": "known"}
     summary = {"scene": str(Path(args.scene).resolve()), "scene_hash": digest, "speed": speed.to_dict(),
                "config": asdict(config), "train_config": asdict(train), "train_s": result.train_s,
                "steps_run": result.steps_run, "params": result.model.num_parameters(), "device": args.device,
-               "history": result.history, "final": result.history[-1] if result.history else {}}
+               **online, "history": result.history, "final": result.history[-1] if result.history else {}}
     with atomic_folder(args.out, args.force, "time-field folder", FIELD_MARKERS) as tmp:
         save_field(tmp / CHECKPOINT_NAME, result.model, speed=speed, scene_digest=digest,
                    meta={k: v for k, v in summary.items() if k != "history"})
         write_json(tmp / SUMMARY_NAME, summary)
     out = {"out": str(args.out), "scene": summary["scene"], "train_s": result.train_s, "steps_run": result.steps_run,
-           "params": summary["params"], "final": summary["final"]}
+           "params": summary["params"], "final": summary["final"],
+           **{k: v for k, v in online.items() if k != "active_config"}}
     emit(out, args.json, lambda s: [f"trained a time field ({s['params']} parameters, {s['steps_run']} steps) in "
                                      f"{s['train_s']:.0f} s; wrote {s['out']}"])
     return 0

@@ -21,7 +21,7 @@ import torch
 
 from ..errors import ArgumentError, CheckpointError, PcntfError
 from ..io import atomic_path
-from .model import FieldConfig, GeoSpeed, TimeField, scene_hash
+from .model import FieldConfig, GeoSpeed, TimeField, scene_hash, speed_from_dict
 
 FORMAT, VERSION = "pcntf-time-field", 1
 CHECKPOINT_NAME = "field.pt"
@@ -91,7 +91,7 @@ def load_field(path, *, grid=None, device="cpu") -> tuple[TimeField, dict]:
             raise CheckpointError(f"{where} lacks its {key!r} entry")
     try:
         config = FieldConfig.from_dict(payload["config"])
-        speed = GeoSpeed(**payload["speed"])
+        speed = speed_from_dict(payload["speed"])
         box = payload["box"]
         centre, half = tuple(float(v) for v in box["centre"]), float(box["half_extent"])
         if len(centre) != 2 or not all(math.isfinite(v) for v in (*centre, half)) or half <= 0:

@@ -188,7 +188,8 @@ def evaluate_field(model: TimeField, scene, speed: GeoSpeed, *, goals: int = EVA
         "query_ms": query_ms(model, grid, mask, seed=seed),
         "residual_goals": int(len(G)),
         "residual_points_per_goal": int(points),
-        "residual_speed": "continuous s_geo at the point (bilinear signed distance)",
+        "residual_speed": ("continuous s_geo at the point (bilinear signed distance)" if speed.kind == "geo" else
+                           "continuous s_eff at the point (bilinear interpolant of the regime's envelope)"),
     }
     if keep_fields:
         out["_maps"] = maps

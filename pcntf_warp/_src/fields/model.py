@@ -2,7 +2,11 @@
 
 - Coordinates are normalised to the scene box (the grid's extent mapped onto ``[-1, 1]`` along its longer side,
   aspect kept), encoded with fixed Fourier features ``[p, sin(2 pi B p), cos(2 pi B p)]`` (``B`` Gaussian with
-  ``fourier_scale`` cycles per unit, seeded) and embedded by a Softplus MLP into ``e(p)``.
+  ``fourier_scale`` cycles per unit, seeded) and embedded by a Softplus MLP into ``e(p)``. ``encoding="grid"``
+  replaces the Fourier features by learned multi-resolution feature grids (``grid_levels`` levels from
+  ``grid_base`` to ``grid_finest`` cells across the box, ``grid_features`` channels each), interpolated with
+  smoothstep weights so that ``e(p)`` and hence ``grad T`` are continuous (bilinear weights would make the gradient
+  jump at every cell border).
 - Start and goal embeddings are combined symmetrically, ``[max(e_s, e_g), min(e_s, e_g)]`` (elementwise), and a
   second Softplus MLP gives ``y``; ``tau = max_speed * r / (1 + r)`` with ``r = softplus(y)`` (a sigmoid-like
   squashing that does not saturate exponentially) lies in ``(0, max_speed)``, so
@@ -45,8 +49,19 @@ class FieldConfig:
     head_layers: int = 2
     embed_dim: int = 128
     seed: int = 0
+    encoding: str = "fourier"  # or "grid": learned multi-resolution feature grids
+    grid_levels: int = 4
+    grid_base: int = 16
+    grid_finest: int = 128
+    grid_features: int = 8
 
     def __post_init__(self):
+        if self.encoding not in ("fourier", "grid"):
+            raise ArgumentError(f"FieldConfig.encoding must be 'fourier' or 'grid', got {self.encoding!r}")
+        for name in ("grid_levels", "grid_base", "grid_finest", "grid_features"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ArgumentError(f"FieldConfig.{name} must be an integer >= 1, got {v!r}")
         for name in ("fourier_features", "width", "embed_layers", "head_layers", "embed_dim"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
@@ -111,6 +126,80 @@ class GeoSpeed:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class EffSpeed:
+    """The physics-conditioned speed ``s_eff`` of one regime: the simulator's envelope
+    :func:`~pcntf_warp._src.sim.speed.effective_speed_grid` for ``robot`` (a :class:`RobotSpec` as a dict, its
+    payload, delay and motor lag included) with the ground's friction and rolling resistance scaled.
+    :meth:`grid` is the cell-constant speed the grid solver uses, :meth:`at` its bilinear interpolant (the
+    continuous speed the field trains on and the residual is measured against)."""
+
+    robot: dict
+    friction_scale: float = 1.0
+    rolling_scale: float = 1.0
+    kind: str = "eff"
+
+    def __post_init__(self):
+        if self.kind != "eff":
+            raise ArgumentError(f"speed model kind must be 'eff', got {self.kind!r}")
+        for name in ("friction_scale", "rolling_scale"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ArgumentError(f"{name} must be a finite number > 0, got {v!r}")
+        self.spec()  # a bad robot dict fails here
+
+    @classmethod
+    def for_robot(cls, robot, payload: float | None = None, friction_scale: float = 1.0,
+                  rolling_scale: float = 1.0) -> "EffSpeed":
+        if payload is not None:
+            robot = robot.with_(payload_mass=float(payload))
+        return cls(robot=asdict(robot), friction_scale=float(friction_scale), rolling_scale=float(rolling_scale))
+
+    def spec(self):
+        from ..scenes.robot import RobotSpec
+
+        try:
+            return RobotSpec(**self.robot)
+        except TypeError as exc:
+            raise ArgumentError(f"EffSpeed.robot is not a RobotSpec: {exc}") from None
+
+    @property
+    def max_speed(self) -> float:
+        return float(self.spec().max_speed)
+
+    @property
+    def footprint_radius(self) -> float:
+        return float(self.spec().footprint_radius)
+
+    def grid(self, grid) -> np.ndarray:
+        from ..sim.speed import effective_speed_grid
+
+        return effective_speed_grid(grid, self.spec(), friction_scale=self.friction_scale,
+                                    rolling_scale=self.rolling_scale)
+
+    def at(self, grid, points) -> np.ndarray:
+        """Continuous speed [m/s] at world points ``[N, 2]``: the bilinear interpolant of :meth:`grid`, floored at
+        the envelope's floor so that free space next to a wall never reads a zero speed."""
+        g = self.grid(grid)
+        floor = float(g[g > 0].min()) if (g > 0).any() else 1e-3
+        return np.maximum(grid.sample(g, np.asarray(points, dtype=np.float64)), floor)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def speed_from_dict(d: dict):
+    """The speed model a checkpoint recorded (``kind`` ``geo`` or ``eff``)."""
+    if not isinstance(d, dict):
+        raise ArgumentError(f"a speed model is a dict, got {type(d).__name__}")
+    kind = d.get("kind", "geo")
+    if kind == "geo":
+        return GeoSpeed(**d)
+    if kind == "eff":
+        return EffSpeed(**d)
+    raise ArgumentError(f"unknown speed model kind {kind!r} (geo or eff)")
+
+
 def scene_hash(grid) -> str:
     """SHA-256 of the scene grid: origin, resolution and the occupancy, signed-distance, friction, rolling-
     resistance and material arrays (dtype, shape and bytes)."""
@@ -141,6 +230,24 @@ def _mlp(n_in: int, width: int, layers: int, n_out: int) -> nn.Sequential:
     return nn.Sequential(*mods)
 
 
+def _smooth_lookup(grid: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Features ``[N, C]`` of a ``[C, R + 1, R + 1]`` node grid spanning ``[-1, 1]^2`` at points ``p [N, 2]``
+    (clamped to the box), interpolated with smoothstep weights (C1 in ``p``)."""
+    r = grid.shape[-1] - 1
+    u = ((p.clamp(-1.0, 1.0) + 1.0) * 0.5 * r)
+    i0 = u.detach().floor().clamp(0, r - 1)
+    f = u - i0
+    w = f * f * (3.0 - 2.0 * f)
+    ix, iy = i0[:, 0].long(), i0[:, 1].long()
+    flat = grid.reshape(grid.shape[0], -1)
+    def at(jy, jx):
+        return flat[:, jy * (r + 1) + jx].T
+
+    wx, wy = w[:, :1], w[:, 1:]
+    return ((1 - wx) * (1 - wy) * at(iy, ix) + wx * (1 - wy) * at(iy, ix + 1) + (1 - wx) * wy * at(iy + 1, ix)
+            + wx * wy * at(iy + 1, ix + 1))
+
+
 class TimeField(nn.Module):
     """Goal-conditioned arrival time ``T(xs, xg)`` [s] over one scene (see the module docstring).
 
@@ -164,6 +271,12 @@ class TimeField(nn.Module):
         n_in = 2 + 2 * config.fourier_features
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(config.seed))
+            self.grids = None
+            if config.encoding == "grid":
+                sizes = np.geomspace(config.grid_base, config.grid_finest, config.grid_levels).round().astype(int)
+                self.grids = nn.ParameterList(
+                    nn.Parameter(1e-2 * torch.randn(config.grid_features, int(r) + 1, int(r) + 1)) for r in sizes)
+                n_in = 2 + config.grid_features * config.grid_levels
             self.embed = _mlp(n_in, config.width, config.embed_layers, config.embed_dim)
             self.head = _mlp(2 * config.embed_dim, config.width, config.head_layers, 1)
 
@@ -172,6 +285,8 @@ class TimeField(nn.Module):
 
     def embedding(self, x: torch.Tensor) -> torch.Tensor:
         p = self.normalise(x)
+        if self.grids is not None:
+            return self.embed(torch.cat([p, *(_smooth_lookup(g, p) for g in self.grids)], dim=-1))
         a = (2.0 * math.pi) * (p @ self.freqs)
         return self.embed(torch.cat([p, torch.sin(a), torch.cos(a)], dim=-1))
 

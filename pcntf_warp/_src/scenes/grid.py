@@ -114,10 +114,12 @@ class SceneGrid:
         ny, nx = self.shape
         return (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
 
-    def sample(self, name: str, xy) -> np.ndarray:
-        """Bilinearly interpolate grid ``name`` (``"sdf"``, ``"friction"``, ...) at world points ``xy[..., 2]``,
-        clamping to the border cells outside the grid."""
-        arr = getattr(self, name)  # gathered cells are widened to float64 below, never the whole grid
+    def sample(self, name, xy) -> np.ndarray:
+        """Bilinearly interpolate grid ``name`` (``"sdf"``, ``"friction"``, ..., or any ``[ny, nx]`` array on this
+        grid) at world points ``xy[..., 2]``, clamping to the border cells outside the grid."""
+        arr = getattr(self, name) if isinstance(name, str) else np.asarray(name)  # widened per gathered cell below
+        if arr.shape != self.shape:
+            raise ArgumentError(f"SceneGrid.sample: array of shape {arr.shape} is not on this {self.shape} grid")
         c = self.world_to_cell(xy) - 0.5
         ny, nx = arr.shape
         fx = np.clip(c[..., 0], 0.0, nx - 1.0)
