@@ -153,3 +153,21 @@ def test_gradients_through_the_step_match_finite_differences():
     numeric = (((zp - zm) / (2 * eps)) * w).sum()
     # one preconditioned differentiable iteration: a truncated implicit gradient, accurate to a few percent
     assert abs(analytic - numeric) <= 0.05 * abs(numeric)
+
+
+def test_unconverged_steps_are_redone_with_more_substeps_and_the_rest_is_untouched():
+    """With a solver budget too small for a full step, the samples that do not converge are integrated again with
+    twice (then four, eight times) the substeps; the converged samples are bit-identical to the unrefined call."""
+    cfg, ph = random_structure(2, 1.25)
+    cfg = replace(cfg, fp_max_iters=4, fp_rtol=1e-6)
+    z0, ctx, u = random_inputs(cfg, 256, 12)
+    z_plain, st_plain = integrate_control_step(ph, z0, u, ctx, 0.1, cfg, refinements=0)
+    z_ref, st_ref = integrate_control_step(ph, z0, u, ctx, 0.1, cfg)
+    first = st_plain.converged
+    assert 0 < int((~first).sum()) < len(first)  # the case exercises both branches
+    assert torch.equal(z_ref[first], z_plain[first])
+    assert int(st_ref.converged.sum()) > int(first.sum())  # shorter substeps converge where the full step did not
+    assert st_ref.iterations > st_plain.iterations
+    ok = st_ref.converged
+    # float32 round-off of up to 8 summed substeps (measured 1.2e-6 at this random, large-step structure)
+    assert relative_residual(st_ref)[ok].max() <= 5e-6 and bool((st_ref.dissipated >= 0).all())

@@ -174,15 +174,41 @@ def discrete_gradient_step(ph: PortHamiltonian, z0, u, ctx, h: float, cfg, H0=No
     return z1, step
 
 
-def integrate_control_step(ph: PortHamiltonian, z0, u, ctx, dt: float, cfg, H0=None):
+#: How many times a control step whose fixed-point solve did not converge is retried with twice the substeps.
+MAX_REFINEMENTS = 3
+
+
+def integrate_control_step(ph: PortHamiltonian, z0, u, ctx, dt: float, cfg, H0=None, substeps: int | None = None,
+                           refinements: int = MAX_REFINEMENTS):
     """Advance one control period ``dt`` in ``cfg.substeps`` discrete-gradient steps with ``u`` held.
+
+    The samples whose fixed-point solve did not converge (out-of-distribution contexts can make the iteration
+    stall) are integrated again with twice the substeps, up to ``refinements`` times: a shorter step contracts
+    better, and every substep keeps the exact discrete balance, so the result stays energy-consistent. Samples
+    that converge are untouched (bit for bit). ``StepTerms.converged`` reports the final state.
 
     Returns ``(z1, StepTerms)`` with the terms summed over the substeps (so the balance holds per control step).
     """
-    h = dt / cfg.substeps
+    substeps = cfg.substeps if substeps is None else substeps
+    z, total = _integrate(ph, z0, u, ctx, dt, cfg, H0, substeps)
+    bad = ~total.converged
+    if refinements <= 0 or not bool(bad.any()):
+        return z, total
+    idx = bad.nonzero().squeeze(-1)
+    H0_bad = None if H0 is None else H0[idx]
+    z_b, t_b = integrate_control_step(ph, z0[idx], u[idx], ctx[idx], dt, cfg, H0_bad, 2 * substeps, refinements - 1)
+    merged = {}
+    for name in ("H0", "H1", "work", "dissipated", "momentum_change", "momentum_forcing", "converged"):
+        full = getattr(total, name)
+        merged[name] = full.index_put((idx,), getattr(t_b, name))
+    return z.index_put((idx,), z_b), StepTerms(iterations=total.iterations + t_b.iterations, **merged)
+
+
+def _integrate(ph, z0, u, ctx, dt: float, cfg, H0, substeps: int):
+    h = dt / substeps
     z = z0
     total = None
-    for _ in range(cfg.substeps):
+    for _ in range(substeps):
         z, st = discrete_gradient_step(ph, z, u, ctx, h, cfg, H0=H0 if total is None else total.H1)
         if total is None:
             total = st
