@@ -89,7 +89,7 @@ def run_train(args) -> int:
 
     from ...scenes import load_scene
     from ..errors import ArgumentError
-    from ..fields import FieldConfig, FieldTrainConfig, GeoSpeed, save_field, scene_hash, train_field
+    from ..fields import FieldConfig, FieldTrainConfig, FieldTrainResult, GeoSpeed, save_field, scene_hash, train_field
     from ..fields.checkpoint import CHECKPOINT_NAME, torch_device
     from ..io import atomic_folder, claim_folder, write_json
     from . import emit
@@ -130,8 +130,8 @@ def run_train(args) -> int:
         field = train_online(scene, config, active_cfg, spots=args.tour_spots, speed=speed)
         steps = [r["steps"] for r in field.history]
         seconds = [r["seconds"] for r in field.history]
-        result = type("Result", (), {"model": field.model, "history": field.history,
-                                     "train_s": time.perf_counter() - start, "steps_run": int(sum(steps))})
+        result = FieldTrainResult(model=field.model, history=field.history, train_s=time.perf_counter() - start,
+                                  steps_run=int(sum(steps)))
         online = {"map": "online", "tour_spots": args.tour_spots, "cycles": len(field.history),
                   "steps_per_cycle": active_cfg.steps_per_cycle, "cycle_steps_max": max(steps, default=0),
                   "cycle_seconds_median": float(np.median(seconds)) if seconds else 0.0,

@@ -95,16 +95,24 @@ class ActiveField:
         """The current map with unknown space free (see the module docstring)."""
         return optimistic_grid(self.map.to_grid())
 
+    @property
+    def unknown_cap(self) -> float:
+        """The speed [m/s] planned with in unknown space."""
+        return self.config.unknown_speed or self.speed.max_speed
+
     def speed_at(self, grid: SceneGrid, points: np.ndarray) -> np.ndarray:
         """The planning speed [m/s] at points: ``s_geo`` of the observed obstacles, capped at ``unknown_speed`` in
         cells not yet observed."""
         s = self.speed.at(grid, points)
-        cap = self.config.unknown_speed or self.speed.max_speed
-        unknown = self.map.occupancy == UNKNOWN
-        c = np.floor((np.asarray(points) - np.asarray(grid.origin)) / grid.resolution).astype(np.int64)
         ny, nx = grid.shape
-        cx, cy = np.clip(c[:, 0], 0, nx - 1), np.clip(c[:, 1], 0, ny - 1)
-        return np.where(unknown[cy, cx], np.minimum(s, cap), s)
+        c = grid.cell_of(points)
+        unknown = (self.map.occupancy == UNKNOWN)[np.clip(c[:, 1], 0, ny - 1), np.clip(c[:, 0], 0, nx - 1)]
+        return np.where(unknown, np.minimum(s, self.unknown_cap), s)
+
+    def speed_grid(self, grid: SceneGrid) -> np.ndarray:
+        """The cell-constant planning speed (what the grid solver reads), capped like :meth:`speed_at`."""
+        s = self.speed.grid(grid)
+        return np.where(self.map.occupancy == UNKNOWN, np.minimum(s, self.unknown_cap), s).astype(np.float32)
 
     def observe(self, poses, depth, rgb=None) -> int:
         """Integrate frames into the map and their newly known free cells into the replay; returns the number of
@@ -153,11 +161,7 @@ class ActiveField:
             self.history.append(rec)
             return rec
         grid = self.planning_grid()
-        speed_grid = self.speed.grid(grid)
-        unknown = self.map.occupancy == UNKNOWN
-        cap = cfg.unknown_speed or self.speed.max_speed
-        speed_grid = np.where(unknown, np.minimum(speed_grid, cap), speed_grid).astype(np.float32)
-        sol = solve_eikonal(grid, tuple(goal), speed_grid, config=EikonalConfig(order=2))
+        sol = solve_eikonal(grid, tuple(goal), self.speed_grid(grid), config=EikonalConfig(order=2))
         sup = self.replay[self.rng.integers(0, len(self.replay), size=cfg.supervised_points)]
         t_sup, _ = sample_time(sol, sup)
         ok = np.isfinite(t_sup) & (t_sup > 0) & (np.linalg.norm(sup - goal, axis=1) > 2 * grid.resolution)

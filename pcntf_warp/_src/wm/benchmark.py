@@ -55,8 +55,9 @@ def row_order(names) -> list[str]:
 PROBES = (("probe_r2_payload", 0), ("probe_r2_delay", 1), ("probe_r2_motor_tau", 2))
 
 
-def benchmark_windows(root, split: str, stride: int = 4):
-    """The windows of one benchmark split (``extrap``: the three extrapolation splits' episodes together)."""
+def benchmark_windows(root, split: str, stride: int = 4, episodes: dict | None = None):
+    """The windows of one benchmark split (``extrap``: the three extrapolation splits' episodes together).
+    ``episodes`` (``{split: arrays}``) caches the shards read so far, so ``extrap`` does not read its parts twice."""
     from ..data import load_manifest
     from ..data.generate import EXTRAP_SPLITS
     from ..data.store import WindowDataset, load_episodes
@@ -65,7 +66,11 @@ def benchmark_windows(root, split: str, stride: int = 4):
         raise ArgumentError(f"unknown benchmark split {split!r}; choose from {BENCH_SPLITS}")
     dt = float(load_manifest(root)["dt"])
     parts = EXTRAP_SPLITS if split == "extrap" else (split,)
-    arrays = [load_episodes(root, s) for s in parts]
+    episodes = {} if episodes is None else episodes
+    for s in parts:
+        if s not in episodes:
+            episodes[s] = load_episodes(root, s)
+    arrays = [episodes[s] for s in parts]
     merged = {k: np.concatenate([a[k] for a in arrays]) for k in arrays[0]}
     return WindowDataset(merged, 8, LONG_HORIZON, stride, dt=dt)
 
@@ -133,7 +138,7 @@ def aggregate(per_seed: list[dict]) -> dict:
             arr = np.asarray(vals, dtype=np.float64)
             out[key] = float(arr.mean())
             out[f"{key}_sd"] = float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
-        elif all(v is None for v in vals) or any(v is None for v in vals):
+        elif any(v is None for v in vals):
             out[key] = None
             out[f"{key}_sd"] = None
         else:
@@ -189,7 +194,8 @@ def evaluate_from_dirs(folders: dict, root, splits=BENCH_SPLITS, device="cpu", s
 
     dev = torch_device(device)
     models = load_models(folders, dev)
-    data = {s: as_windows(benchmark_windows(root, s)) for s in splits}
+    shards: dict = {}
+    data = {s: as_windows(benchmark_windows(root, s, episodes=shards)) for s in splits}
     world = [n for n in folders if model_kind(n) in WORLD_MODELS]
     for name in world:
         for path, model in zip(folders.get(name, ()), models.get(name, ())):

@@ -125,7 +125,7 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
         slow.append(observable(model.predict_motion(st_m, actions[sl])))
 
     pred = torch.cat(pred_obs)
-    long = _long_horizon_nrmse(model, state, data, batch_size, device)
+    long = _long_horizon_nrmse(model, state, motion_data, batch_size, device)
     drift = slow_m_drift(state.M, torch.cat(target_m))
     std = obs_true.reshape(-1, 5).double().std(0)
     comp = nrmse(pred, obs_true, std)
@@ -174,19 +174,17 @@ LONG_HORIZON = 32
 PHYSICAL_ENERGY_KEYS = ("kinetic_nrmse", "work_nrmse", "losses_nrmse")
 
 
-def _long_horizon_nrmse(model, state: LatentState, data, batch_size: int, device) -> float | None:
+def _long_horizon_nrmse(model, state: LatentState, light, batch_size: int, device) -> float | None:
     """``nrmse_3p2s``: the motion NRMSE over the steps up to ``LONG_HORIZON`` (None when the windows are
-    shorter), each window rolled out open loop from its encoded state under its recorded commands."""
-    import numpy as np
-
-    if data.horizon < LONG_HORIZON:
+    shorter), each window rolled out open loop from its encoded state under its recorded commands (``light``:
+    every window's motion fields, a frame-less batch)."""
+    if light.horizon < LONG_HORIZON:
         return None
-    light = data.batch(np.arange(len(data)), frames=False)
     L = model.cfg.history
     actions = light.actions[:, L - 1 : L - 1 + LONG_HORIZON].to(device)
     preds = []
-    for s in range(0, len(data), batch_size):
-        sl = slice(s, min(len(data), s + batch_size))
+    for s in range(0, len(light), batch_size):
+        sl = slice(s, min(len(light), s + batch_size))
         preds.append(observable(model.predict_motion(state.index(sl), actions[sl])))
     truth = observable(motion_targets(light, LONG_HORIZON)).to(device)
     return nrmse(torch.cat(preds), truth).mean().item()
@@ -203,16 +201,14 @@ def slow_m_drift(M: torch.Tensor, M_targets: torch.Tensor) -> float:
 def _physical_energy_nrmse(scale: torch.Tensor, energy, batch) -> dict:
     """RMSE of ``c dH``, ``c h y^T u`` and ``c h gbar^T R gbar`` against the simulated kinetic-energy change,
     actuator work and slip + rolling + contact losses, over each target's standard deviation."""
-    from .losses import energy_targets
+    from .losses import energy_targets, physical_energy_predictions
 
-    K = energy.H0.shape[1]
-    targets = energy_targets(batch, K)
-    c = scale.detach().double().cpu()
-    preds = (energy.H1 - energy.H0, energy.work, energy.dissipated)
+    targets = energy_targets(batch, energy.H0.shape[1])
+    preds = physical_energy_predictions(scale.detach().double().cpu(), energy)
     out = {}
     for key, p, t in zip(PHYSICAL_ENERGY_KEYS, preds, targets):
         t = t.double()
-        err = (c * p.double().cpu() - t).square().mean().sqrt()
+        err = (p.double().cpu() - t).square().mean().sqrt()
         out[key] = (err / t.std().clamp_min(1e-12)).item()
     return out
 

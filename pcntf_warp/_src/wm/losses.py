@@ -80,14 +80,19 @@ def energy_targets(batch, horizon: int | None = None):
     return ke[:, 1:] - ke[:, :-1], flows[..., 0], flows[..., 1:].sum(-1)
 
 
+def physical_energy_predictions(scale: torch.Tensor, energy) -> tuple:
+    """``(c dH, c h y^T u, c h gbar^T R gbar)`` [J] per rollout step of an :class:`~.models.EnergyLog`: what
+    :func:`energy_targets` is compared with."""
+    return scale * (energy.H1 - energy.H0), scale * energy.work, scale * energy.dissipated
+
+
 def physical_energy_terms(scale: torch.Tensor, energy, batch, norm) -> dict:
-    """Standardised squared errors of ``c dH``, ``c work`` and ``c dissipated`` of an ELWM rollout's
-    :class:`~.models.EnergyLog` against :func:`energy_targets` (tensors; see the module docstring)."""
-    K = energy.H0.shape[1]
-    d_ke, work, losses = energy_targets(batch, K)
-    pred = (scale * (energy.H1 - energy.H0), scale * energy.work, scale * energy.dissipated)
+    """Standardised squared errors of :func:`physical_energy_predictions` against :func:`energy_targets`
+    (tensors; see the module docstring)."""
+    targets = energy_targets(batch, energy.H0.shape[1])
+    pred = physical_energy_predictions(scale, energy)
     return {name: ((p - t) / s).square().mean()
-            for name, p, t, s in zip(("kinetic", "work", "losses"), pred, (d_ke, work, losses), norm.flow_std)}
+            for name, p, t, s in zip(("kinetic", "work", "losses"), pred, targets, norm.flow_std)}
 
 
 def latent_mse(z_hat: torch.Tensor, z_target: torch.Tensor) -> torch.Tensor:
