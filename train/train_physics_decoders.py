@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -27,6 +26,7 @@ from pcntf_warp.wm import (
     claim_output,
     evaluate_physics_decoders,
     load_checkpoint,
+    save_physics_decoders,
     train_physics_decoders,
     window_latents,
     write_json,
@@ -59,8 +59,7 @@ def main(argv=None) -> int:
             cfg = PhysicsDecoderConfig(steps=args.steps)
             dec = train_physics_decoders(lat["train"], speeds, max_speed, cfg)
             out.mkdir(parents=True, exist_ok=True)
-            torch.save({"config": asdict(cfg), "state_dict": dec.state_dict(), "world_model": str(folder)},
-                       out / f"{name}_physics.pt")
+            save_physics_decoders(out / f"{name}_physics.pt", dec, str(folder))
             results[name] = {s: evaluate_physics_decoders(dec, lat[s], speeds) for s in SPLITS}
             print(name, json.dumps({s: {k: round(v, 4) for k, v in r.items() if isinstance(v, float)}
                                     for s, r in results[name].items()}), flush=True)

@@ -50,28 +50,25 @@ def pursuit_command(path: np.ndarray, arc: np.ndarray, pose, robot, speed: float
 
 
 def track_paths(worlds, world, params, paths, starts, robot, steps: int, speed: float, sim):
-    """Drive every robot closed-loop along its path with :func:`pursuit_command`, one control step at a time;
-    returns the :class:`~.sim.result.Rollout` of all steps."""
-    from ..sim import PARAM_FIELDS, Rollout, RolloutEngine, initial_state
+    """Drive every robot closed-loop along its path with :func:`pursuit_command`, one control step at a time
+    through :class:`~pcntf_warp._src.env.vector.NavVectorEnv` (``worlds``: the scenes); returns the
+    :class:`~.sim.result.Rollout` of all steps."""
+    from ..sim import PARAM_FIELDS, Rollout
+    from .env.vector import EnvConfig, NavVectorEnv, history_for
 
     n = len(paths)
     arcs = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]) for p in paths]
-    delay = np.asarray(params)[:, PARAM_FIELDS.index("actuation_delay")].max()
-    history = max(1, math.ceil(delay / sim.dt - 1e-9))  # the command history a delay reaches back to
-    engine = RolloutEngine(worlds, n, 1, sim, history=history)
-    state = np.stack([initial_state(*st) for st in starts])
-    past = np.zeros((n, history, 2), np.float32)
-    subs, energy, contact = [state[:, None]], [], []
+    delays = np.asarray(params)[:, PARAM_FIELDS.index("actuation_delay")]
+    env = NavVectorEnv(worlds, EnvConfig(max_steps=steps, terminate_on_collision=False, render=False,
+                                         history=history_for(delays, sim.dt)), sim)
+    env.reset(np.asarray(starts), params, world=world)
+    subs, energy, contact = [env.state[:, None]], [], []
     for _ in range(steps):
-        cmd = np.array([pursuit_command(paths[i], arcs[i], state[i], robot, speed) for i in range(n)], np.float32)
-        engine.set_inputs(world=world, params=params, commands=cmd[:, None], prev_command=past, state0=state)
-        engine.forward()
-        r = engine.result
-        subs.append(r.substates[:, 1:].copy())
-        energy.append(r.energy.copy())
-        contact.append(r.contact.copy())
-        state = r.substates[:, -1].copy()
-        past = np.concatenate([past[:, 1:], cmd[:, None]], axis=1)
+        cmd = np.array([pursuit_command(paths[i], arcs[i], env.state[i], robot, speed) for i in range(n)], np.float32)
+        _, _, _, _, info = env.step(cmd)
+        subs.append(info["substates"])
+        energy.append(info["energy"])
+        contact.append(info["contact"])
     return Rollout(np.concatenate(subs, 1), np.concatenate(energy, 1), np.concatenate(contact, 1), sim.substeps,
                    np.asarray(params), sim.dt)
 
@@ -90,7 +87,7 @@ def geometric_path(scene, start, goal) -> np.ndarray:
 def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device: str = "cpu") -> dict:
     """Run the demo, writing ``scene.usda`` (unless a scene is given), ``rollouts.png``, ``rollouts.usda`` and
     ``summary.json`` to ``out_dir``; return the summary."""
-    from ..sim import SimConfig, WorldStack, robot_params
+    from ..sim import SimConfig, robot_params
     from .io import write_json
     from .scenes.authoring import write_scene
     from .scenes.loader import load_scene
@@ -127,9 +124,8 @@ def run_demo(out_dir, config: DemoConfig = DemoConfig(), scene_path=None, device
                 params.append(robot_params(scene.robot, payload_mass=payload, friction_scale=mu_scale))
                 paths.append(path)
                 starts.append(ep.start)
-    worlds = WorldStack(scene.grid, device=device)
     t0 = time.perf_counter()
-    roll = track_paths(worlds, 0, np.stack(params), paths, starts, scene.robot, config.steps, config.speed, sim)
+    roll = track_paths([scene], 0, np.stack(params), paths, starts, scene.robot, config.steps, config.speed, sim)
     elapsed = time.perf_counter() - t0
 
     states = roll.states

@@ -38,8 +38,10 @@ def register(sub) -> None:
     w.set_defaults(func=run)
 
     from .field import register_eval as register_field
+    from .nav import register_eval as register_nav
 
     register_field(es)
+    register_nav(es)
 
 
 def run(args) -> int:

@@ -310,43 +310,39 @@ def _portable_scenes(scenes) -> tuple:
 def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) -> dict:
     """Simulate ``plans``, the episodes ``start ..`` of one split; every array but the IMU, which is cheap and
     computed over the whole split by :func:`_finish` (its noise counter is the episode's index in the split)."""
-    from ...sim import Rollout, RolloutEngine, SimConfig, WorldStack, initial_state
+    from ...sim import Rollout, SimConfig
+    from ..env.vector import EnvConfig, NavVectorEnv, history_for
     from ..sim.sensors import CameraConfig, SceneRenderer
 
     sim = SimConfig()
     n, steps = len(plans), config.steps
     seed = split_seed(config, SPLITS.index(plans[0].split))
-    worlds = WorldStack([s.grid for s in scenes])
-    params = np.stack([_params(p, scenes[p.scene_id].robot, config) for p in plans])
-    robots = [_robot(p, scenes[p.scene_id].robot, config) for p in plans]
-    # the command history reaches back as far as the longest actuation delay
-    history = max(1, math.ceil(config.max_delay() / sim.dt - 1e-9))
-    engine = RolloutEngine(worlds, n, 1, sim, history=history)
-    state = np.stack([initial_state(*p.start) for p in plans])
-    past = np.zeros((n, history, 2), np.float32)
+    regimes = [_regime(p, config) for p in plans]
+    params = np.stack([r.params(scenes[p.scene_id].robot) for r, p in zip(regimes, plans)])
+    robots = [r.robot(scenes[p.scene_id].robot) for r, p in zip(regimes, plans)]
+    # the command history reaches back as far as the longest actuation delay; frames are rendered afterwards, in
+    # one batch, and the IMU over the whole split (see _finish)
+    env = NavVectorEnv(scenes, EnvConfig(max_steps=steps, terminate_on_collision=False, render=False,
+                                         history=history_for([config.max_delay()], sim.dt)), sim)
+    env.reset([p.start for p in plans], params, world=[p.scene_id for p in plans])
     noise = np.stack([episode_noise(p.seed, steps) for p in plans])  # [E, T, 4]
     by_scene = {}
     for i, p in enumerate(plans):
         by_scene.setdefault(p.scene_id, []).append(i)
 
-    sub_states = [state[:, None]]
+    sub_states = [env.state[:, None]]
     energy, contact, actions = [], [], []
     for t in range(steps):
         cmd = np.zeros((n, 2), np.float32)
         for sid, idx in by_scene.items():
             idx = np.asarray(idx)
-            cmd[idx] = exploration_commands(noise[idx, t], scenes[sid].grid, robots[idx[0]], state[idx],
-                                            past[idx, -1], sim.dt)
-        engine.set_inputs(world=[p.scene_id for p in plans], params=params, commands=cmd[:, None], prev_command=past,
-                          state0=state)
-        engine.forward()
-        r = engine.result
-        sub_states.append(r.substates[:, 1:].copy())
-        energy.append(r.energy.copy())
-        contact.append(r.contact.copy())
+            cmd[idx] = exploration_commands(noise[idx, t], scenes[sid].grid, robots[idx[0]], env.state[idx],
+                                            env.past[idx, -1], sim.dt)
+        _, _, _, _, info = env.step(cmd)
+        sub_states.append(info["substates"])
+        energy.append(info["energy"])
+        contact.append(info["contact"])
         actions.append(cmd)
-        state = r.substates[:, -1].copy()
-        past = np.concatenate([past[:, 1:], cmd[:, None]], axis=1)
         report(n)
     roll = Rollout(np.concatenate(sub_states, axis=1), np.concatenate(energy, axis=1),
                    np.concatenate(contact, axis=1), sim.substeps, params, sim.dt)
@@ -408,16 +404,10 @@ def _finish(arrays: dict, config: DatasetConfig, split_index: int) -> dict:
     return out
 
 
-def _robot(plan: EpisodePlan, base, config: DatasetConfig):
-    payload, delay, tau = config.configs[plan.config_id]
-    return base.with_(payload_mass=payload, actuation_delay=delay, motor_time_constant=tau)
+def _regime(plan: EpisodePlan, config: DatasetConfig):
+    from ..env.vector import Regime
 
-
-def _params(plan: EpisodePlan, base, config: DatasetConfig) -> np.ndarray:
-    from ...sim import robot_params
-
-    mu, crr = config.surfaces[plan.surface_id]
-    return robot_params(_robot(plan, base, config), friction_scale=mu, rolling_scale=crr)
+    return Regime.from_vector(config.regime(plan.config_id, plan.surface_id))
 
 
 def config_json(config: DatasetConfig) -> dict:

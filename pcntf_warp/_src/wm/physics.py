@@ -35,6 +35,42 @@ from .encoder import mlp
 NEARBY = 1.0
 
 
+def material_classes(grid) -> np.ndarray:
+    """``[ny, nx]`` the class of each cell's ground in the library's material table (``MATERIALS`` order, the same
+    class in every scene), ``len(MATERIALS)`` for a material the library does not know, -1 for no ground."""
+    from ..scenes.materials import MATERIALS
+
+    names = list(MATERIALS)
+    table = np.array([names.index(m.name) if m.name in names else len(names) for m in grid.materials] + [-1])
+    return table[np.where(grid.material >= 0, grid.material, len(grid.materials))]
+
+
+def _n_material_classes() -> int:
+    from ..scenes.materials import MATERIALS
+
+    return len(MATERIALS) + 1
+
+
+#: Material classes the speed decoder distinguishes: the library's, plus one for any other material.
+N_MATERIAL_CLASSES = _n_material_classes()
+
+
+def speed_inputs(grid, footprint_radius: float, cells=None):
+    """What the speed decoder observes at the free cells of ``grid`` (a scene's or the online map's): ``(cell
+    indices [F, 2] (iy, ix), material one-hot [F, m], nearby multi-hot [F, m], clearance [F] [m])``; ``cells``
+    (``[F, 2]``) picks the cells, default all free ones."""
+    from ..sim.speed import min_filter
+
+    classes = material_classes(grid)
+    free = np.argwhere(grid.free) if cells is None else np.asarray(cells)
+    m = N_MATERIAL_CLASSES
+    mat = np.eye(m, dtype=np.float32)[np.clip(classes[free[:, 0], free[:, 1]], 0, None)]
+    r = int(np.ceil(NEARBY / grid.resolution))
+    near = np.stack([-min_filter(-(classes == k).astype(np.float32), r) for k in range(m)], -1)[free[:, 0], free[:, 1]]
+    clearance = np.clip(grid.sdf[free[:, 0], free[:, 1]] - footprint_radius, 0.0, None)
+    return free, mat, near.astype(np.float32), clearance.astype(np.float32)
+
+
 @dataclass
 class PhysicsDecoderConfig:
     hidden: int = 128
@@ -105,24 +141,15 @@ class SceneSpeeds:
         for name in self.cfg["scenes"]:
             suite, seed = name.split(":")
             self.scenes.append(load_scene(Path(root) / "scenes" / f"{suite}_{seed}.usda"))
-        self.n_materials = max(len(s.grid.materials) for s in self.scenes)
+        self.n_materials = N_MATERIAL_CLASSES
         self._targets: dict = {}
         self._inputs: dict = {}
 
     def inputs(self, scene_id: int):
         """``(free cell indices [F, 2] (iy, ix), material one-hot [F, m], nearby multi-hot [F, m], clearance [F])``."""
         if scene_id not in self._inputs:
-            from ..sim.speed import min_filter
-
-            g = self.scenes[scene_id].grid
-            free = np.argwhere(g.free)
-            mat = np.eye(self.n_materials, dtype=np.float32)[np.clip(g.material[free[:, 0], free[:, 1]], 0, None)]
-            r = int(np.ceil(NEARBY / g.resolution))
-            near = np.stack([-min_filter(-(g.material == k).astype(np.float32), r) for k in range(self.n_materials)],
-                            -1)[free[:, 0], free[:, 1]]
-            robot = self.scenes[scene_id].robot
-            clearance = np.clip(g.sdf[free[:, 0], free[:, 1]] - robot.footprint_radius, 0.0, None)
-            self._inputs[scene_id] = (free, mat, near.astype(np.float32), clearance.astype(np.float32))
+            scene = self.scenes[scene_id]
+            self._inputs[scene_id] = speed_inputs(scene.grid, scene.robot.footprint_radius)
         return self._inputs[scene_id]
 
     def targets(self, scene_id: int, config_id: int, surface_id: int) -> np.ndarray:
@@ -251,6 +278,45 @@ def evaluate_physics_decoders(dec: PhysicsDecoders, lat: dict, speeds: SceneSpee
         "windows": len(idx),
     }
     return out
+
+
+def save_physics_decoders(path, dec: PhysicsDecoders, world_model: str) -> None:
+    """Write the decoders (state_dict, configuration, dimensions, the world model they read) atomically."""
+    from ..io import atomic_path
+
+    dims = dict(ctx_dim=dec.speed_net[0].in_features - 2 * dec.n_materials - 1,
+                latent_dim=(dec.consequence_net[0].in_features - 2 - (dec.speed_net[0].in_features - 2 * dec.n_materials
+                                                                       - 1)) // 2,
+                n_materials=dec.n_materials, max_speed=float(dec.max_speed))
+    with atomic_path(path) as tmp:
+        torch.save({"kind": "physics_decoders", "config": asdict(dec.cfg), "dims": dims,
+                    "state_dict": dec.state_dict(), "world_model": str(world_model)}, tmp)
+
+
+def load_physics_decoders(path, label: str = "--physics") -> PhysicsDecoders:
+    """Read decoders written by :func:`save_physics_decoders` (``label`` names the option in errors)."""
+    from pathlib import Path
+
+    from ..errors import CheckpointError
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{label}: no physics-decoder checkpoint at {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise CheckpointError(f"{label}: {path} is not a readable torch checkpoint ({exc})") from None
+    if not isinstance(ck, dict) or ck.get("kind") != "physics_decoders" or "dims" not in ck:
+        raise CheckpointError(f"{label}: {path} is not a physics-decoder checkpoint (written by "
+                              "train/train_physics_decoders.py)")
+    d = ck["dims"]
+    dec = PhysicsDecoders(d["ctx_dim"], d["latent_dim"], d["n_materials"], d["max_speed"],
+                          PhysicsDecoderConfig(**ck["config"]))
+    try:
+        dec.load_state_dict(ck["state_dict"])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{label}: {path} does not match the decoder architecture ({exc})") from None
+    return dec.eval()
 
 
 def decoder_config_dict(cfg: PhysicsDecoderConfig) -> dict:

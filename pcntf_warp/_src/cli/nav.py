@@ -1,0 +1,117 @@
+"""``pcntf eval nav``: the closed-loop navigation benchmark (paired episodes, every method, metrics, figure)."""
+
+from __future__ import annotations
+
+from .args import add_force, nonnegative_float, positive_float, positive_int, seed
+
+
+def register_eval(es) -> None:
+    from ..planning.evaluate import SUITES
+    from ..planning.methods import DEFAULT_METHODS, METHODS
+
+    n = es.add_parser("nav", help="closed-loop navigation benchmark (PC-NTF against ANTF, MPC, the oracle)",
+                      description="Drive the same episodes (paired, seeded) with every method in the Warp simulator "
+                      "and report success rate, SPL, time-SPL, collision rate, the Eikonal residual of each method's "
+                      "field and the replanning latency (median, p95, per stage), overall and per regime split, "
+                      "with Wilson 95%% intervals; writes OUT/nav.json and OUT/trajectories.png. Methods: "
+                      + ", ".join(METHODS) + ".")
+    where = n.add_mutually_exclusive_group(required=True)
+    where.add_argument("--suite", choices=SUITES, help="procedural benchmark scenes of a suite (seeds 1000..)")
+    where.add_argument("--scene", metavar="FILE.usda", help="one USD scene (its /World/Episodes, completed by "
+                       "sampling)")
+    n.add_argument("--episodes", type=positive_int, default=100, help="paired episodes (default 100)")
+    n.add_argument("--scenes", type=positive_int, default=4, help="scenes per suite (default 4)")
+    n.add_argument("--seed", type=seed, default=0, help="episode and noise seed, an integer in [0, 2**32)")
+    n.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                   help=f"comma-separated methods (default {','.join(DEFAULT_METHODS)})")
+    n.add_argument("--payload", type=nonnegative_float, default=None, help="payload [kg] for every episode")
+    n.add_argument("--friction-scale", type=positive_float, default=None,
+                   help="friction scale for every episode (e.g. 0.15: traction binds)")
+    n.add_argument("--map", choices=["known"], default="known",
+                   help="the map the methods plan on: known (the scene's grid; the online map is not wired into "
+                   "the closed loop yet)")
+    n.add_argument("--elwm", default="runs/elwm", help="ELWM training folder (default runs/elwm)")
+    n.add_argument("--generic", default="runs/generic", help="generic-WM training folder (default runs/generic)")
+    n.add_argument("--physics", default="runs/physics", help="folder with elwm_physics.pt and generic_physics.pt "
+                   "(train/train_physics_decoders.py; default runs/physics)")
+    n.add_argument("--fields", default="runs/fields", help="cache of per-scene time fields and benchmark scenes "
+                   "(default runs/fields; trained once per scene)")
+    n.add_argument("--field-steps", type=positive_int, default=None,
+                   help="training steps of a scene's neural field when it is trained (default: the preset)")
+    n.add_argument("--latency-cycles", type=positive_int, default=40, help="cycles of the single-robot latency run")
+    n.add_argument("--out", default="out/nav", help="output folder (default out/nav)")
+    n.add_argument("--quick", action="store_true", help="a few episodes, small fields (seconds to minutes)")
+    n.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
+    add_force(n)
+    n.add_argument("--json", action="store_true", help="print the results as JSON")
+    n.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import json
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    from ..errors import ArgumentError
+    from ..io import _json_default, claim_output, write_json
+    from ..planning.evaluate import NavConfig, evaluate_nav, load_world_models, scene_field, suite_scenes
+    from ..planning.methods import METHODS
+    from ..scenes.loader import load_scene
+
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise ArgumentError(f"--methods: unknown method(s) {bad or methods!r}; choose from {','.join(METHODS)}")
+    episodes = min(args.episodes, 4) if args.quick else args.episodes
+    cfg = NavConfig(episodes=episodes, seed=args.seed, methods=methods, scenes=1 if args.quick else args.scenes,
+                    payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
+                    field_steps=args.field_steps, latency_cycles=min(args.latency_cycles, 10) if args.quick
+                    else args.latency_cycles)
+    out = Path(args.out)
+    claim_output(out / "nav.json", args.force, "results file")
+    torch.set_num_threads(args.threads)
+    cache = Path(args.fields)
+    wms = {METHODS[m].world_model for m in methods} - {None}
+    models = load_world_models(wms, args.elwm, args.generic, args.physics)
+    if args.suite:
+        per = -(-cfg.episodes // cfg.scenes)
+        paths, scenes = suite_scenes(args.suite, cfg.scenes, per, cache)
+    else:
+        paths, scenes = [Path(args.scene)], [load_scene(args.scene)]
+    log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
+    if any(METHODS[m].field == "neural" for m in methods):
+        for i, scene in enumerate(scenes):
+            models.fields[i] = scene_field(scene, cache, cfg, log=log)
+    out.mkdir(parents=True, exist_ok=True)
+    from tqdm import tqdm
+
+    with tqdm(total=cfg.episodes * len(methods), desc="eval nav", unit="episode", disable=args.json,
+              file=sys.stderr) as bar:
+        result = evaluate_nav(paths, scenes, cfg, models, out=out, progress=bar.update, log=log)
+    write_json(out / "nav.json", result)
+    if args.json:
+        brief = {k: v for k, v in result.items() if k not in ("per_episode", "episode_table")}
+        print(json.dumps(brief, indent=2, default=_json_default))
+    else:
+        print(format_table(result))
+        print(f"wrote {out / 'nav.json'} and {result.get('figure')}")
+    return 0
+
+
+def format_table(result: dict) -> str:
+    """The methods' figures as a text table, overall and per split."""
+    cols = ("success_rate", "spl", "time_spl", "collision_rate", "eikonal_residual")
+    lines = []
+    for title, block in [("all", result["methods"])] + [(s, b["methods"]) for s, b in result["splits"].items()]:
+        lines.append(f"{title} ({next(iter(block.values()))['episodes']} episodes)")
+        lines.append(f"  {'method':18s}" + "".join(f"{c:>17s}" for c in cols) + "   success 95% CI"
+                     + ("      latency ms (median / p95)" if title == "all" else ""))
+        for name, m in block.items():
+            row = "".join(f"{m[c]:17.3f}" for c in cols) + f"   [{m['success_ci'][0]:.2f}, {m['success_ci'][1]:.2f}]"
+            if title == "all":
+                med, p95 = m.get("latency_ms_median", float("nan")), m.get("latency_ms_p95", float("nan"))
+                row += f"      {med:.1f} / {p95:.1f}"
+            lines.append(f"  {name:18s}" + row)
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""The closed-loop environment (batched on the Warp simulator, and as a ``gymnasium.Env``)."""

@@ -1,0 +1,1 @@
+"""PC-NTF and its baselines: candidates, world-model reranking, time-to-go fields, the projection layer."""

@@ -1,0 +1,432 @@
+"""The closed-loop navigation benchmark (the paper's Tables 3 and 4): paired episodes, every method, metrics.
+
+**Episodes.** A suite's benchmark scenes are ``scenes`` procedural scenes of seeds ``NAV_SCENE_SEED + k`` (never a
+world-model training scene: those use seeds below 100), with the suite's own start-goal sampling (rooms and heldout
+>= 4 m apart in a straight line, terrain per bay, all reachable); a ``--scene`` file uses its ``/World/Episodes``,
+completed with :func:`~pcntf_warp._src.env.gym_env.sample_queries` (>= 2 m apart) when more are asked for.
+Each episode draws its regime from :data:`REGIME_MIX`: 40% inside the world models' training ranges, 20% each with
+one factor outside (actuation delay / motor lag, payload 48-80 kg, friction x0.12-0.16 or rolling x2.2-2.6), the
+values from the world-model datasets' tables (``DatasetConfig``). ``--payload`` / ``--friction-scale`` override
+the drawn values for every episode. All methods run the same episodes with the same seeds (paired).
+
+**Metrics** (per method, over all episodes and per split), each a fraction or in seconds:
+
+- ``success_rate``: the robot's centre came within ``goal_radius`` (0.3 m) of the goal before the time limit
+  ``2 t* + 10 s`` without touching an obstacle; ``t*`` is the ``s*``-optimal time to go under the episode's true
+  regime (grid solver on the simulator's physics-speed envelope);
+- ``spl``: success x ``l* / max(l, l*)``, ``l*`` the grid solver's geodesic for the footprint (the paper's SPL);
+- ``time_spl``: success x ``t* / max(t, t*)`` (SPL rewards cutting across slow ground, time-SPL does not);
+- ``collision_rate``: episodes with any contact between the footprint and an obstacle (the episode ends there);
+- ``eikonal_residual``: mean ``|S |grad T| - 1|`` of the field the method planned with, at the end of the episode,
+  against the speed it planned with (``s_geo``, the decoded ``s_eff`` or the true ``s*``), over 2,000 free points;
+- ``latency_ms_median`` / ``latency_ms_p95``: the replanning cycle of one robot (a dedicated single-robot run of
+  ``latency_cycles`` cycles of the first episode), with the per-stage medians;
+- ``success_ci``: the Wilson 95% interval of the success rate.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ArgumentError
+from .methods import DEFAULT_METHODS, METHODS
+
+NAV_SCENE_SEED = 1000
+SUITES = ("rooms", "heldout", "terrain")
+#: (split, probability) of an episode's regime.
+REGIME_MIX = (("in_range", 0.4), ("extrap_actuation", 0.2), ("extrap_payload", 0.2), ("extrap_ground", 0.2))
+#: Splits reported beside the totals: by regime, and all regimes outside the training ranges together.
+OUTSIDE = "outside_training"
+
+
+@dataclass(frozen=True)
+class NavConfig:
+    """What ``pcntf eval nav`` runs (see the module docstring)."""
+
+    episodes: int = 100
+    seed: int = 0
+    methods: tuple[str, ...] = DEFAULT_METHODS
+    scenes: int = 4  # per suite
+    payload: float | None = None  # [kg], overrides the drawn regimes
+    friction_scale: float | None = None  # overrides the drawn regimes
+    goal_radius: float = 0.3  # [m]
+    latency_cycles: int = 40
+    field_steps: int | None = None  # neural-field training steps per scene (None: the preset)
+    quick: bool = False
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.scenes < 1:
+            raise ArgumentError(f"episodes and scenes must be >= 1, got {self.episodes}, {self.scenes}")
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise ArgumentError(f"unknown methods {unknown}; choose from {', '.join(METHODS)}")
+        if len(set(self.methods)) != len(self.methods):
+            raise ArgumentError(f"methods repeat: {list(self.methods)}")
+        if self.payload is not None and not (math.isfinite(self.payload) and self.payload >= 0):
+            raise ArgumentError(f"payload must be >= 0 [kg], got {self.payload}")
+        if self.friction_scale is not None and not (math.isfinite(self.friction_scale) and self.friction_scale > 0):
+            raise ArgumentError(f"friction_scale must be > 0, got {self.friction_scale}")
+
+
+@dataclass
+class NavEpisode:
+    scene: int  # index into the suite's scenes
+    start: tuple[float, float, float]
+    goal: tuple[float, float]
+    regime: object  # Regime
+    split: str
+    seed: int
+    t_star: float = float("nan")  # [s]
+    geodesic: float = float("nan")  # [m]
+
+    @property
+    def time_limit(self) -> float:
+        return 2.0 * self.t_star + 10.0
+
+
+# -- episodes -------------------------------------------------------------------------------------------------------
+def draw_regimes(n: int, rng: np.random.Generator, payload=None, friction_scale=None):
+    """``n`` ``(Regime, split)`` pairs from :data:`REGIME_MIX` and the datasets' regime tables."""
+    from ..data.generate import DatasetConfig
+    from ..env.vector import Regime
+
+    ds = DatasetConfig()
+    names, probs = zip(*REGIME_MIX)
+    out = []
+    for _ in range(n):
+        split = names[int(rng.choice(len(names), p=probs))]
+        configs, surfaces = ds.regime_pools("train" if split == "in_range" else split)
+        r = Regime.from_vector(ds.regime(int(rng.choice(configs)), int(rng.choice(surfaces))))
+        if payload is not None:
+            r = replace(r, payload_mass=float(payload))
+        if friction_scale is not None:
+            r = replace(r, friction_scale=float(friction_scale))
+        out.append((r, split))
+    return out
+
+
+def suite_scenes(suite: str, count: int, per_scene: int, cache: Path):
+    """The benchmark scenes of a suite (written once under ``cache/scenes``) and their loaded form."""
+    from ..io import atomic_path
+    from ..scenes.authoring import write_scene
+    from ..scenes.loader import load_scene
+    from ..scenes.suites import generate
+
+    if suite not in SUITES:
+        raise ArgumentError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
+    paths = []
+    for k in range(count):
+        p = cache / "scenes" / f"{suite}_{NAV_SCENE_SEED + k}_e{per_scene}.usda"
+        if not p.exists():
+            with atomic_path(p) as tmp:
+                write_scene(generate(suite, NAV_SCENE_SEED + k, episodes=per_scene), tmp)
+        paths.append(p)
+    return paths, [load_scene(p) for p in paths]
+
+
+def plan_episodes(scenes, n: int, cfg: NavConfig) -> list[NavEpisode]:
+    """``n`` paired episodes over ``scenes`` (round robin), their regimes, ``t*`` and geodesics."""
+    from ..env.gym_env import check_query, sample_queries
+
+    rng = np.random.default_rng([cfg.seed, 7])
+    per = [n // len(scenes) + (1 if i < n % len(scenes) else 0) for i in range(len(scenes))]
+    regimes = draw_regimes(n, rng, cfg.payload, cfg.friction_scale)
+    eps = []
+    for si, (scene, k) in enumerate(zip(scenes, per)):
+        queries = [(e.start, e.goal) for e in scene.episodes][:k]
+        if len(queries) < k:
+            queries += sample_queries(scene, k - len(queries), np.random.default_rng([cfg.seed, 8, si]))
+        for start, goal in queries:
+            check_query(scene, start, goal)
+            r, split = regimes[len(eps)]
+            eps.append(NavEpisode(si, tuple(float(v) for v in start), tuple(float(v) for v in goal), r, split,
+                                  int(rng.integers(2**31))))
+    for e in eps:
+        e.t_star, e.geodesic = optimal_time(scenes[e.scene], e)
+    return eps
+
+
+def optimal_time(scene, ep: NavEpisode) -> tuple[float, float]:
+    """``(t*, l*)``: the ``s*``-optimal time [s] under the episode's true regime and the geodesic length [m]."""
+    from ..eikonal.query import geodesic_length, sample_time
+    from ..eikonal.solver import EikonalConfig, solve_eikonal
+    from ..eikonal.speed import footprint_blocked
+    from ..sim.speed import effective_speed_grid
+
+    r = ep.regime
+    g, fr = scene.grid, scene.robot.footprint_radius
+    s_star = effective_speed_grid(g, r.robot(scene.robot), friction_scale=r.friction_scale,
+                                  rolling_scale=r.rolling_scale)
+    sol = solve_eikonal(g, ep.goal, s_star, blocked=footprint_blocked(g, fr), config=EikonalConfig(order=2))
+    t, _ = sample_time(sol, [ep.start[:2]])
+    return float(t[0]), float(geodesic_length(g, ep.start[:2], ep.goal, footprint_radius=fr))
+
+
+# -- models ---------------------------------------------------------------------------------------------------------
+@dataclass
+class NavModels:
+    """The frozen models the methods use (loaded once): world models, their physics decoders, neural fields."""
+
+    elwm: object = None
+    generic: object = None
+    decoders: dict = field(default_factory=dict)  # world-model name -> PhysicsDecoders
+    fields: dict = field(default_factory=dict)  # scene index -> TimeField
+
+
+def load_world_models(names, elwm_dir, generic_dir, physics_dir) -> NavModels:
+    """Load the world models and decoders ``names`` (``elwm``, ``generic``) need, with errors naming the option."""
+    from ..errors import CheckpointError
+    from ..wm.checkpoint import load_checkpoint
+    from ..wm.physics import load_physics_decoders
+
+    models = NavModels()
+    for name, folder in (("elwm", elwm_dir), ("generic", generic_dir)):
+        if name not in names:
+            continue
+        if not Path(folder).exists():
+            raise CheckpointError(f"--{name}: no world model at {folder} (train one with `pcntf train wm --model "
+                                  f"{name} --out {folder}`, about {12 if name == 'elwm' else 3} min on 2 cores, then "
+                                  f"`python train/train_physics_decoders.py`)")
+        wm = load_checkpoint(folder, expect=name, label=f"--{name}")
+        path = Path(physics_dir) / f"{name}_physics.pt"
+        dec = load_physics_decoders(path, label="--physics")
+        ctx, lat = wm.cfg.slow_dim + wm.cfg.meta_dim, wm.cfg.d_z
+        got = (dec.speed_net[0].in_features - 2 * dec.n_materials - 1,
+               (dec.consequence_net[0].in_features - 2 - ctx) // 2)
+        if got != (ctx, lat):
+            raise CheckpointError(f"--physics: {path} reads contexts of {got[0]} and latents of {got[1]}, the "
+                                  f"--{name} model {folder} gives {ctx} and {lat} (decoders of another model?)")
+        setattr(models, name, wm)
+        models.decoders[name] = dec
+    return models
+
+
+def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
+    """The scene's neural time field (clearance speed), trained once and cached in ``cache`` by scene hash."""
+    from ..fields.checkpoint import load_field, save_field
+    from ..fields.model import FieldConfig, GeoSpeed, scene_hash
+    from ..fields.train import FieldTrainConfig, train_field
+
+    steps_tag = "quick" if cfg.quick else f"s{cfg.field_steps or 'preset'}"
+    path = cache / "fields" / f"{scene_hash(scene.grid)[:16]}_{steps_tag}.pt"
+    if path.exists():
+        return load_field(path, grid=scene.grid)[0]
+    train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig()
+    if cfg.field_steps is not None:
+        train = train.with_steps(cfg.field_steps)
+    t0 = time.perf_counter()
+    res = train_field(scene, FieldConfig.quick() if cfg.quick else FieldConfig(), train)
+    speed = GeoSpeed.for_robot(scene.robot)
+    save_field(path, res.model, speed=speed, grid=scene.grid)
+    log(f"trained the time field of {scene.source if hasattr(scene, 'source') else 'a scene'} in "
+        f"{time.perf_counter() - t0:.0f} s ({train.steps} steps) -> {path}")
+    return res.model.eval()
+
+
+# -- one method on the episodes of one scene ------------------------------------------------------------------------
+def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, history: int, plan_cfg=None):
+    """The :class:`~.planner.Planner` of method ``spec`` for episodes ``eps`` of ``scene``."""
+    from ..data.fields import meta_vector
+    from ..eikonal.speed import footprint_blocked
+    from ..fields.model import GeoSpeed
+    from ..sim.speed import effective_speed_grid
+    from .planner import Planner, PlannerConfig
+    from .predictors import KinematicPredictor, SimulatorPredictor, WorldModelPredictor
+    from .timefield import GridTimeToGo, NeuralTimeToGo
+
+    plan_cfg = plan_cfg or PlannerConfig()
+    g, robot = scene.grid, scene.robot
+    blocked = footprint_blocked(g, robot.footprint_radius)
+    goals = np.array([e.goal for e in eps])
+    s_geo = GeoSpeed.for_robot(robot).grid(g).astype(np.float32)
+    if spec.speed == "true":
+        speeds = [effective_speed_grid(g, e.regime.robot(robot), friction_scale=e.regime.friction_scale,
+                                       rolling_scale=e.regime.rolling_scale) for e in eps]
+    else:
+        speeds = [s_geo.copy() for _ in eps]  # "eff" replaces these with the decoded speed at the first cycle
+    if spec.field == "grid":
+        field_ = GridTimeToGo(g, blocked, goals, speeds)
+    else:
+        field_ = NeuralTimeToGo(models.fields[eps[0].scene], g, blocked, goals, s_geo)
+    if spec.predictor == "kinematic":
+        pred = KinematicPredictor()
+    elif spec.predictor == "simulator":
+        pred = SimulatorPredictor([scene], params, np.zeros(len(eps), np.int64), history)
+    else:
+        wm = getattr(models, spec.predictor)
+        meta = np.array([meta_vector(e.regime.robot(robot)) for e in eps], np.float32)
+        pred = WorldModelPredictor(wm, models.decoders[spec.predictor], meta, spec.predictor, spec.shuffle_M)
+    return Planner(spec.name, g, robot, field_, pred, speeds, condition=spec.speed == "eff", config=plan_cfg,
+                   planner=spec.search)
+
+
+def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int, max_cycles: int | None = None,
+                 plan_cfg=None) -> dict:
+    """Drive episodes ``eps`` of ``scene`` closed-loop with method ``spec`` in one batch of the environment;
+    returns per-episode arrays (``success``, ``time``, ``length``, ``collision``, ``trajectory``, ...) and the
+    planner (for its timings)."""
+    from ..env.vector import EnvConfig, NavVectorEnv, history_for
+    from .predictors import History
+
+    hist_len = models.elwm.cfg.history if models.elwm is not None else 8
+    params = np.stack([e.regime.params(scene.robot) for e in eps])
+    history = max(3, history_for([e.regime.actuation_delay for e in eps], 0.1))
+    limits = np.array([int(math.ceil(e.time_limit / 0.1)) for e in eps])
+    if max_cycles is not None:
+        limits = np.minimum(limits, max_cycles)
+    env = NavVectorEnv([scene], EnvConfig(goal_radius=cfg.goal_radius, history=history,
+                                          render=spec.world_model is not None))
+    obs = env.reset([e.start for e in eps], params, 0, [e.goal for e in eps], seed=seed, max_steps=limits)
+    planner = build_planner(spec, scene, eps, models, params, history, plan_cfg)
+    hist = History(hist_len)
+    hist.push(obs, env)
+    traj = [env.state[:, :3].copy()]
+    length = np.zeros(len(eps))
+    while not env.done.all():
+        cmd = planner.act(hist, env.past[:, -1], active=~env.done)
+        before = env.state[:, :2].copy()
+        obs, _, _, _, info = env.step(cmd)
+        length += np.linalg.norm(info["state"][:, :2] - before, axis=1)
+        hist.push(obs, env)
+        traj.append(env.state[:, :3].copy())
+    t = env.done_step * 0.1
+    success = env.goal_reached & ~env.collision
+    return dict(success=success, time=t, length=length, collision=env.collision.copy(),
+                trajectory=np.stack(traj, 1), planner=planner)
+
+
+def episode_residual(planner, i: int, goal, n: int = 2000, seed: int = 0) -> float:
+    """Mean ``|S |grad T| - 1|`` of robot ``i``'s field against its planning speed at ``n`` free points."""
+    from ..eikonal.residual import residual_points
+
+    g = planner.grid
+    pts = residual_points(g, n, goal=np.asarray(goal)[None], blocked=planner.field.blocked, seed=seed)
+    _, grad = planner.field.query_subset([i], pts[None])
+    s = g.sample(planner.speed_grids[i], pts)
+    ok = s > 1e-3
+    return float(np.abs(s[ok] * np.linalg.norm(grad[0][ok], axis=1) - 1.0).mean())
+
+
+# -- metrics --------------------------------------------------------------------------------------------------------
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> list[float]:
+    """The Wilson score interval of a binomial proportion (95% by default)."""
+    if n == 0:
+        return [0.0, 1.0]
+    p = successes / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    # at p = 0 or 1 the interval ends exactly at the bound; round-off must not move it past the estimate
+    return [0.0 if successes == 0 else max(0.0, c - h), 1.0 if successes == n else min(1.0, c + h)]
+
+
+def episode_scores(success, time_s, length, t_star, geodesic) -> dict:
+    """Per-episode ``spl`` and ``time_spl`` (0 on failure)."""
+    success = np.asarray(success, bool)
+    spl = np.where(success, geodesic / np.maximum(length, geodesic), 0.0)
+    tspl = np.where(success, t_star / np.maximum(time_s, t_star), 0.0)
+    return {"spl": spl, "time_spl": tspl}
+
+
+def summarise(rows: list[dict]) -> dict:
+    """The JSON block of one method over episode rows (``success``, ``spl``, ``time_spl``, ``collision``,
+    ``residual``)."""
+    n = len(rows)
+    s = int(sum(r["success"] for r in rows))
+    mean = lambda k: float(np.mean([r[k] for r in rows])) if n else float("nan")  # noqa: E731
+    return {"episodes": n, "success_rate": s / n if n else float("nan"), "spl": mean("spl"),
+            "time_spl": mean("time_spl"), "collision_rate": mean("collision"), "eikonal_residual": mean("residual"),
+            "success_ci": wilson_interval(s, n)}
+
+
+def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Path | None = None, progress=None,
+                 log=print) -> dict:
+    """Run every method of ``cfg`` on the same episodes of ``scenes``; returns the JSON of ``pcntf eval nav``."""
+    from .planner import latency_summary
+
+    eps = plan_episodes(scenes, cfg.episodes, cfg)
+    rows = {m: [] for m in cfg.methods}
+    trajectories = {}
+    latency = {}
+    for name in cfg.methods:
+        spec = METHODS[name]
+        for si, scene in enumerate(scenes):
+            idx = [i for i, e in enumerate(eps) if e.scene == si]
+            if not idx:
+                continue
+            sub = [eps[i] for i in idx]
+            res = run_episodes(spec, scene, sub, models, cfg, seed=cfg.seed * 1000 + si)
+            sc = episode_scores(res["success"], res["time"], res["length"], np.array([e.t_star for e in sub]),
+                                np.array([e.geodesic for e in sub]))
+            for j, (i, e) in enumerate(zip(idx, sub)):
+                rows[name].append(dict(episode=i, split=e.split, success=bool(res["success"][j]),
+                                       collision=bool(res["collision"][j]), time=float(res["time"][j]),
+                                       length=float(res["length"][j]), spl=float(sc["spl"][j]),
+                                       time_spl=float(sc["time_spl"][j]),
+                                       residual=episode_residual(res["planner"], j, e.goal, seed=i)))
+            if si == 0:
+                trajectories[name] = res["trajectory"]
+            if progress is not None:
+                progress(len(sub))
+        # one robot (two for the shuffled-M ablation, which swaps M between robots)
+        first = [e for e in eps if e.scene == eps[0].scene][: 2 if spec.shuffle_M else 1]
+        lat_res = run_episodes(spec, scenes[first[0].scene], first, models, cfg, seed=cfg.seed,
+                               max_cycles=cfg.latency_cycles)
+        latency[name] = latency_summary(lat_res["planner"].timings)
+        log(f"{name}: success {np.mean([r['success'] for r in rows[name]]):.2f}, "
+            f"latency {latency[name].get('latency_ms_median', float('nan')):.1f} ms")
+    result = {"episodes": len(eps), "suite_scenes": [str(p) for p in scene_paths], "methods": {}, "splits": {},
+              "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
+              "regime_mix": dict(REGIME_MIX)}
+    for name in cfg.methods:
+        result["methods"][name] = {**summarise(rows[name]), **latency[name]}
+    splits = sorted({e.split for e in eps})
+    for split in [*splits, OUTSIDE]:
+        block = {}
+        for name in cfg.methods:
+            sel = [r for r in rows[name] if (r["split"] != "in_range" if split == OUTSIDE else r["split"] == split)]
+            if sel:
+                block[name] = summarise(sel)
+        if block:
+            result["splits"][split] = {"methods": block}
+    result["per_episode"] = {name: rows[name] for name in cfg.methods}
+    result["episode_table"] = [dict(scene=e.scene, start=list(e.start), goal=list(e.goal), split=e.split,
+                                    regime=e.regime.vector(), t_star=e.t_star, geodesic=e.geodesic) for e in eps]
+    if out is not None:
+        _plot_trajectories(scenes[0], [e for e in eps if e.scene == 0], trajectories, out / "trajectories.png")
+        result["figure"] = str(out / "trajectories.png")
+    return result
+
+
+def _plot_trajectories(scene, eps, trajectories: dict, dest: Path) -> None:
+    """One panel per method: the first scene's episodes, same starts and goals, as driven."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..io import save_figure
+    from ..scenes.render import plot_scene
+
+    names = list(trajectories)
+    cols = min(3, len(names))
+    rows = int(math.ceil(len(names) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.5 * rows), squeeze=False)
+    cmap = matplotlib.colormaps["tab10"]
+    for ax, name in zip(axes.flat, names):
+        plot_scene(scene, ax=ax, episodes=False, title=name)
+        tr = trajectories[name]
+        for j, e in enumerate(eps):
+            ax.plot(tr[j, :, 0], tr[j, :, 1], "-", color=cmap(j % 10), lw=1.2)
+            ax.plot(*e.start[:2], "o", color=cmap(j % 10), ms=4)
+            ax.plot(*e.goal, "*", color=cmap(j % 10), ms=8)
+        if ax.get_legend() is not None:
+            ax.get_legend().remove()
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    save_figure(fig, dest)

@@ -1,0 +1,52 @@
+"""The navigation methods, declared once: which predictor, which field, which speed, which search.
+
+========================  ==============================  =============  ===================  ========
+method                    predictor                       field          field speed          search
+========================  ==============================  =============  ===================  ========
+``antf``                  kinematic unicycle              neural         ``s_geo``            rank
+``mpc``                   generic WM                      neural         ``s_geo``            CEM
+``pcntf``                 ELWM + physics decoders         neural         ``s_eff`` (decoded)  rank
+``oracle``                Warp simulator, true regime     grid solver    ``s*`` (true)        rank
+``pcntf-grid``            ELWM + physics decoders         grid solver    ``s_eff`` (decoded)  rank
+``antf-grid``             kinematic unicycle              grid solver    ``s_geo``            rank
+``pcntf-nocond``          ELWM + physics decoders         neural         ``s_geo``            rank
+``pcntf-shuffledM``       ELWM, ``M`` shuffled            neural         ``s_eff`` (decoded)  rank
+``pcntf-generic``         generic WM + its decoders       neural         ``s_eff`` (decoded)  rank
+========================  ==============================  =============  ===================  ========
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    name: str
+    predictor: str  # "kinematic" | "elwm" | "generic" | "simulator"
+    field: str  # "neural" | "grid"
+    speed: str  # "geo" | "eff" | "true"
+    search: str = "rank"  # "rank" | "cem"
+    shuffle_M: bool = False
+
+    @property
+    def world_model(self) -> str | None:
+        return self.predictor if self.predictor in ("elwm", "generic") else None
+
+
+METHODS = {m.name: m for m in (
+    MethodSpec("antf", "kinematic", "neural", "geo"),
+    MethodSpec("mpc", "generic", "neural", "geo", search="cem"),
+    MethodSpec("pcntf", "elwm", "neural", "eff"),
+    MethodSpec("oracle", "simulator", "grid", "true"),
+    MethodSpec("pcntf-grid", "elwm", "grid", "eff"),
+    MethodSpec("antf-grid", "kinematic", "grid", "geo"),
+    MethodSpec("pcntf-nocond", "elwm", "neural", "geo"),
+    MethodSpec("pcntf-shuffledM", "elwm", "neural", "eff", shuffle_M=True),
+    MethodSpec("pcntf-generic", "generic", "neural", "eff"),
+)}
+
+#: What ``pcntf eval nav`` runs without ``--methods``.
+DEFAULT_METHODS = ("antf", "mpc", "pcntf", "oracle", "pcntf-grid")
+#: The Table 4 ablations, in the paper's order (best first).
+ABLATION_METHODS = ("pcntf", "pcntf-generic", "pcntf-shuffledM", "pcntf-nocond")

@@ -1,0 +1,257 @@
+"""The replanning cycle of PC-NTF and its baselines, for a batch of robots in one scene.
+
+In the paper's order, every cycle (:meth:`Planner.act`):
+
+1. query the time field at the current pose: the nominal descent direction ``-grad T``;
+2. the shared candidate set (:mod:`.candidates`);
+3. the method's predictor rolls every candidate out from the same history (:mod:`.predictors`);
+4. each candidate costs ``T(x_hat_{t+H}, g) + dT_phys`` plus penalties (:func:`candidate_costs`);
+5. the first command of the cheapest feasible candidate passes the projection ``Pi_C`` (:mod:`.projection`).
+
+The time field changes only with the decoded physics condition: every ``condition_every`` cycles the method's
+speed (``s_eff`` decoded from the world model's current context) replaces the field's (a grid re-solve, or a
+bounded fine-tuning of the neural field); that time is its own latency stage, ``field_update``. The sampling-MPC
+baseline (``planner="cem"``) replaces steps 2-4 by cross-entropy search with the same model-evaluation budget.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import ArgumentError
+from .candidates import CandidateConfig, CommandLimits, candidate_commands
+from .predictors import History, Prediction
+from .projection import ProjectionConfig, project, unsafe_mask
+
+#: Latency stages of a cycle, in order.
+STAGES = ("field_update", "field_query", "candidates", "encode", "rollout", "decode", "cost", "projection")
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """Weights of the candidate cost (each term in seconds of time-to-go)."""
+
+    delay: float = 1.0  # x dT_phys [s]
+    tracking: float = 0.5  # [s per m/s] of RMS tracking error
+    speed_limit: float = 2.0  # [s per m/s] of predicted speed above the field's speed at the predicted position
+    smoothness: float = 0.1  # [s per (m/s)^2] of change of the first command
+    contact: float = 3.0  # [s] per unit contact probability
+    slip: float = 1.0  # [s] per unit slip fraction
+    margin: float = 0.0  # [m] beyond the footprint for the predicted poses to count as feasible
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    candidates: CandidateConfig = field(default_factory=CandidateConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    condition_every: int = 10  # cycles between physics-condition updates of the field
+    condition_steps: int = 8  # gradient steps of a neural field's update
+    cem_iterations: int = 2
+    cem_elites: int = 4
+    seed: int = 0
+
+
+def candidate_costs(pred: Prediction, t_end: np.ndarray, speed_at: np.ndarray, cands: np.ndarray, prev: np.ndarray,
+                    infeasible: np.ndarray, cost: CostConfig) -> np.ndarray:
+    """``[E, N]`` cost of each candidate ``cands [E, N, H, 2]``: ``T(x_hat_{t+H}) + dT_phys`` plus the penalties of
+    :class:`CostConfig`; ``inf`` where infeasible (a predicted pose unsafe, or the end unreachable). ``speed_at
+    [E, N, H+1]`` is the field's speed at the predicted positions.
+
+    ``dT_phys`` and the tracking penalty count what is particular to the candidate: the part of its predicted
+    delay (tracking error) beyond the robot's shared lag, the median over the candidates that command at least
+    half the largest commanded progress. That shared part already shows in every ``x_hat_{t+H}``; counting it
+    again would make standing still the cheapest choice from rest (a candidate that commands no progress has no
+    delay)."""
+    progress = np.abs(cands[..., 0]).sum(-1)
+    substantial = progress >= 0.5 * progress.max(axis=1, keepdims=True)
+
+    def own(x):
+        base = np.nanmedian(np.where(substantial, x, np.nan), axis=1, keepdims=True)
+        return np.clip(x - np.nan_to_num(base), 0.0, None)
+
+    over = np.clip(np.abs(pred.speed) - speed_at, 0.0, None).mean(-1)
+    change = ((cands[:, :, 0] - prev[:, None]) ** 2).sum(-1)
+    c = (t_end + cost.delay * own(pred.dT) + cost.tracking * own(pred.tracking) + cost.speed_limit * over
+         + cost.smoothness * change + cost.contact * pred.contact + cost.slip * pred.slip)
+    return np.where(infeasible | ~np.isfinite(t_end), np.inf, c)
+
+
+class Planner:
+    """One method for the robots of one scene (see the module docstring).
+
+    ``field``: a :class:`~.timefield.GridTimeToGo` or :class:`~.timefield.NeuralTimeToGo` for the robots' goals;
+    ``speed``: the method's field speed, ``"geo"`` (a fixed grid, given), ``"eff"`` (decoded from the world model)
+    or a fixed per-robot list (the oracle's true envelope); ``predictor``: from :mod:`.predictors`.
+    """
+
+    def __init__(self, name: str, grid, robot, field, predictor, speed_grids, condition: bool,
+                 config: PlannerConfig = PlannerConfig(), planner: str = "rank", dt: float = 0.1):
+        if planner not in ("rank", "cem"):
+            raise ArgumentError(f"planner must be 'rank' or 'cem', got {planner!r}")
+        self.name, self.grid, self.robot, self.field, self.predictor = name, grid, robot, field, predictor
+        self.config, self.kind, self.dt = config, planner, dt
+        self.limits = CommandLimits.for_robot(robot, dt)
+        self.speed_grids = speed_grids  # [E] list of [ny, nx] speed of the field, for the speed-limit penalty
+        self.condition = condition
+        self.unsafe_plan = unsafe_mask(grid, robot.footprint_radius, config.cost.margin)
+        self.unsafe_exec = unsafe_mask(grid, robot.footprint_radius, config.projection.margin)
+        self.cycles = 0
+        self.timings: list[dict] = []
+        self.flags: list[np.ndarray] = []
+        self.rng = np.random.default_rng(config.seed)
+        self._inputs = None
+        self._mean = None
+
+    # -- the cycle ---------------------------------------------------------------------------------------------
+    def act(self, hist: History, prev: np.ndarray, active=None) -> np.ndarray:
+        """Commands ``[E, 2]`` for the robots' current ``hist`` and previous commands ``prev [E, 2]``; ``active``
+        (``[E]`` bool) limits the work to robots still running (the others get a stop)."""
+        e = len(prev)
+        active = np.ones(e, bool) if active is None else np.asarray(active, bool)
+        times = dict.fromkeys(STAGES, 0.0)
+        out = np.zeros((e, 2), np.float32)
+        idx = np.nonzero(active)[0]
+        if len(idx) == 0:
+            return out
+        sub = _SubHistory(hist, idx)
+        state = None
+        t0 = time.perf_counter()
+        if hasattr(self.predictor, "encode"):
+            state = self.predictor.encode(sub)
+        t_enc = time.perf_counter() - t0
+        if self.condition and self.cycles % self.config.condition_every == 0:
+            t0 = time.perf_counter()
+            self._update_condition(state, idx)
+            times["field_update"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pose = sub.pose
+        _, grad = self.field.query_subset(idx, pose[:, None, :2])
+        g = -grad[:, 0]
+        to_goal = self.field.goals[idx] - pose[:, :2]
+        flat = np.linalg.norm(g, axis=1) < 1e-6
+        g[flat] = to_goal[flat]
+        nominal = np.arctan2(g[:, 1], g[:, 0])
+        times["field_query"] = time.perf_counter() - t0
+        if self.kind == "rank":
+            t0 = time.perf_counter()
+            cands = candidate_commands(pose, nominal, prev[idx], self.limits, self.config.candidates)
+            times["candidates"] = time.perf_counter() - t0
+            best, stages = self._rank(sub, idx, cands, prev[idx], state, times)
+        else:
+            best, stages = self._cem(sub, idx, nominal, prev[idx], state, times)
+        times["encode"] += t_enc
+        t0 = time.perf_counter()
+        safe, flags = project(best, prev[idx], pose, self.unsafe_exec, self.grid, self.limits,
+                              self.config.projection)
+        times["projection"] = time.perf_counter() - t0
+        out[idx] = safe
+        self.flags.append(flags)
+        self.timings.append(times)
+        self.cycles += 1
+        return out
+
+    def _evaluate(self, sub, idx, cands, prev, state, times) -> np.ndarray:
+        if state is not None:
+            pred = self.predictor.predict(sub, cands, state=state)
+        else:
+            pred = self.predictor.predict(sub, cands)
+        for k, v in pred.stages.items():
+            times[k] += v
+        t0 = time.perf_counter()
+        e, n, h1 = pred.poses.shape[:3]
+        t_end, _ = self.field.query_subset(idx, pred.poses[:, :, -1, :2])
+        xy = pred.poses[..., :2].reshape(-1, 2)
+        speed_at = np.stack([self.grid.sample(self.speed_grids[i], pred.poses[j, ..., :2].reshape(-1, 2))
+                             for j, i in enumerate(idx)]).reshape(e, n, h1)
+        c = self.grid.cell_of(xy)
+        ny, nx = self.grid.shape
+        inside = (c[:, 0] >= 0) & (c[:, 0] < nx) & (c[:, 1] >= 0) & (c[:, 1] < ny)
+        bad = ~inside | self.unsafe_plan[np.clip(c[:, 1], 0, ny - 1), np.clip(c[:, 0], 0, nx - 1)]
+        infeasible = bad.reshape(e, n, h1)[:, :, 1:].any(-1)
+        cost = candidate_costs(pred, t_end, speed_at, cands, prev, infeasible, self.config.cost)
+        times["cost"] += time.perf_counter() - t0
+        return cost
+
+    def _rank(self, sub, idx, cands, prev, state, times):
+        cost = self._evaluate(sub, idx, cands, prev, state, times)
+        pick = np.argmin(np.where(np.isfinite(cost), cost, np.inf), axis=1)
+        none = ~np.isfinite(cost).any(1)
+        best = cands[np.arange(len(idx)), pick, 0].copy()
+        best[none] = 0.0  # nothing feasible: stop (the projection keeps it a stop)
+        self.last_costs, self.last_candidates = cost, cands
+        return best, times
+
+    def _cem(self, sub, idx, nominal, prev, state, times):
+        """Cross-entropy search over command sequences with ``N`` model evaluations per cycle in total."""
+        cfg = self.config
+        n_total = cfg.candidates.count
+        per_iter = max(cfg.cem_elites + 1, n_total // cfg.cem_iterations)
+        h = cfg.candidates.horizon
+        e = len(idx)
+        t0 = time.perf_counter()
+        seed = candidate_commands(sub.pose, nominal, prev, self.limits,
+                                  CandidateConfig(speeds=(1.0,), headings=(0.0,), horizon=h))[:, 0]
+        mean = seed.astype(np.float64)
+        std = np.broadcast_to(np.array([0.3 * self.limits.v_max, 0.6 * self.limits.w_max]), mean.shape).copy()
+        times["candidates"] += time.perf_counter() - t0
+        best_seq, best_cost = seed.copy(), np.full(e, np.inf)
+        for _ in range(cfg.cem_iterations):
+            t0 = time.perf_counter()
+            raw = mean[:, None] + std[:, None] * self.rng.standard_normal((e, per_iter, h, 2))
+            raw[:, 0] = mean  # keep the current mean in the population
+            seqs = np.empty_like(raw)
+            last = np.broadcast_to(prev[:, None], (e, per_iter, 2))
+            for k in range(h):
+                seqs[:, :, k] = self.limits.clip_step(raw[:, :, k], last)
+                last = seqs[:, :, k]
+            seqs = seqs.astype(np.float32)
+            times["candidates"] += time.perf_counter() - t0
+            cost = self._evaluate(sub, idx, seqs, prev, state, times)
+            order = np.argsort(np.where(np.isfinite(cost), cost, 1e9), axis=1)[:, : cfg.cem_elites]
+            elite = np.take_along_axis(seqs, order[:, :, None, None], 1)
+            mean, std = elite.mean(1), elite.std(1) + 1e-3
+            c0 = np.take_along_axis(cost, order[:, :1], 1)[:, 0]
+            better = c0 < best_cost
+            best_cost[better] = c0[better]
+            best_seq[better] = elite[better, 0]
+        best = best_seq[:, 0].copy()
+        best[~np.isfinite(best_cost)] = 0.0
+        return best, times
+
+    def _update_condition(self, state, idx) -> None:
+        """The physics condition of the robots' fields: ``s_eff`` decoded from their current context."""
+        from ..wm.physics import speed_inputs
+
+        if self._inputs is None:
+            self._inputs = speed_inputs(self.grid, self.robot.footprint_radius)
+        grids = self.predictor.speed_grid(state, self.grid, self.robot.footprint_radius, self._inputs)
+        for j, i in enumerate(idx):
+            self.speed_grids[i] = np.maximum(grids[j], 1e-3) * self.grid.free
+        self.field.set_speed_subset(idx, [self.speed_grids[i] for i in idx], self.config.condition_steps,
+                                    seed=self.config.seed + self.cycles)
+
+
+class _SubHistory:
+    """The rows ``idx`` of a :class:`History` (robots still running)."""
+
+    def __init__(self, hist: History, idx: np.ndarray):
+        self.length, self.idx = hist.length, np.asarray(idx)
+        take = lambda a: None if a is None else a[idx]  # noqa: E731
+        self.rgbd, self.proprio, self.pose = take(hist.rgbd), take(hist.proprio), take(hist.pose)
+        self.state, self.past = take(hist.state), take(hist.past)
+
+
+def latency_summary(timings: list[dict]) -> dict:
+    """Median and p95 [ms] of the total cycle time and of every stage."""
+    if not timings:
+        return {"cycles": 0}
+    tot = np.array([sum(t.values()) for t in timings]) * 1e3
+    out = {"cycles": len(timings), "latency_ms_median": float(np.median(tot)),
+           "latency_ms_p95": float(np.percentile(tot, 95)), "stages_ms_median": {}}
+    for s in STAGES:
+        out["stages_ms_median"][s] = float(np.median([t[s] for t in timings]) * 1e3)
+    return out

@@ -1,0 +1,206 @@
+"""How each method predicts the execution of a candidate: :class:`Prediction` from a kinematic model (ANTF), a
+world model and its physics decoders (PC-NTF, Generic WM), or the Warp simulator under the true regime (oracle).
+
+Every predictor takes the robots' :class:`History` and candidate commands ``[E, N, H, 2]`` and returns world-frame
+poses ``[E, N, H + 1, 3]`` (the first is the current pose), body speeds ``[E, N, H + 1]`` [m/s], the execution
+delay ``dT [E, N]`` [s] (``>= 0``, the extra time the executed progress costs against the commanded one), the
+tracking error [m/s], the slip fraction and the contact probability.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..errors import ArgumentError
+from .candidates import unicycle
+
+
+@dataclass
+class Prediction:
+    poses: np.ndarray  # [E, N, H+1, 3] world frame
+    speed: np.ndarray  # [E, N, H+1] body forward speed [m/s]
+    dT: np.ndarray  # [E, N] [s]
+    tracking: np.ndarray  # [E, N] [m/s]
+    slip: np.ndarray  # [E, N] [-]
+    contact: np.ndarray  # [E, N] probability
+    stages: dict = field(default_factory=dict)  # seconds per stage (encode, rollout, decode)
+
+
+@dataclass
+class History:
+    """What the robots have sensed so far (the newest ``length`` steps), in the world models' input layout:
+    ``rgbd [E, L, 4, H, W]`` (RGB in [0, 1], depth [m]), ``proprio [E, L, 7]`` (IMU, odometry, previous command),
+    the ground truth of the simulator for the oracle (``state [E, 10]``, ``past [E, D, 2]``), and poses."""
+
+    length: int
+    rgbd: np.ndarray | None = None
+    proprio: np.ndarray | None = None
+    pose: np.ndarray | None = None
+    state: np.ndarray | None = None
+    past: np.ndarray | None = None
+    steps: int = 0
+
+    def push(self, obs: dict, env=None) -> None:
+        """Append one observation of :class:`~pcntf_warp._src.env.vector.NavVectorEnv` (at the first one the
+        history is filled with it: the robot stood still before the episode)."""
+        proprio = np.concatenate([obs["imu"], obs["prev_command"]], 1).astype(np.float32)
+        frames = None
+        if "rgb" in obs:
+            frames = np.concatenate([obs["rgb"].astype(np.float32) / 255.0, obs["depth"][:, None]], 1)
+        if self.proprio is None:
+            self.proprio = np.repeat(proprio[:, None], self.length, 1)
+            self.rgbd = None if frames is None else np.repeat(frames[:, None], self.length, 1)
+        else:
+            self.proprio = np.concatenate([self.proprio[:, 1:], proprio[:, None]], 1)
+            if frames is not None:
+                self.rgbd = np.concatenate([self.rgbd[:, 1:], frames[:, None]], 1)
+        self.pose = obs["pose"].astype(np.float64)
+        if env is not None:
+            self.state, self.past = env.state.copy(), env.past.copy()
+        self.steps += 1
+
+
+def rows(hist, total: int) -> np.ndarray:
+    """The robots of the batch that ``hist`` holds (a planner passes the running ones)."""
+    return np.asarray(getattr(hist, "idx", np.arange(total)))
+
+
+class KinematicPredictor:
+    """Perfect tracking on the unicycle (what a geometry-only planner assumes): no delay, no slip, no contact."""
+
+    name = "kinematic"
+
+    def __init__(self, dt: float = 0.1):
+        self.dt = dt
+
+    def predict(self, hist: History, commands: np.ndarray) -> Prediction:
+        e, n = commands.shape[:2]
+        poses = unicycle(np.broadcast_to(hist.pose[:, None], (e, n, 3)), commands, self.dt)
+        speed = np.concatenate([np.zeros((e, n, 1)), commands[..., 0]], -1)
+        zeros = np.zeros((e, n))
+        return Prediction(poses, speed, zeros, zeros, zeros, zeros)
+
+
+def to_world(pose: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """Poses ``rel [..., 3]`` relative to ``pose [..., 3]`` -> world frame."""
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    x = pose[..., 0] + c * rel[..., 0] - s * rel[..., 1]
+    y = pose[..., 1] + s * rel[..., 0] + c * rel[..., 1]
+    return np.stack([x, y, pose[..., 2] + rel[..., 2]], -1)
+
+
+class WorldModelPredictor:
+    """A frozen world model (ELWM or the generic one) and its physics decoders: one encoding of the shared history
+    per robot, one latent rollout per candidate, the decoders on the rollout's ends.
+
+    ``shuffle_M``: the Table 4 ablation, the slow context ``M`` permuted across the robots of the batch (a cyclic
+    shift, so no robot keeps its own)."""
+
+    def __init__(self, model, decoders, meta: np.ndarray, name: str = "elwm", shuffle_M: bool = False):
+        self.model, self.decoders, self.name, self.shuffle_M = model.eval(), decoders.eval(), name, shuffle_M
+        self.meta = torch.as_tensor(np.asarray(meta, np.float32))
+        self.dt = float(model.cfg.dt)
+        self._bank = None
+        if model.cfg.horizon < 1:
+            raise ArgumentError("the world model needs a horizon >= 1")
+
+    @torch.no_grad()
+    def encode(self, hist: History):
+        if hist.rgbd is None:
+            raise ArgumentError(f"{self.name}: the world model needs camera frames (EnvConfig(render=True))")
+        r = rows(hist, len(self.meta))
+        state = self.model.encode(torch.as_tensor(hist.rgbd), torch.as_tensor(hist.proprio), self.meta[r])
+        if self.shuffle_M:
+            if len(self.meta) < 2:
+                raise ArgumentError("the shuffled-M ablation needs a batch of at least two robots")
+            if self._bank is None:
+                self._bank = state.M.new_zeros((len(self.meta), state.M.shape[1]))
+                self._bank[r] = state.M
+            self._bank[r] = state.M
+            # every robot gets the latest M of the next robot of the batch (cyclically), never its own
+            state = state.with_slow(self._bank[(torch.as_tensor(r) + 1) % len(self.meta)])
+        return state
+
+    @torch.no_grad()
+    def predict(self, hist: History, commands: np.ndarray, state=None) -> Prediction:
+        e, n, h = commands.shape[:3]
+        t0 = time.perf_counter()
+        state = self.encode(hist) if state is None else state
+        t1 = time.perf_counter()
+        s = state.repeat_interleave(n)
+        cmd = torch.as_tensor(commands.reshape(e * n, h, 2))
+        roll = self.model.rollout(s, cmd)
+        t2 = time.perf_counter()
+        motion = self.model.decode(s, roll)
+        cons = self.decoders.consequences(s.ctx, s.z, roll.z[:, -1], cmd)
+        t3 = time.perf_counter()
+        rel = motion.pose.numpy().reshape(e, n, h, 3)
+        poses = np.concatenate([np.broadcast_to(hist.pose[:, None, None], (e, n, 1, 3)),
+                                to_world(hist.pose[:, None, None], rel)], 2)
+        speed = motion.twist[..., 0].numpy().reshape(e, n, h + 1)
+        get = lambda k: cons[k].numpy().reshape(e, n)  # noqa: E731
+        return Prediction(poses, speed, get("dT"), get("tracking"), get("slip"),
+                          1.0 / (1.0 + np.exp(-get("contact_logit"))),
+                          {"encode": t1 - t0, "rollout": t2 - t1, "decode": t3 - t2})
+
+    @torch.no_grad()
+    def speed_grid(self, state, grid, footprint_radius: float, inputs=None) -> np.ndarray:
+        """``[E, ny, nx]`` the decoded ``s_eff`` [m/s] of every robot over the free cells of ``grid`` (0 elsewhere):
+        the physics condition of the robot's field."""
+        from ..wm.physics import speed_inputs
+
+        free, mat, near, clear = inputs or speed_inputs(grid, footprint_radius)
+        out = np.zeros((len(state), *grid.shape), np.float32)
+        mat_t, near_t, clear_t = (torch.as_tensor(a) for a in (mat, near, clear))
+        for i in range(len(state)):
+            ctx = state.ctx[i : i + 1].expand(len(free), -1)
+            out[i, free[:, 0], free[:, 1]] = self.decoders.speed(ctx, mat_t, near_t, clear_t).numpy()
+        return out
+
+
+class SimulatorPredictor:
+    """The oracle: the Warp simulator under each robot's true regime, from its true state and command history."""
+
+    name = "simulator"
+
+    def __init__(self, scenes, params: np.ndarray, world: np.ndarray, history: int, sim=None):
+        from ..sim.config import SimConfig
+        from ..sim.worlds import WorldStack
+
+        self.worlds = WorldStack([s.grid for s in scenes])
+        self.params, self.world, self.history = np.asarray(params, np.float32), np.asarray(world), history
+        self.sim = sim or SimConfig()
+        self.dt = self.sim.dt
+        self._engine = None
+
+    def predict(self, hist: History, commands: np.ndarray) -> Prediction:
+        from ..sim.rollout import RolloutEngine
+
+        e, n, h = commands.shape[:3]
+        t0 = time.perf_counter()
+        if self._engine is None or self._engine.batch != e * n or self._engine.steps != h:
+            self._engine = RolloutEngine(self.worlds, e * n, h, self.sim, history=self.history)
+        rep = lambda a: np.repeat(a, n, 0)  # noqa: E731
+        r_ = rows(hist, len(self.params))
+        self._engine.set_inputs(world=rep(self.world[r_]), params=rep(self.params[r_]),
+                                commands=commands.reshape(e * n, h, 2),
+                                prev_command=rep(hist.past), state0=rep(hist.state))
+        self._engine.forward()
+        r = self._engine.result
+        st = r.states.reshape(e, n, h + 1, -1)
+        poses = st[..., :3].astype(np.float64)
+        psi = st[..., 2]
+        speed = np.cos(psi) * st[..., 3] + np.sin(psi) * st[..., 4]
+        step_len = np.linalg.norm(np.diff(r.substates[..., :2], axis=1), axis=2)
+        p_exec = step_len.sum(1).reshape(e, n)
+        p_cmd = np.abs(commands[..., 0]).sum(-1) * self.dt
+        d_t = np.where(p_cmd > 1e-3, h * self.dt * np.clip(1.0 - p_exec / np.maximum(p_cmd, 1e-3), 0.0, None), 0.0)
+        tracking = np.sqrt(((speed[..., 1:] - commands[..., 0]) ** 2).mean(-1))
+        en = r.energy.reshape(e, n, -1, 4).sum(2)
+        slip = np.clip(en[..., 1] / np.maximum(en[..., 0], 1e-3), 0.0, 1.0)
+        contact = (r.contact.reshape(e, n, -1).max(-1) > 0).astype(np.float64)
+        return Prediction(poses, speed, d_t, tracking, slip, contact, {"rollout": time.perf_counter() - t0})

@@ -1,0 +1,97 @@
+"""The projection ``Pi_C`` between the planner and the robot: limits, observed free space, emergency stop.
+
+A command is admitted when the unicycle arc it starts, continued until the robot could have braked to a stop
+(at ``braking_decel`` after ``reaction`` [s]), keeps the footprint (``footprint_radius + margin``) in observed free
+space: no obstacle and no unknown cell under it. Otherwise the forward speed is reduced (halved, then quartered)
+with the turn kept, and at last set to zero (turning on the spot moves no part of a disc footprint into a new
+place). A robot whose footprint already overlaps an obstacle or unknown space gets a full stop (the emergency
+stop). Velocity and acceleration limits are applied first; only the safety reductions may decelerate faster than
+``max_accel`` (a stop is always allowed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..scenes.grid import UNKNOWN
+from .candidates import CommandLimits
+
+#: Projection outcomes (the ``flags`` of :func:`project`).
+ADMITTED, SLOWED, TURN_ONLY, EMERGENCY_STOP = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class ProjectionConfig:
+    margin: float = 0.05  # [m] beyond the footprint radius
+    braking_decel: float = 1.0  # [m/s^2] assumed when checking that a stop stays inside free space
+    reaction: float = 0.3  # [s] before braking starts (covers actuation delay and motor lag)
+    sample_spacing: float = 0.05  # [m] along the arc
+
+
+def unsafe_mask(grid, footprint_radius: float, margin: float) -> np.ndarray:
+    """``[ny, nx]`` cells where the robot's centre may not be: within ``footprint_radius + margin`` of an obstacle,
+    or with unknown space under the footprint."""
+    from ..sim.speed import min_filter
+
+    r = footprint_radius + margin
+    unknown = (grid.occupancy == UNKNOWN).astype(np.float32)
+    cells = int(np.ceil(r / grid.resolution))
+    near_unknown = -min_filter(-unknown, cells) > 0 if unknown.any() else np.zeros(grid.shape, bool)
+    return (np.asarray(grid.sdf) < r) | near_unknown | ~(grid.free | (grid.occupancy == UNKNOWN))
+
+
+def _hits(unsafe: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
+    c = grid.cell_of(xy)
+    ny, nx = grid.shape
+    inside = (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
+    hit = ~inside
+    ix, iy = np.clip(c[..., 0], 0, nx - 1), np.clip(c[..., 1], 0, ny - 1)
+    return hit | unsafe[iy, ix]
+
+
+def arc_is_safe(unsafe: np.ndarray, grid, pose: np.ndarray, cmd: np.ndarray, config: ProjectionConfig,
+                dt: float) -> np.ndarray:
+    """``[E]`` whether holding ``cmd [E, 2]`` for one step, then braking, keeps the centre out of ``unsafe``."""
+    v = np.abs(cmd[:, 0])
+    horizon = dt + config.reaction + v / config.braking_decel  # [s] until stopped (held speed: conservative)
+    dist = v * horizon + 1e-9
+    n = int(np.ceil(float(dist.max()) / config.sample_spacing)) + 1
+    frac = np.linspace(0.0, 1.0, n)
+    t = horizon[:, None] * frac[None]  # [E, n]
+    w = cmd[:, 1:2]
+    psi = pose[:, 2:3] + w * t
+    # the exact arc of constant (v, w), in closed form (straight where w ~ 0)
+    small = np.abs(w) < 1e-6
+    ws = np.where(small, 1.0, w)
+    vs = cmd[:, 0:1]
+    dx = np.where(small, vs * t * np.cos(pose[:, 2:3]), vs / ws * (np.sin(psi) - np.sin(pose[:, 2:3])))
+    dy = np.where(small, vs * t * np.sin(pose[:, 2:3]), -vs / ws * (np.cos(psi) - np.cos(pose[:, 2:3])))
+    xy = np.stack([pose[:, 0:1] + dx, pose[:, 1:2] + dy], -1)
+    return ~_hits(unsafe, grid, xy).any(-1)
+
+
+def project(cmd: np.ndarray, prev: np.ndarray, pose: np.ndarray, unsafe: np.ndarray, grid, limits: CommandLimits,
+            config: ProjectionConfig = ProjectionConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """``(safe commands [E, 2], flags [E])`` for planned commands ``cmd [E, 2]`` after ``prev [E, 2]`` at ``pose
+    [E, 3]``; ``unsafe`` from :func:`unsafe_mask` on the map the robot has observed (see the module docstring)."""
+    out = limits.clip_step(np.asarray(cmd, np.float64), np.asarray(prev, np.float64))
+    flags = np.full(len(out), ADMITTED)
+    ok = arc_is_safe(unsafe, grid, pose, out, config, limits.dt)
+    for scale in (0.5, 0.25):
+        if ok.all():
+            break
+        trial = out.copy()
+        trial[~ok, 0] *= scale
+        good = ~ok & arc_is_safe(unsafe, grid, pose, trial, config, limits.dt)
+        out[good], flags[good] = trial[good], SLOWED
+        ok |= good
+    out[~ok, 0] = 0.0
+    flags[~ok] = TURN_ONLY
+    stuck = _hits(unsafe, grid, pose[:, :2])
+    out[stuck] = 0.0
+    flags[stuck] = EMERGENCY_STOP
+    return out.astype(np.float32), flags
+
+

@@ -1,0 +1,155 @@
+"""Time-to-go ``T(x, g)`` for the planner: the grid solver's field or a neural time field, per robot of a batch.
+
+- :class:`GridTimeToGo`: the grid Eikonal solve for each robot's goal under a speed grid (the clearance speed
+  ``s_geo``, the decoded ``s_eff``, or the simulator's true envelope ``s*`` for the oracle), re-solved when the speed
+  changes; queried bilinearly (``sample_time``).
+- :class:`NeuralTimeToGo`: a :class:`~pcntf_warp._src.fields.model.TimeField` (one network per scene, any goal)
+  queried in one batched call; :meth:`NeuralTimeToGo.condition` fine-tunes a per-robot copy towards a new speed
+  (the decoded physics condition) within a step budget: the NTFields Eikonal loss under that speed plus the
+  grid solver's ``log T`` for the robot's goal, as :class:`~pcntf_warp._src.fields.active.ActiveField` does for new
+  geometry.
+
+Both return ``T [E, M]`` [s] (``inf`` where unreachable) and ``grad T [E, M, 2]`` [s/m] at points ``[E, M, 2]``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+
+class GridTimeToGo:
+    """Grid-solver fields for the goals of a batch (``grid``: the map planned on; ``blocked``: the cells the
+    robot's centre may not enter)."""
+
+    kind = "grid"
+
+    def __init__(self, grid, blocked: np.ndarray, goals: np.ndarray, speed: np.ndarray | list):
+        self.grid, self.blocked, self.goals = grid, blocked, np.asarray(goals, np.float64)
+        self.solutions = [None] * len(self.goals)
+        self.speeds = [None] * len(self.goals)
+        self.set_speed(speed)
+
+    def set_speed(self, speed, robots=None) -> None:
+        """Re-solve for robots ``robots`` (default all) under ``speed`` (one ``[ny, nx]`` grid, or one per robot)."""
+        from ..eikonal.solver import EikonalConfig, solve_eikonal
+
+        robots = range(len(self.goals)) if robots is None else robots
+        for i in robots:
+            s = speed[i] if isinstance(speed, list) else speed
+            self.speeds[i] = np.asarray(s, np.float32)
+            self.solutions[i] = solve_eikonal(self.grid, tuple(self.goals[i]), self.speeds[i], blocked=self.blocked,
+                                              config=EikonalConfig(order=2))
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.query_subset(np.arange(len(self.goals)), points)
+
+    def query_subset(self, idx, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``T, grad T`` of robots ``idx`` at their points ``[len(idx), M, 2]``."""
+        from ..eikonal.query import sample_time
+
+        e, m = points.shape[:2]
+        t, g = np.empty((e, m)), np.empty((e, m, 2))
+        for j, i in enumerate(idx):
+            t[j], g[j] = sample_time(self.solutions[i], points[j])
+        return t, g
+
+    def set_speed_subset(self, idx, speeds, steps: int = 0, seed: int = 0) -> list[dict]:
+        """Re-solve robots ``idx`` under their new speeds (``steps`` is a neural field's budget; unused here)."""
+        for i, s in zip(idx, speeds):
+            self.set_speed([s if j == i else None for j in range(len(self.goals))], robots=[i])
+        return [{"steps": 0} for _ in idx]
+
+
+class NeuralTimeToGo:
+    """A neural time field for the goals of a batch; robots share the scene's network until
+    :meth:`condition` gives one its own copy."""
+
+    kind = "neural"
+
+    def __init__(self, model, grid, blocked: np.ndarray, goals: np.ndarray, speed=None):
+        self.base, self.grid, self.blocked = model.eval(), grid, blocked
+        self.goals = np.asarray(goals, np.float64)
+        self.models = [self.base] * len(self.goals)
+        self.speeds = [None if speed is None else np.asarray(speed, np.float32)] * len(self.goals)
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.query_subset(np.arange(len(self.goals)), points)
+
+    def query_subset(self, idx, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``T, grad T`` of robots ``idx`` at their points ``[len(idx), M, 2]`` (one network call per distinct
+        network)."""
+        e, m = points.shape[:2]
+        t = np.empty((e, m))
+        g = np.empty((e, m, 2))
+        groups: dict[int, list[int]] = {}
+        for j, i in enumerate(idx):
+            groups.setdefault(id(self.models[i]), []).append(j)
+        for rows in groups.values():
+            rows = np.asarray(rows)
+            model = self.models[idx[rows[0]]]
+            xs = torch.as_tensor(points[rows].reshape(-1, 2), dtype=torch.float32)
+            xg = torch.as_tensor(np.repeat(self.goals[np.asarray(idx)[rows]], m, 0), dtype=torch.float32)
+            tt, gs, _ = model.time_and_grad(xs, xg, goal_grad=False)
+            t[rows] = tt.detach().numpy().reshape(len(rows), m)
+            g[rows] = gs.detach().numpy().reshape(len(rows), m, 2)
+        # the network has no notion of walls: points the robot's centre cannot occupy are unreachable
+        c = self.grid.cell_of(points)
+        ny, nx = self.grid.shape
+        inside = (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
+        bad = ~inside | self.blocked[np.clip(c[..., 1], 0, ny - 1), np.clip(c[..., 0], 0, nx - 1)]
+        t[bad] = np.inf
+        return t, g
+
+    def set_speed_subset(self, idx, speeds, steps: int, seed: int = 0) -> list[dict]:
+        """:meth:`condition` robots ``idx`` on their new speeds."""
+        return [self.condition(i, s, steps, seed=seed) for i, s in zip(idx, speeds)]
+
+    def condition(self, i: int, speed: np.ndarray, steps: int, batch: int = 512, lr: float = 5e-4,
+                  seed: int = 0) -> dict:
+        """Fine-tune robot ``i``'s field towards ``speed [ny, nx]`` for ``steps`` gradient steps (see the module
+        docstring); returns ``{"steps", "eikonal", "data"}``."""
+        from ..eikonal.query import sample_time
+        from ..eikonal.solver import EikonalConfig, solve_eikonal
+        from ..fields.train import ntf_speed_loss
+
+        speed = np.asarray(speed, np.float32)
+        self.speeds[i] = speed
+        rec = {"steps": 0}
+        if steps <= 0:
+            return rec
+        if self.models[i] is self.base:
+            self.models[i] = copy.deepcopy(self.base)
+        model = self.models[i]
+        rng = np.random.default_rng([seed, i])
+        free = np.argwhere(self.grid.free & ~self.blocked)
+        h, o = self.grid.resolution, self.grid.origin
+        cells = free[rng.integers(0, len(free), size=steps * batch)]
+        pts = np.stack([o[0] + (cells[:, 1] + rng.random(len(cells))) * h,
+                        o[1] + (cells[:, 0] + rng.random(len(cells))) * h], 1)
+        s_pts = self.grid.sample(speed, pts)
+        sol = solve_eikonal(self.grid, tuple(self.goals[i]), speed, blocked=self.blocked,
+                            config=EikonalConfig(order=2))
+        t_sup, _ = sample_time(sol, pts)
+        far = np.linalg.norm(pts - self.goals[i], axis=1) > 2 * h
+        ok = np.isfinite(t_sup) & (t_sup > 0) & far
+        opt = torch.optim.Adam(model.parameters(), lr=lr)
+        f32 = dict(dtype=torch.float32)
+        g = torch.as_tensor(self.goals[i][None], **f32)
+        model.train()
+        for k in range(steps):
+            sl = slice(k * batch, (k + 1) * batch)
+            x = torch.as_tensor(pts[sl], **f32)
+            t, grad, _ = model.time_and_grad(x, g.expand(len(x), 2), create_graph=True)
+            eik = ntf_speed_loss(grad, torch.as_tensor(s_pts[sl], **f32)).mean()
+            m = torch.as_tensor(ok[sl])
+            data = (torch.log(t[m].clamp_min(1e-6)) - torch.as_tensor(np.log(t_sup[sl][ok[sl]]), **f32)).pow(2).mean()
+            loss = 0.1 * eik + data
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            rec.update(steps=k + 1, eikonal=float(eik.detach()), data=float(data.detach()))
+        model.eval()
+        return rec

@@ -1,0 +1,69 @@
+"""Bad inputs of ``pcntf eval nav``: each ends in one clear line, exit 2, and nothing written (see
+``tests/badinput.py``)."""
+
+from __future__ import annotations
+
+import pytest
+
+from badinput import SCENES, Case, run_case
+
+ROOMS = str(SCENES / "rooms_0.usda")
+
+
+def _elwm(f):
+    from pcntf_warp.wm import build_model, save_checkpoint
+
+    save_checkpoint(f / "elwm" / "checkpoint.pt", build_model("elwm"))
+
+
+def _elwm_and_wrong_decoders(f):
+    from pcntf_warp.wm import PhysicsDecoders, save_physics_decoders
+
+    _elwm(f)
+    (f / "phys").mkdir()
+    save_physics_decoders(f / "phys" / "elwm_physics.pt", PhysicsDecoders(5, 7, 7, 1.0), "elsewhere")
+
+
+def _not_a_checkpoint(f):
+    _elwm(f)
+    (f / "junk").mkdir()
+    (f / "junk" / "elwm_physics.pt").write_text("not torch")
+
+
+def _existing_results(f):
+    (f / "out").mkdir()
+    (f / "out" / "nav.json").write_text("{}")
+
+
+BASE = ("eval", "nav", "--scene", ROOMS, "--out", "{tmp}/out")
+CASES = [
+    Case("no-scene", ("eval", "nav", "--out", "{tmp}/out"), ("--suite", "--scene")),
+    Case("missing-scene", ("eval", "nav", "--scene", "{tmp}/gone.usda", "--methods", "oracle", "--out",
+                           "{tmp}/out"), ("gone.usda",), untouched=("{tmp}/out/nav.json",)),
+    Case("bad-suite", ("eval", "nav", "--suite", "mars"), ("--suite", "mars")),
+    Case("zero-episodes", (*BASE, "--episodes", "0"), ("--episodes",)),
+    Case("unknown-method", (*BASE, "--methods", "antf,teleport"), ("--methods", "teleport")),
+    Case("repeated-method", (*BASE, "--methods", "antf,antf"), ("methods repeat",)),
+    Case("negative-payload", (*BASE, "--payload", "-3"), ("--payload",)),
+    Case("zero-friction", (*BASE, "--friction-scale", "0"), ("--friction-scale",)),
+    Case("online-map", (*BASE, "--map", "online"), ("--map",)),
+    Case("missing-elwm", (*BASE, "--methods", "pcntf", "--elwm", "{tmp}/none"), ("--elwm", "none"),
+         untouched=("{tmp}/out/nav.json",)),
+    Case("missing-physics", (*BASE, "--methods", "pcntf", "--elwm", "{fixtures}/elwm", "--physics", "{tmp}/np"),
+         ("--physics", "np/elwm_physics.pt"), untouched=("{tmp}/out/nav.json",), setup=_elwm),
+    Case("foreign-physics", (*BASE, "--methods", "pcntf", "--elwm", "{fixtures}/elwm", "--physics",
+                             "{fixtures}/junk"), ("--physics", "junk/elwm_physics.pt"),
+         untouched=("{tmp}/out/nav.json",), setup=_not_a_checkpoint),
+    Case("mismatched-physics", (*BASE, "--methods", "pcntf-grid", "--elwm", "{fixtures}/elwm", "--physics",
+                                "{fixtures}/phys"), ("--physics", "reads contexts of 5"),
+         untouched=("{tmp}/out/nav.json",), setup=_elwm_and_wrong_decoders),
+    Case("generic-as-elwm", (*BASE, "--methods", "mpc", "--generic", "{fixtures}/elwm"), ("--generic",),
+         untouched=("{tmp}/out/nav.json",), setup=_elwm),
+    Case("existing-results", (*BASE, "--methods", "oracle", "--out", "{fixtures}/out"), ("nav.json", "--force"),
+         untouched=("{fixtures}/out/nav.json",), setup=_existing_results),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.id)
+def test_bad_input(case, tmp_path, capsys):
+    run_case(case, tmp_path, capsys)

@@ -1,0 +1,211 @@
+"""The planner's parts: candidate limits, the projection's safety property, the constructed slip case, the
+simulator predictor against the environment, metric definitions, and the quick closed-loop benchmark."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pcntf_warp._src.scenes.grid import UNKNOWN
+from pcntf_warp.env import EnvConfig, NavVectorEnv, Regime
+from pcntf_warp.planning import (
+    ADMITTED,
+    EMERGENCY_STOP,
+    CommandLimits,
+    GridTimeToGo,
+    History,
+    KinematicPredictor,
+    Planner,
+    Prediction,
+    ProjectionConfig,
+    SimulatorPredictor,
+    candidate_commands,
+    episode_scores,
+    project,
+    unicycle,
+    unsafe_mask,
+    wilson_interval,
+)
+
+
+def _free_poses(grid, n, rng, clearance):
+    cells = np.argwhere(grid.free & (grid.sdf > clearance))
+    c = cells[rng.integers(len(cells), size=n)]
+    h, o = grid.resolution, grid.origin
+    return np.stack([o[0] + (c[:, 1] + rng.random(n)) * h, o[1] + (c[:, 0] + rng.random(n)) * h,
+                     rng.uniform(-np.pi, np.pi, n)], 1)
+
+
+def test_candidates_respect_the_limits(flat_scene, rng):
+    limits = CommandLimits.for_robot(flat_scene.robot)
+    poses = _free_poses(flat_scene.grid, 200, rng, 0.3)
+    prev = rng.uniform([limits.v_min, -limits.w_max], [limits.v_max, limits.w_max], size=(200, 2))
+    cands = candidate_commands(poses, rng.uniform(-np.pi, np.pi, 200), prev, limits)
+    assert cands.shape == (200, 32, 8, 2)
+    assert limits.feasible(cands.astype(np.float64), prev[:, None]).all()
+    # the speeds reach their targets where the heading is right and the ramp allows
+    straight = candidate_commands(np.zeros((1, 3)), np.zeros(1), np.array([[1.0, 0.0]]), limits)
+    np.testing.assert_allclose(straight[0, 24, -1], [1.0, 0.0], atol=1e-6)
+
+
+def _world_with_unknown(flat_scene):
+    occ = flat_scene.grid.occupancy.copy()
+    ny, nx = occ.shape
+    occ[ny // 4 : ny // 2, nx // 8 : nx // 4] = UNKNOWN  # a patch the camera has not seen
+    return replace(flat_scene.grid, occupancy=occ)
+
+
+def test_projection_never_admits_into_obstacles_or_unknown_space(flat_scene):
+    """Thousands of random states and commands: the arc each projected command starts (held, then braked) keeps
+    the footprint off obstacles (bilinear signed distance >= radius) and off unknown cells, checked by dense
+    integration independent of the projection's closed-form arcs; a robot already touching gets a full stop."""
+    rng = np.random.default_rng(5)
+    grid, robot = _world_with_unknown(flat_scene), flat_scene.robot
+    limits = CommandLimits.for_robot(robot)
+    cfg = ProjectionConfig()
+    unsafe = unsafe_mask(grid, robot.footprint_radius, cfg.margin)
+    n = 4000
+    poses = _free_poses(grid, n, rng, robot.footprint_radius * 0.8)
+    prev = rng.uniform([limits.v_min, -limits.w_max], [limits.v_max, limits.w_max], size=(n, 2))
+    planned = rng.uniform([limits.v_min, -limits.w_max], [limits.v_max, limits.w_max], size=(n, 2))
+    safe, flags = project(planned, prev, poses, unsafe, grid, limits, cfg)
+    assert set(np.unique(flags)) >= {ADMITTED, EMERGENCY_STOP}
+    moving = (np.abs(safe[:, 0]) > 0) & (flags != EMERGENCY_STOP)
+    assert moving.sum() > n // 3
+    v = np.abs(safe[moving, 0])
+    horizon = limits.dt + cfg.reaction + v / cfg.braking_decel
+    k = 400
+    t = horizon[:, None] * np.linspace(0, 1, k)[None]
+    dt = np.diff(t, axis=1)
+    x, y, psi = (np.repeat(poses[moving, i : i + 1], k, 1) for i in range(3))
+    for j in range(1, k):  # dense explicit integration of the held command
+        psi[:, j] = psi[:, j - 1] + safe[moving, 1] * dt[:, j - 1]
+        mid = 0.5 * (psi[:, j] + psi[:, j - 1])
+        x[:, j] = x[:, j - 1] + safe[moving, 0] * dt[:, j - 1] * np.cos(mid)
+        y[:, j] = y[:, j - 1] + safe[moving, 0] * dt[:, j - 1] * np.sin(mid)
+    pts = np.stack([x, y], -1).reshape(-1, 2)
+    assert grid.sample("sdf", pts).min() >= robot.footprint_radius
+    ring = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    foot = pts[:, None] + robot.footprint_radius * np.stack([np.cos(ring), np.sin(ring)], -1)[None]
+    cells = grid.cell_of(np.concatenate([pts[:, None], foot], 1).reshape(-1, 2))
+    assert not (grid.occupancy[cells[:, 1], cells[:, 0]] == UNKNOWN).any()
+    # admitted commands keep the acceleration limits; only safety reductions may brake harder
+    adm = flags == ADMITTED
+    assert (np.abs(safe[adm, 0] - prev[adm, 0]) <= limits.accel * limits.dt + 1e-5).all()
+    assert (np.abs(safe[adm, 1] - prev[adm, 1]) <= limits.yaw_accel * limits.dt + 1e-5).all()
+    touching = grid.sample("sdf", poses[:, :2]) < robot.footprint_radius
+    assert (flags[touching] == EMERGENCY_STOP).all() and (safe[touching] == 0).all()
+
+
+class SlipPredictor(KinematicPredictor):
+    """A constructed world model: commands above 0.6 m/s slip (the wheels spin, the robot covers 30% of the
+    commanded path, the delay and slip heads say so); slower ones track perfectly."""
+
+    def predict(self, hist, commands):
+        pred = super().predict(hist, commands)
+        fast = commands[..., 0].max(-1) > 0.6
+        start = pred.poses[..., :1, :]
+        pred.poses = np.where(fast[..., None, None], start + 0.3 * (pred.poses - start), pred.poses)
+        pred.speed = np.where(fast[..., None], 0.3 * pred.speed, pred.speed)
+        pred.dT = np.where(fast, 0.56, 0.0)
+        pred.slip = np.where(fast, 0.7, 0.0)
+        return pred
+
+
+def _planner(scene, predictor, goal=(5.5, 0.8)):
+    from pcntf_warp.eikonal import footprint_blocked
+    from pcntf_warp.fields import GeoSpeed
+
+    g = scene.grid
+    s = GeoSpeed.for_robot(scene.robot).grid(g).astype(np.float32)
+    field = GridTimeToGo(g, footprint_blocked(g, scene.robot.footprint_radius), np.array([goal]), s)
+    return Planner("test", g, scene.robot, field, predictor, [s], condition=False)
+
+
+def test_planner_prefers_the_slower_candidate_when_slip_is_predicted(flat_scene):
+    hist = History(8)
+    hist.pose = np.array([[1.0, 0.8, 0.0]])
+    prev = np.array([[0.6, 0.0]], np.float32)
+    fast = _planner(flat_scene, KinematicPredictor()).act(hist, prev)
+    slow = _planner(flat_scene, SlipPredictor()).act(hist, prev)
+    assert fast[0, 0] > 0.65  # perfect tracking: accelerate towards the goal
+    assert 0.0 < slow[0, 0] <= 0.6  # predicted slip: keep to a speed that tracks
+
+
+def test_simulator_predictor_is_the_environment(flat_scene):
+    """The oracle's prediction of a candidate equals what the environment then executes, step for step."""
+    regime = Regime(payload_mass=30.0, actuation_delay=0.1, friction_scale=0.4)
+    params = regime.params(flat_scene.robot)[None]
+    env = NavVectorEnv([flat_scene], EnvConfig(render=False, history=3, terminate_on_collision=False))
+    obs = env.reset([[1.0, 1.0, 0.3]], params, goals=[[5.0, 1.0]])
+    hist = History(8)
+    hist.push(obs, env)
+    for _ in range(3):
+        obs, *_ = env.step(np.array([[0.4, 0.2]], np.float32))
+        hist.push(obs, env)
+    cmds = candidate_commands(hist.pose, np.zeros(1), env.past[:, -1], CommandLimits.for_robot(flat_scene.robot))
+    pred = SimulatorPredictor([flat_scene], params, np.zeros(1, np.int64), 3).predict(hist, cmds)
+    for k in range(cmds.shape[2]):
+        env.step(cmds[:, 5, k])
+        np.testing.assert_array_equal(env.state[0, :3], pred.poses[0, 5, k + 1].astype(np.float32))
+
+
+def test_unicycle_drives_a_circle():
+    poses = unicycle(np.zeros((1, 3)), np.tile([[1.0, 1.0]], (1, 63, 1)), 0.1)
+    assert np.hypot(*poses[0, -1, :2]) < 0.1  # 2 pi of turning brings it back near the start
+    np.testing.assert_allclose(np.hypot(poses[0, :, 0], poses[0, :, 1] - 1.0), 1.0, atol=2e-3)
+
+
+def test_metric_definitions_on_hand_made_episodes():
+    success = np.array([True, True, False, True])
+    time_s = np.array([10.0, 4.0, 30.0, 8.0])
+    length = np.array([5.0, 3.0, 2.0, 6.0])
+    t_star = np.array([5.0, 5.0, 5.0, 8.0])
+    geodesic = np.array([5.0, 4.0, 5.0, 3.0])
+    s = episode_scores(success, time_s, length, t_star, geodesic)
+    np.testing.assert_allclose(s["spl"], [1.0, 1.0, 0.0, 0.5])  # l*/max(l, l*), 0 on failure
+    np.testing.assert_allclose(s["time_spl"], [0.5, 1.0, 0.0, 1.0])  # t*/max(t, t*)
+    np.testing.assert_allclose(wilson_interval(0, 10), [0.0, 0.2775], atol=1e-4)
+    np.testing.assert_allclose(wilson_interval(5, 10), [0.2366, 0.7634], atol=1e-4)
+    np.testing.assert_allclose(wilson_interval(10, 10), [0.7225, 1.0], atol=1e-4)
+
+
+def test_cost_counts_only_the_candidates_own_delay():
+    from pcntf_warp.planning import CostConfig, candidate_costs
+
+    cands = np.zeros((1, 3, 8, 2), np.float32)
+    cands[0, 0, :, 0] = 0.0  # stands still
+    cands[0, 1, :, 0] = 0.5
+    cands[0, 2, :, 0] = 0.5
+    z = np.zeros((1, 3))
+    pred = Prediction(np.zeros((1, 3, 9, 3)), np.zeros((1, 3, 9)), np.array([[0.0, 0.3, 0.5]]), z, z, z)
+    c = candidate_costs(pred, np.array([[4.0, 3.8, 3.8]]), np.ones((1, 3, 9)), cands, np.zeros((1, 2)),
+                        np.zeros((1, 3), bool), CostConfig(smoothness=0.0))
+    # the shared lag (median 0.4 s of the moving ones) is not charged; the extra 0.1 s of the last one is
+    np.testing.assert_allclose(c[0], [4.0, 3.8, 3.9], atol=1e-9)
+
+
+@pytest.mark.parametrize("methods", ["antf-grid,oracle"])
+def test_eval_nav_quick_runs_paired_episodes(tmp_path, capsys, flat_scene_path, methods):
+    from pcntf_warp.cli import main
+
+    code = main(["eval", "nav", "--scene", str(flat_scene_path), "--quick", "--methods", methods, "--out",
+                 str(tmp_path / "nav"), "--json"])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episodes"] == 4
+    for name in methods.split(","):
+        m = out["methods"][name]
+        for key in ("success_rate", "spl", "time_spl", "collision_rate", "eikonal_residual", "latency_ms_median",
+                    "latency_ms_p95", "success_ci"):
+            assert key in m
+        assert 0.0 <= m["success_rate"] <= 1.0 and m["success_ci"][0] <= m["success_rate"] <= m["success_ci"][1]
+        assert m["time_spl"] <= m["success_rate"] + 1e-9
+    assert out["methods"]["oracle"]["success_rate"] >= 0.75  # a perfect model on a small room
+    assert (tmp_path / "nav" / "trajectories.png").stat().st_size > 10_000
+    full = json.loads((tmp_path / "nav" / "nav.json").read_text())
+    assert [r["episode"] for r in full["per_episode"]["oracle"]] == [r["episode"] for r in
+                                                                      full["per_episode"]["antf-grid"]]
