@@ -71,7 +71,7 @@ def test_bad_input_is_a_clear_error_not_a_traceback(tmp_path, capsys):
 def test_demo_writes_png_usd_and_json(tmp_path, capsys):
     from pxr import Usd
 
-    summary = run_json(capsys, "demo", "--out", str(tmp_path), "--steps", "12")
+    summary = run_json(capsys, "demo", "--mode", "tracking", "--out", str(tmp_path), "--steps", "12")
     assert summary["rollouts"] == 18
     assert all(r["planned_path_length"] > 2.0 for r in summary["results"])
     assert summary["max_energy_residual"] < 1e-5
@@ -127,3 +127,21 @@ def test_train_and_eval_world_models_quick(tmp_path, capsys):
         assert split["elwm"]["energy_residual"] < 1e-6
         assert split["elwm"]["dissipation_nonneg_fraction"] == 1.0
         assert abs(split["elwm"]["params"] - split["generic"]["params"]) <= 0.1 * split["elwm"]["params"]
+
+
+def test_nav_demo_runs_pcntf_on_the_shipped_checkpoints(tmp_path, capsys):
+    """`pcntf demo` (navigation, the main job) on the shipped ELWM, decoders and field: every method drives the
+    same three episodes; the outputs exist and the USD animation opens with the scene under it. Capped at 15 control
+    steps to stay quick; the full run is `make demo`."""
+    from pxr import Usd
+
+    summary = run_json(capsys, "demo", "--out", str(tmp_path), "--max-steps", "15")
+    assert summary["episodes"] == 3
+    assert set(summary["methods"]) == {"antf", "pcntf", "antf-grid", "pcntf-grid", "oracle"}
+    assert summary["field_seconds"] < 30  # the shipped field was found, not retrained
+    for m in summary["methods"].values():
+        assert 0.0 <= m["success_rate"] <= 1.0 and len(m["per_episode"]) == 3
+    for key in ("trajectories", "fields", "usd", "json"):
+        assert Path(summary["outputs"][key]).exists()
+    stage = Usd.Stage.Open(summary["outputs"]["usd"])
+    assert stage.GetPrimAtPath("/World/Obstacles").IsValid()

@@ -184,7 +184,7 @@ def test_cost_counts_only_the_candidates_own_delay():
     pred = Prediction(np.zeros((1, 3, 9, 3)), np.zeros((1, 3, 9)), np.array([[0.0, 0.3, 0.5]]), z, z, z)
     c = candidate_costs(pred, np.array([[4.0, 3.8, 3.8]]), np.ones((1, 3, 9)), cands, np.zeros((1, 2)),
                         np.zeros((1, 3), bool), CostConfig(smoothness=0.0))
-    # the shared lag (median 0.4 s of the moving ones) is not charged; the extra 0.1 s of the last one is
+    # the shared lag (the median of the moving ones, 0.4 s) is not charged; the extra 0.1 s of the last one is
     np.testing.assert_allclose(c[0], [4.0, 3.8, 3.9], atol=1e-9)
 
 

@@ -223,7 +223,7 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
     res = train_field(scene, FieldConfig.quick() if cfg.quick else FieldConfig(), train)
     speed = GeoSpeed.for_robot(scene.robot)
     save_field(path, res.model, speed=speed, grid=scene.grid)
-    log(f"trained the time field of {scene.source if hasattr(scene, 'source') else 'a scene'} in "
+    log(f"trained the time field of {scene.path or 'the scene'} in "
         f"{time.perf_counter() - t0:.0f} s ({train.steps} steps) -> {path}")
     return res.model.eval()
 
@@ -380,6 +380,11 @@ def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Pa
         latency[name] = latency_summary(lat_res["planner"].timings)
         log(f"{name}: success {np.mean([r['success'] for r in rows[name]]):.2f}, "
             f"latency {latency[name].get('latency_ms_median', float('nan')):.1f} ms")
+        if out is not None:  # what is finished survives an interrupted run
+            from ..io import write_json
+
+            write_json(out / "nav.partial.json", {"methods": {m: {**summarise(rows[m]), **latency[m]}
+                                                              for m in latency}, "per_episode": rows})
     result = {"episodes": len(eps), "suite_scenes": [str(p) for p in scene_paths], "methods": {}, "splits": {},
               "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
               "regime_mix": dict(REGIME_MIX)}
@@ -398,25 +403,25 @@ def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Pa
     result["episode_table"] = [dict(scene=e.scene, start=list(e.start), goal=list(e.goal), split=e.split,
                                     regime=e.regime.vector(), t_star=e.t_star, geodesic=e.geodesic) for e in eps]
     if out is not None:
-        _plot_trajectories(scenes[0], [e for e in eps if e.scene == 0], trajectories, out / "trajectories.png")
+        plot_trajectories(scenes[0], [e for e in eps if e.scene == 0], trajectories, out / "trajectories.png")
         result["figure"] = str(out / "trajectories.png")
     return result
 
 
-def _plot_trajectories(scene, eps, trajectories: dict, dest: Path) -> None:
-    """One panel per method: the first scene's episodes, same starts and goals, as driven."""
+def plot_trajectories(scene, eps, trajectories: dict, dest: Path) -> None:
+    """One panel per method: the episodes ``eps`` of ``scene``, same starts and goals, as driven."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..io import save_figure
+    from ..io import new_figure, save_figure
     from ..scenes.render import plot_scene
 
     names = list(trajectories)
     cols = min(3, len(names))
     rows = int(math.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.5 * rows), squeeze=False)
+    g = scene.grid
+    aspect = g.shape[0] / max(g.shape[1], 1)
+    fig, axes = new_figure(rows, cols, figsize=(4.5 * cols, max(3.5, 4.0 * aspect) * rows))
+    axes = np.asarray(axes).reshape(rows, cols)
     cmap = matplotlib.colormaps["tab10"]
     for ax, name in zip(axes.flat, names):
         plot_scene(scene, ax=ax, episodes=False, title=name)

@@ -61,11 +61,12 @@ def candidate_costs(pred: Prediction, t_end: np.ndarray, speed_at: np.ndarray, c
     :class:`CostConfig`; ``inf`` where infeasible (a predicted pose unsafe, or the end unreachable). ``speed_at
     [E, N, H+1]`` is the field's speed at the predicted positions.
 
-    ``dT_phys`` and the tracking penalty count what is particular to the candidate: the part of its predicted
-    delay (tracking error) beyond the robot's shared lag, the median over the candidates that command at least
-    half the largest commanded progress. That shared part already shows in every ``x_hat_{t+H}``; counting it
-    again would make standing still the cheapest choice from rest (a candidate that commands no progress has no
-    delay)."""
+    ``dT_phys`` and the tracking, slip and speed-limit penalties count what is particular to the candidate: the
+    part beyond the median over the candidates that command at least half the largest commanded progress (what the
+    robot shares whichever way it moves). That shared part already shows in every ``x_hat_{t+H}`` (the
+    predicted, not the commanded, terminal state); charging it again made standing still, which commands no
+    progress and so has no delay, slip or excess speed, the cheapest choice from rest and on hard ground (measured:
+    the oracle stalled from rest, and later on friction x0.12 and rolling x2.6). Contact stays absolute."""
     progress = np.abs(cands[..., 0]).sum(-1)
     substantial = progress >= 0.5 * progress.max(axis=1, keepdims=True)
 
@@ -75,8 +76,8 @@ def candidate_costs(pred: Prediction, t_end: np.ndarray, speed_at: np.ndarray, c
 
     over = np.clip(np.abs(pred.speed) - speed_at, 0.0, None).mean(-1)
     change = ((cands[:, :, 0] - prev[:, None]) ** 2).sum(-1)
-    c = (t_end + cost.delay * own(pred.dT) + cost.tracking * own(pred.tracking) + cost.speed_limit * over
-         + cost.smoothness * change + cost.contact * pred.contact + cost.slip * pred.slip)
+    c = (t_end + cost.delay * own(pred.dT) + cost.tracking * own(pred.tracking) + cost.speed_limit * own(over)
+         + cost.smoothness * change + cost.contact * pred.contact + cost.slip * own(pred.slip))
     return np.where(infeasible | ~np.isfinite(t_end), np.inf, c)
 
 
