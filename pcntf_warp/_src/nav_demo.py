@@ -49,8 +49,7 @@ def run_nav_demo(out_dir, config: NavDemoConfig = NavDemoConfig(), scene_path=No
     from .planning.evaluate import (
         NavConfig,
         NavEpisode,
-        episode_residual,
-        episode_scores,
+        episode_rows,
         load_world_models,
         optimal_time,
         plot_trajectories,
@@ -93,11 +92,7 @@ def run_nav_demo(out_dir, config: NavDemoConfig = NavDemoConfig(), scene_path=No
         t0 = time.perf_counter()
         res = run_episodes(METHODS[name], scene, eps, models, nav_cfg, seed=config.seed, max_cycles=config.max_steps)
         timing[name] = time.perf_counter() - t0
-        sc = episode_scores(res["success"], res["time"], res["length"], np.array([e.t_star for e in eps]),
-                            np.array([e.geodesic for e in eps]))
-        rows[name] = [dict(success=bool(res["success"][j]), collision=bool(res["collision"][j]),
-                           time=float(res["time"][j]), spl=float(sc["spl"][j]), time_spl=float(sc["time_spl"][j]),
-                           residual=episode_residual(res["planner"], j, e.goal, seed=j)) for j, e in enumerate(eps)]
+        rows[name] = episode_rows(res, eps, seeds=range(len(eps)))
         trajectories[name], planners[name] = res["trajectory"], res["planner"]
         log(f"{name}: {sum(r['success'] for r in rows[name])}/{len(eps)} reached, {timing[name]:.0f} s")
     plot_trajectories(scene, eps, trajectories, out / "trajectories.png")

@@ -196,8 +196,7 @@ def load_world_models(names, elwm_dir, generic_dir, physics_dir) -> NavModels:
         path = Path(physics_dir) / f"{name}_physics.pt"
         dec = load_physics_decoders(path, label="--physics")
         ctx, lat = wm.cfg.slow_dim + wm.cfg.meta_dim, wm.cfg.d_z
-        got = (dec.speed_net[0].in_features - 2 * dec.n_materials - 1,
-               (dec.consequence_net[0].in_features - 2 - ctx) // 2)
+        got = (dec.ctx_dim, dec.latent_dim)
         if got != (ctx, lat):
             raise CheckpointError(f"--physics: {path} reads contexts of {got[0]} and latents of {got[1]}, the "
                                   f"--{name} model {folder} gives {ctx} and {lat} (decoders of another model?)")
@@ -333,6 +332,17 @@ def episode_scores(success, time_s, length, t_star, geodesic) -> dict:
     return {"spl": spl, "time_spl": tspl}
 
 
+def episode_rows(res: dict, eps, seeds) -> list[dict]:
+    """The metric rows of the episodes ``eps`` driven in one :func:`run_episodes` result ``res`` (``seeds``: the
+    residual points' seed of each)."""
+    sc = episode_scores(res["success"], res["time"], res["length"], np.array([e.t_star for e in eps]),
+                        np.array([e.geodesic for e in eps]))
+    return [dict(success=bool(res["success"][j]), collision=bool(res["collision"][j]), time=float(res["time"][j]),
+                 length=float(res["length"][j]), spl=float(sc["spl"][j]), time_spl=float(sc["time_spl"][j]),
+                 residual=episode_residual(res["planner"], j, e.goal, seed=int(seed)))
+            for j, (e, seed) in enumerate(zip(eps, seeds))]
+
+
 def summarise(rows: list[dict]) -> dict:
     """The JSON block of one method over episode rows (``success``, ``spl``, ``time_spl``, ``collision``,
     ``residual``)."""
@@ -361,14 +371,8 @@ def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Pa
                 continue
             sub = [eps[i] for i in idx]
             res = run_episodes(spec, scene, sub, models, cfg, seed=cfg.seed * 1000 + si)
-            sc = episode_scores(res["success"], res["time"], res["length"], np.array([e.t_star for e in sub]),
-                                np.array([e.geodesic for e in sub]))
-            for j, (i, e) in enumerate(zip(idx, sub)):
-                rows[name].append(dict(episode=i, split=e.split, success=bool(res["success"][j]),
-                                       collision=bool(res["collision"][j]), time=float(res["time"][j]),
-                                       length=float(res["length"][j]), spl=float(sc["spl"][j]),
-                                       time_spl=float(sc["time_spl"][j]),
-                                       residual=episode_residual(res["planner"], j, e.goal, seed=i)))
+            for i, row in zip(idx, episode_rows(res, sub, seeds=idx)):
+                rows[name].append(dict(episode=i, split=eps[i].split, **row))
             if si == 0:
                 trajectories[name] = res["trajectory"]
             if progress is not None:

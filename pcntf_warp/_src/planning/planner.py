@@ -105,7 +105,6 @@ class Planner:
         self.flags: list[np.ndarray] = []
         self.rng = np.random.default_rng(config.seed)
         self._inputs = None
-        self._mean = None
 
     # -- the cycle ---------------------------------------------------------------------------------------------
     def act(self, hist: History, prev: np.ndarray, active=None) -> np.ndarray:

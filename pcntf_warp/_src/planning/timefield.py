@@ -33,12 +33,13 @@ class GridTimeToGo:
         self.set_speed(speed)
 
     def set_speed(self, speed, robots=None) -> None:
-        """Re-solve for robots ``robots`` (default all) under ``speed`` (one ``[ny, nx]`` grid, or one per robot)."""
+        """Re-solve robots ``robots`` (default all) under ``speed``: one ``[ny, nx]`` grid for all of them, or a
+        list of grids, one per robot of ``robots``."""
         from ..eikonal.solver import EikonalConfig, solve_eikonal
 
-        robots = range(len(self.goals)) if robots is None else robots
-        for i in robots:
-            s = speed[i] if isinstance(speed, list) else speed
+        robots = list(range(len(self.goals)) if robots is None else robots)
+        grids = speed if isinstance(speed, list) else [speed] * len(robots)
+        for i, s in zip(robots, grids):
             self.speeds[i] = np.asarray(s, np.float32)
             self.solutions[i] = solve_eikonal(self.grid, tuple(self.goals[i]), self.speeds[i], blocked=self.blocked,
                                               config=EikonalConfig(order=2))
@@ -58,8 +59,7 @@ class GridTimeToGo:
 
     def set_speed_subset(self, idx, speeds, steps: int = 0, seed: int = 0) -> list[dict]:
         """Re-solve robots ``idx`` under their new speeds (``steps`` is a neural field's budget; unused here)."""
-        for i, s in zip(idx, speeds):
-            self.set_speed([s if j == i else None for j in range(len(self.goals))], robots=[i])
+        self.set_speed(list(speeds), robots=idx)
         return [{"steps": 0} for _ in idx]
 
 

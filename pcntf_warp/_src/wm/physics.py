@@ -106,6 +106,7 @@ class PhysicsDecoders(nn.Module):
                  cfg: PhysicsDecoderConfig = PhysicsDecoderConfig()):
         super().__init__()
         self.cfg, self.n_materials = cfg, n_materials
+        self.ctx_dim, self.latent_dim = int(ctx_dim), int(latent_dim)
         self.register_buffer("max_speed", torch.tensor(float(max_speed)))
         self.speed_net = mlp([ctx_dim + 2 * n_materials + 1, cfg.hidden, cfg.hidden, 1])
         # the consequence heads read the context, the latent at t and at t+K, and the mean commanded speed
@@ -284,10 +285,8 @@ def save_physics_decoders(path, dec: PhysicsDecoders, world_model: str) -> None:
     """Write the decoders (state_dict, configuration, dimensions, the world model they read) atomically."""
     from ..io import atomic_path
 
-    dims = dict(ctx_dim=dec.speed_net[0].in_features - 2 * dec.n_materials - 1,
-                latent_dim=(dec.consequence_net[0].in_features - 2 - (dec.speed_net[0].in_features - 2 * dec.n_materials
-                                                                       - 1)) // 2,
-                n_materials=dec.n_materials, max_speed=float(dec.max_speed))
+    dims = dict(ctx_dim=dec.ctx_dim, latent_dim=dec.latent_dim, n_materials=dec.n_materials,
+                max_speed=float(dec.max_speed))
     with atomic_path(path) as tmp:
         torch.save({"kind": "physics_decoders", "config": asdict(dec.cfg), "dims": dims,
                     "state_dict": dec.state_dict(), "world_model": str(world_model)}, tmp)
