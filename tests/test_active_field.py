@@ -41,7 +41,8 @@ def test_cycles_stay_within_budget_replay_and_learn_the_revealed_geometry(tour):
     scene, poses, frames = tour
     speed = GeoSpeed.for_robot(scene.robot)
     torch.manual_seed(0)
-    active = ActiveField(empty_field(scene.grid, speed, FieldConfig.quick()), speed, OnlineMap.like(scene.grid),
+    field = empty_field(scene.grid, speed, FieldConfig.quick("fourier"))
+    active = ActiveField(field, speed, OnlineMap.like(scene.grid),
                          ActiveConfig(steps_per_cycle=30, batch=256, replay=3000, points_per_frame=256,
                                       supervised_points=512, lr=1e-2))
     goal = poses[0, :2] + 0.0
@@ -60,13 +61,14 @@ def test_cycles_stay_within_budget_replay_and_learn_the_revealed_geometry(tour):
     assert len(active.replay) == 3000 and active.seen > 3000  # capped reservoir over every frame
     assert active.history[-1]["cycle"] == len(recs)
     after = _relative_error(active, goal, probe)  # the first spot's points, replayed after leaving it
-    assert after < 0.65 * before  # measured: 0.24 against 0.49 untrained (0.13 before the last two spots)
+    assert after < 0.65 * before  # measured: 0.11 against 0.49 untrained (unclipped: 0.41, swinging 0.12-0.62)
 
 
 def test_wall_time_cap_ends_a_cycle_early_and_says_so(tour):
     scene, poses, frames = tour
     speed = GeoSpeed.for_robot(scene.robot)
-    active = ActiveField(empty_field(scene.grid, speed, FieldConfig.quick()), speed, OnlineMap.like(scene.grid),
+    field = empty_field(scene.grid, speed, FieldConfig.quick("fourier"))
+    active = ActiveField(field, speed, OnlineMap.like(scene.grid),
                          ActiveConfig(steps_per_cycle=10_000, max_seconds_per_cycle=0.05, batch=64))
     active.observe(poses[:4], frames[:4, 3])
     rec = active.update(poses[0, :2])

@@ -18,7 +18,7 @@ def _checkpoint(folder, *, digest=None, edit=None, scene=ROOMS):
 
     grid = load_scene(scene).grid
     folder.mkdir(parents=True, exist_ok=True)
-    path = save_field(folder / "field.pt", TimeField(FieldConfig.quick(), *scene_box(grid)),
+    path = save_field(folder / "field.pt", TimeField(FieldConfig.quick("fourier"), *scene_box(grid)),
                       speed=GeoSpeed(footprint_radius=0.25), scene_digest=digest or scene_hash(grid),
                       meta={"scene": scene, "train_s": 1.0})
     if edit is not None:
@@ -71,6 +71,10 @@ CASES = [
                                  "--friction-scale", "0"), ("--friction-scale",), untouched=("{tmp}/tf",)),
     Case("train-bad-map", ("train", "field", ROOMS, "--out", "{tmp}/tf", "--map", "partial"), ("--map",),
          untouched=("{tmp}/tf",)),
+    Case("train-bad-encoding", ("train", "field", ROOMS, "--out", "{tmp}/tf", "--encoding", "wavelets"),
+         ("--encoding",), untouched=("{tmp}/tf",)),
+    Case("train-online-landmarks", ("train", "field", ROOMS, "--out", "{tmp}/tf", "--map", "online", "--encoding",
+                                    "landmarks"), ("--encoding landmarks", "--map known"), untouched=("{tmp}/tf",)),
     Case("train-zero-tour", ("train", "field", ROOMS, "--out", "{tmp}/tf", "--map", "online", "--tour-spots", "0"),
          ("--tour-spots",), untouched=("{tmp}/tf",)),
     Case("train-zero-cycle-steps", ("train", "field", ROOMS, "--out", "{tmp}/tf", "--cycle-steps", "-3"),

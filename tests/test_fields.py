@@ -10,7 +10,7 @@ import torch
 
 from pcntf_warp._src.fields.evaluate import eval_goals, follow_paths, residual_stats
 from pcntf_warp._src.fields.train import reachable_mask
-from pcntf_warp.errors import CheckpointError
+from pcntf_warp.errors import ArgumentError, CheckpointError
 from pcntf_warp.fields import (
     FieldConfig,
     FieldTrainConfig,
@@ -41,13 +41,21 @@ def speed(scene):
 @pytest.fixture(scope="module")
 def trained(scene, speed):
     torch.set_num_threads(1)
-    return train_field(scene, FieldConfig.quick(), FieldTrainConfig(**TINY_TRAIN), speed=speed)
+    return train_field(scene, FieldConfig.quick("landmarks"), FieldTrainConfig(**TINY_TRAIN), speed=speed)
 
 
-def _model(scene, seed=0):
-    return TimeField(FieldConfig.quick() if seed == 0 else FieldConfig(seed=seed, width=32, embed_dim=16,
-                                                                         fourier_features=8),
-                     *scene_box(scene.grid))
+def _model(scene, seed=0, encoding="fourier"):
+    """An untrained field (a landmark field gets its scene's landmark times, so it starts from the bound)."""
+    from pcntf_warp._src.fields.train import landmark_times
+
+    config = (FieldConfig.quick(encoding) if seed == 0 else
+              FieldConfig(seed=seed, width=32, embed_dim=16, fourier_features=8, landmarks=8, encoding=encoding))
+    m = TimeField(config, *scene_box(scene.grid), landmark_grid=scene.grid.shape)
+    if m.uses_landmarks:
+        speed = GeoSpeed.for_robot(scene.robot)
+        times, _ = landmark_times(scene.grid, speed, config.landmarks, reachable_mask(scene.grid, speed), seed)
+        m.set_landmarks(times, scene.grid.origin, scene.grid.resolution)
+    return m
 
 
 def _points(scene, n, seed):
@@ -57,8 +65,9 @@ def _points(scene, n, seed):
                            dtype=torch.float32)
 
 
-def test_symmetric_and_zero_at_goal(scene):
-    m = _model(scene)
+@pytest.mark.parametrize("encoding", ["landmarks", "fourier"])
+def test_symmetric_and_zero_at_goal(scene, encoding):
+    m = _model(scene, encoding=encoding)
     a, b = _points(scene, 256, 1), _points(scene, 256, 2)
     with torch.no_grad():
         assert torch.equal(m(a, b), m(b, a))  # exactly, by construction
@@ -79,8 +88,9 @@ def test_symmetric_and_zero_at_goal(scene):
     assert torch.equal(ga, gb)
 
 
-def test_gradient_matches_finite_differences(scene):
-    m = _model(scene, seed=3).double()
+@pytest.mark.parametrize("encoding", ["landmarks", "fourier"])
+def test_gradient_matches_finite_differences(scene, encoding):
+    m = _model(scene, seed=3, encoding=encoding).double()
     a, b = _points(scene, 16, 3).double(), _points(scene, 16, 4).double()
     _, ga, gb = m.time_and_grad(a, b)
     eps = 1e-6
@@ -94,17 +104,36 @@ def test_gradient_matches_finite_differences(scene):
             assert torch.allclose(gb[:, k], fd_b, rtol=1e-5, atol=1e-7)
 
 
-def test_training_lowers_the_residual(scene, speed, trained):
+def test_training_lowers_the_residual(scene, speed):
+    """The PINN training itself, from a field that knows nothing (no landmarks)."""
+    torch.set_num_threads(1)
+    res = train_field(scene, FieldConfig.quick("fourier"), FieldTrainConfig(**TINY_TRAIN), speed=speed)
     mask = reachable_mask(scene.grid, speed)
     goals = eval_goals(scene.grid, mask, 3, seed=5)
-    before = residual_stats(_model(scene), scene.grid, speed, goals, points=1500, seed=5, mask=mask)
-    after = residual_stats(trained.model, scene.grid, speed, goals, points=1500, seed=5, mask=mask)
+    before = residual_stats(_model(scene, encoding="fourier"), scene.grid, speed, goals, points=1500, seed=5,
+                            mask=mask)
+    after = residual_stats(res.model, scene.grid, speed, goals, points=1500, seed=5, mask=mask)
     assert after["residual"] < 0.75 * before["residual"], (before["residual"], after["residual"])
     assert after["time_rel_error_median"] < before["time_rel_error_median"]
     assert after["time_rel_error_median"] < 0.25
-    assert trained.steps_run == TINY_TRAIN["sup_steps"] + TINY_TRAIN["pinn_steps"]
+    assert res.steps_run == TINY_TRAIN["sup_steps"] + TINY_TRAIN["pinn_steps"]
     # the grid solver's own residual under the continuous speed is small
     assert after["grid_residual"] < 0.2
+
+
+def test_landmark_field_starts_at_the_bound_and_training_refines_it(scene, speed, trained):
+    """Untrained, a landmark field is the triangle-inequality upper bound of the solver's landmark times: its
+    gradient is a landmark field's, so its residual is near the solver's, but on open ground 8 landmarks bound T
+    loosely (measured: residual 0.059, median relative error 0.21); training pulls T to the solver's times
+    (measured 0.065; the residual rises to 0.24 with this tiny budget)."""
+    mask = reachable_mask(scene.grid, speed)
+    goals = eval_goals(scene.grid, mask, 3, seed=5)
+    bound = residual_stats(_model(scene, encoding="landmarks"), scene.grid, speed, goals, points=1500, seed=5,
+                           mask=mask)
+    after = residual_stats(trained.model, scene.grid, speed, goals, points=1500, seed=5, mask=mask)
+    assert trained.model.uses_landmarks
+    assert bound["residual"] < 0.1
+    assert after["time_rel_error_median"] < 0.5 * bound["time_rel_error_median"]
 
 
 def test_training_is_seeded(scene, speed, trained):
@@ -276,3 +305,36 @@ def test_cli_train_eff_speed_records_the_regime_and_round_trips(tmp_path, capsys
     pts = np.argwhere(free)[:50][:, ::-1] * g.resolution + np.asarray(g.origin) + 0.5 * g.resolution
     s = speed.at(g, pts)
     assert (s > 0).all() and (s <= speed.max_speed).all()
+
+
+def test_fill_unreached_keeps_reached_cells_and_fills_the_rest_from_them():
+    from pcntf_warp._src.fields.train import fill_unreached
+
+    T = np.add.outer(np.arange(6.0), np.arange(8.0))  # T = row + column
+    T[2:4, 3:6] = np.inf  # an obstacle
+    T[0, 0] = np.nan
+    filled = fill_unreached(T)
+    known = np.isfinite(T)
+    assert np.isfinite(filled).all() and np.array_equal(filled[known], T[known])
+    # a cell next to known ones is the mean of its known 4-neighbours; the obstacle stays inside their range
+    assert filled[0, 0] == 1.0 and filled[2, 3] == (T[1, 3] + T[2, 2]) / 2
+    assert T[known].min() <= filled[2:4, 3:6].min() and filled[2:4, 3:6].max() <= T[known].max()
+    with pytest.raises(ArgumentError, match="without any reached cell"):
+        fill_unreached(np.full((3, 3), np.inf))
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: TimeField(FieldConfig.quick("landmarks"), (0.0, 0.0), 1.0), "needs the scene grid"),
+    (lambda: TimeField(FieldConfig.quick("landmarks"), (0.0, 0.0), 1.0, landmark_grid=(4, 4)).set_landmarks(
+        np.full((8, 4, 4), np.inf), (0.0, 0.0), 0.1), "finite"),
+    (lambda: TimeField(FieldConfig.quick("landmarks"), (0.0, 0.0), 1.0, landmark_grid=(4, 4)).set_landmarks(
+        np.ones((8, 5, 4)), (0.0, 0.0), 0.1), "shape"),
+    (lambda: TimeField(FieldConfig.quick("fourier"), (0.0, 0.0), 1.0).set_landmarks(np.ones((8, 4, 4)), (0, 0), 0.1),
+     "has no landmark times"),
+    (lambda: FieldConfig(landmarks=0), "landmarks"),
+    (lambda: FieldConfig(landmark_sharpness=float("nan")), "landmark_sharpness"),
+    (lambda: FieldConfig(encoding="wavelets"), "encoding"),
+])
+def test_bad_landmark_arguments_are_named(make, message):
+    with pytest.raises(ArgumentError, match=message):
+        make()

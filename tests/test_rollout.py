@@ -312,3 +312,25 @@ def test_reference_mirrors_the_kernel_constants():
     assert reference.LATERAL_ITERATIONS == k.LATERAL_ITERATIONS
     assert reference.MIN_FRICTION_FORCE == pytest.approx(k.MIN_FRICTION_FORCE)
     assert (STATE_DIM, PARAM_DIM) == (k.STATE_DIM, k.PARAM_DIM)
+
+
+@pytest.mark.parametrize("failing_shard", [0, 1])
+def test_run_sharded_waits_for_every_shard_before_raising(failing_shard):
+    """A failing shard never leaves another one running: the caller frees the shards' arrays as soon as the
+    exception unwinds it, and a kernel still writing into them would corrupt the heap."""
+    import threading
+    import time
+
+    from pcntf_warp._src.runtime import run_sharded
+
+    finished = []
+
+    def fn(start, count):
+        if (start > 0) == bool(failing_shard):
+            raise ValueError(f"shard at {start} fails")
+        time.sleep(0.2)  # the surviving shard is still running when the failure is raised
+        finished.append((start, threading.get_ident()))
+
+    with pytest.raises(ValueError, match="fails"):
+        run_sharded(fn, 4, "cpu", threads=2)
+    assert len(finished) == 1

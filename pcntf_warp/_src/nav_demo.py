@@ -37,6 +37,7 @@ class NavDemoConfig:
     friction_scale: float = 0.5
     methods: tuple[str, ...] = ("antf", "pcntf", "antf-grid", "pcntf-grid", "oracle")
     max_steps: int | None = None  # cap on control steps per episode (default: the benchmark's 2 t* + 10 s)
+    field_steps: int | None = 300  # neural-field training steps (the shipped field of the default scene has 300)
 
 
 def run_nav_demo(out_dir, config: NavDemoConfig = NavDemoConfig(), scene_path=None, elwm=None, physics=None,
@@ -83,7 +84,7 @@ def run_nav_demo(out_dir, config: NavDemoConfig = NavDemoConfig(), scene_path=No
     eps = [NavEpisode(0, tuple(s), tuple(g), regime, "demo", i) for i, (s, g) in enumerate(queries)]
     for e in eps:
         e.t_star, e.geodesic = optimal_time(scene, e)
-    nav_cfg = NavConfig(episodes=len(eps), methods=tuple(config.methods), scenes=1)
+    nav_cfg = NavConfig(episodes=len(eps), methods=tuple(config.methods), scenes=1, field_steps=config.field_steps)
     t0 = time.perf_counter()
     models.fields[0] = scene_field(scene, CHECKPOINTS if default_scene else out / "cache", nav_cfg, log=log)
     field_s = time.perf_counter() - t0

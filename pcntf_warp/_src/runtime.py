@@ -8,7 +8,7 @@ launch already uses the whole device and no sharding happens.
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from functools import lru_cache
 
 from .errors import ArgumentError
@@ -117,6 +117,11 @@ def run_sharded(fn, n: int, device: str, threads: int | None = None) -> None:
         return
     parts = shard_ranges(n, threads)
     futures = [_pool(len(parts)).submit(fn, s, c) for s, c in parts[1:]]
-    fn(*parts[0])
+    try:
+        fn(*parts[0])
+    finally:
+        # every shard finishes before anything propagates: a kernel still running in a worker writes into arrays
+        # that the caller frees as soon as an exception unwinds it
+        wait(futures)
     for f in futures:
         f.result()

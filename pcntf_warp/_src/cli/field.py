@@ -39,6 +39,10 @@ def register_train(ts) -> None:
                    help="known (default): train on the scene's grid; online: start from an empty map and build it "
                    "from the robot's depth camera over an observation tour, updating the field every cycle with a "
                    "bounded budget (Active NTF; unknown space planned through optimistically)")
+    p.add_argument("--encoding", choices=("landmarks", "fourier", "grid"), default=None,
+                   help="the field's encoding: landmarks (default with --map known: the grid solver's arrival times "
+                   "from 32 spread landmarks feed the network and bound T), fourier (default with --map online, "
+                   "which cannot use landmarks), grid (learned feature grids)")
     p.add_argument("--tour-spots", type=positive_int, default=12,
                    help="--map online: places the robot observes from (8 headings each; default 12)")
     p.add_argument("--cycle-steps", type=positive_int, default=None,
@@ -100,7 +104,11 @@ def run_train(args) -> int:
     torch_device(args.device)
     scene = load_scene(args.scene)
     _threads(args)
-    config = FieldConfig.quick() if args.quick else FieldConfig()
+    encoding = args.encoding or ("fourier" if args.map == "online" else "landmarks")
+    if encoding == "landmarks" and args.map == "online":
+        raise ArgumentError("--encoding landmarks needs --map known: landmark times are solved on the known map, "
+                            "and an online map changes every cycle")
+    config = FieldConfig.quick(encoding) if args.quick else FieldConfig(encoding=encoding)
     train = FieldTrainConfig.quick() if args.quick else FieldTrainConfig()
     if args.steps is not None:
         train = train.with_steps(args.steps)

@@ -54,6 +54,7 @@ def save_field(path, model: TimeField, *, speed: GeoSpeed, grid=None, scene_dige
         "speed": speed.to_dict(),
         "scene_hash": scene_digest,
         "box": {"centre": [float(v) for v in model.centre.tolist()], "half_extent": float(model.half_extent)},
+        "landmark_grid": list(model.landmark_times.shape[1:]) if model.uses_landmarks else None,
         "meta": dict(meta or {}),
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
     }
@@ -96,7 +97,7 @@ def load_field(path, *, grid=None, device="cpu") -> tuple[TimeField, dict]:
         centre, half = tuple(float(v) for v in box["centre"]), float(box["half_extent"])
         if len(centre) != 2 or not all(math.isfinite(v) for v in (*centre, half)) or half <= 0:
             raise ArgumentError(f"bad scene box {box!r}")
-        model = TimeField(config, centre, half, max_speed=speed.max_speed)
+        model = TimeField(config, centre, half, max_speed=speed.max_speed, landmark_grid=payload.get("landmark_grid"))
     except (PcntfError, TypeError, ValueError, KeyError) as exc:
         raise CheckpointError(f"{where} holds an invalid configuration: {exc}") from None
     state = payload["state_dict"]

@@ -2,16 +2,25 @@
 
 - Coordinates are normalised to the scene box (the grid's extent mapped onto ``[-1, 1]`` along its longer side,
   aspect kept), encoded with fixed Fourier features ``[p, sin(2 pi B p), cos(2 pi B p)]`` (``B`` Gaussian with
-  ``fourier_scale`` cycles per unit, seeded) and embedded by a Softplus MLP into ``e(p)``. ``encoding="grid"``
-  replaces the Fourier features by learned multi-resolution feature grids (``grid_levels`` levels from
-  ``grid_base`` to ``grid_finest`` cells across the box, ``grid_features`` channels each), interpolated with
-  smoothstep weights so that ``e(p)`` and hence ``grad T`` are continuous (bilinear weights would make the gradient
-  jump at every cell border).
+  ``fourier_scale`` cycles per unit, seeded) and embedded by a Softplus MLP into ``e(p)``.
+- ``encoding="landmarks"`` (the default) adds what the grid solver knows: the arrival times ``L_k(p)`` from
+  ``landmarks`` seeded, farthest-point-spread free points (solved once per scene under the training speed, stored
+  in the field, read with bilinear weights) join the embedding's input, and ``tau`` is the landmark (ALT) bound
+  corrected by the head: ``tau = max_speed * sigmoid(logit(rho) + y)`` with ``rho = |xg - xs| / (max_speed *
+  U)``, ``U = softmin_k (L_k(xs) + L_k(xg))`` (the triangle-inequality upper bound on ``T``) and the head's last
+  layer initialised to zero, so that training starts from the bound. The head also reads the lower bound
+  ``softmax_k |L_k(xs) - L_k(xg)|``. Bilinear weights keep ``|grad L_k| = 1 / S`` inside every cell (smoothstep
+  weights, C1 across cells, make the gradient vanish at every cell border: measured on terrain_0, residual 0.30
+  against 0.11 bilinear).
+- ``encoding="grid"`` replaces the Fourier features by learned multi-resolution feature grids (``grid_levels``
+  levels from ``grid_base`` to ``grid_finest`` cells across the box, ``grid_features`` channels each),
+  interpolated with smoothstep weights so that ``e(p)`` and hence ``grad T`` are continuous.
 - Start and goal embeddings are combined symmetrically, ``[max(e_s, e_g), min(e_s, e_g)]`` (elementwise), and a
-  second Softplus MLP gives ``y``; ``tau = max_speed * r / (1 + r)`` with ``r = softplus(y)`` (a sigmoid-like
-  squashing that does not saturate exponentially) lies in ``(0, max_speed)``, so
-  ``T >= |xg - xs| / max_speed`` (no path beats the straight line at full speed). ``T(xs, xg) == T(xg, xs)``
-  holds exactly (max/min commute, ``|a - b| == |b - a|`` in floating point) and ``T(g, g) == 0``.
+  second Softplus MLP gives ``y``; without landmarks ``tau = max_speed * r / (1 + r)`` with ``r = softplus(y)``
+  (a sigmoid-like squashing that does not saturate exponentially). Either way ``tau`` lies in
+  ``(0, max_speed)``, so ``T >= |xg - xs| / max_speed`` (no path beats the straight line at full speed).
+  ``T(xs, xg) == T(xg, xs)`` holds exactly (max/min and the bounds commute, ``|a - b| == |b - a|`` in floating
+  point) and ``T(g, g) == 0``.
 - One network per scene, conditioned on any goal in it.
 """
 
@@ -26,6 +35,8 @@ import torch
 from torch import nn
 
 from ..errors import ArgumentError
+
+ENCODINGS = ("landmarks", "fourier", "grid")
 
 
 @dataclass(frozen=True)
@@ -49,16 +60,22 @@ class FieldConfig:
     head_layers: int = 2
     embed_dim: int = 128
     seed: int = 0
-    encoding: str = "fourier"  # or "grid": learned multi-resolution feature grids
+    encoding: str = "landmarks"  # or "fourier" (no landmarks), "grid" (learned multi-resolution feature grids)
+    landmarks: int = 32  # landmark arrival-time fields of the "landmarks" encoding
+    landmark_sharpness: float = 1000.0  # of the soft min / max over landmarks [1 / normalised time]
     grid_levels: int = 4
     grid_base: int = 16
     grid_finest: int = 128
     grid_features: int = 8
 
     def __post_init__(self):
-        if self.encoding not in ("fourier", "grid"):
-            raise ArgumentError(f"FieldConfig.encoding must be 'fourier' or 'grid', got {self.encoding!r}")
-        for name in ("grid_levels", "grid_base", "grid_finest", "grid_features"):
+        if self.encoding not in ENCODINGS:
+            raise ArgumentError(f"FieldConfig.encoding must be one of {ENCODINGS}, got {self.encoding!r}")
+        if not (isinstance(self.landmark_sharpness, (int, float)) and math.isfinite(self.landmark_sharpness)
+                and self.landmark_sharpness > 0):
+            raise ArgumentError(f"FieldConfig.landmark_sharpness must be a finite number > 0, got "
+                                f"{self.landmark_sharpness!r}")
+        for name in ("grid_levels", "grid_base", "grid_finest", "grid_features", "landmarks"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ArgumentError(f"FieldConfig.{name} must be an integer >= 1, got {v!r}")
@@ -73,8 +90,10 @@ class FieldConfig:
             raise ArgumentError(f"FieldConfig.seed must be an integer in [0, 2**32), got {self.seed!r}")
 
     @classmethod
-    def quick(cls) -> FieldConfig:
-        return cls(fourier_features=16, fourier_scale=1.0, width=48, embed_layers=2, head_layers=1, embed_dim=32)
+    def quick(cls, encoding: str = "landmarks") -> FieldConfig:
+        """A small network that trains in a second or two (tests, ``--quick``)."""
+        return cls(fourier_features=16, fourier_scale=1.0, width=48, embed_layers=2, head_layers=1, embed_dim=32,
+                   encoding=encoding, landmarks=8)
 
     @classmethod
     def from_dict(cls, d: dict) -> FieldConfig:
@@ -256,12 +275,25 @@ class TimeField(nn.Module):
         centre: centre of the scene box [m].
         half_extent: half of the box's longer side [m].
         max_speed: the speed bound [m/s] of ``tau``.
+        landmark_grid: ``(ny, nx)`` of the scene grid (the ``"landmarks"`` encoding only: the landmark times are
+            stored at its cells; :meth:`set_landmarks` fills them, a loaded state_dict restores them).
     """
 
-    def __init__(self, config: FieldConfig, centre=(0.0, 0.0), half_extent: float = 1.0, max_speed: float = 1.0):
+    def __init__(self, config: FieldConfig, centre=(0.0, 0.0), half_extent: float = 1.0, max_speed: float = 1.0,
+                 landmark_grid: tuple[int, int] | None = None):
         super().__init__()
         if not (math.isfinite(half_extent) and half_extent > 0):
             raise ArgumentError(f"half_extent must be > 0 [m], got {half_extent!r}")
+        self.uses_landmarks = config.encoding == "landmarks"
+        if self.uses_landmarks:
+            shape = tuple(int(v) for v in landmark_grid) if landmark_grid is not None else ()
+            if len(shape) != 2 or min(shape) < 2:
+                raise ArgumentError(f"a landmark field needs the scene grid's (ny, nx) >= (2, 2), got "
+                                    f"{landmark_grid!r}")
+            self.register_buffer("landmark_times", torch.zeros(config.landmarks, *shape))  # normalised by scale
+            self.register_buffer("landmark_origin", torch.zeros(2))  # [m], the grid's lower-left corner
+            self.register_buffer("landmark_resolution", torch.ones(()))  # [m] per cell
+            self.register_buffer("landmark_scale", torch.ones(()))  # [s] per normalised time unit
         self.config = config
         gen = torch.Generator().manual_seed(int(config.seed))
         self.register_buffer("centre", torch.tensor(centre, dtype=torch.float32).reshape(2))
@@ -277,28 +309,88 @@ class TimeField(nn.Module):
                 self.grids = nn.ParameterList(
                     nn.Parameter(1e-2 * torch.randn(config.grid_features, int(r) + 1, int(r) + 1)) for r in sizes)
                 n_in = 2 + config.grid_features * config.grid_levels
+            if self.uses_landmarks:
+                n_in += config.landmarks
             self.embed = _mlp(n_in, config.width, config.embed_layers, config.embed_dim)
-            self.head = _mlp(2 * config.embed_dim, config.width, config.head_layers, 1)
+            self.head = _mlp(2 * config.embed_dim + (2 if self.uses_landmarks else 0), config.width,
+                             config.head_layers, 1)
+            if self.uses_landmarks:  # start from the landmark bound
+                nn.init.zeros_(self.head[-1].weight)
+                nn.init.zeros_(self.head[-1].bias)
+
+    def set_landmarks(self, times: np.ndarray, origin, resolution: float) -> None:
+        """Store landmark arrival times ``[K, ny, nx]`` [s] (finite everywhere: see
+        :func:`~.train.landmark_times`) on the grid with lower-left corner ``origin`` [m] and ``resolution`` [m]."""
+        times = np.asarray(times, dtype=np.float64)
+        if not self.uses_landmarks:
+            raise ArgumentError(f"a field with the {self.config.encoding!r} encoding has no landmark times (shape "
+                                f"{times.shape} given)")
+        if times.shape != tuple(self.landmark_times.shape):
+            raise ArgumentError(f"landmark times of shape {tuple(self.landmark_times.shape)} expected, got "
+                                f"{times.shape}")
+        if not np.isfinite(times).all() or (times < 0).any():
+            raise ArgumentError("landmark times must be finite and >= 0 [s] everywhere (fill unreached cells first)")
+        scale = max(float(np.percentile(times, 95)), 1e-6)
+        with torch.no_grad():
+            self.landmark_times.copy_(torch.as_tensor(times / scale, dtype=torch.float32))
+            self.landmark_origin.copy_(torch.as_tensor(np.asarray(origin, np.float64).reshape(2), dtype=torch.float32))
+            self.landmark_resolution.fill_(float(resolution))
+            self.landmark_scale.fill_(scale)
+
+    def landmark_features(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised landmark times ``[N, K]`` at world points ``x [N, 2]`` [m] (bilinear between cell centres,
+        clamped to the grid)."""
+        g = self.landmark_times
+        ny, nx = g.shape[1:]
+        u = (x - self.landmark_origin) / self.landmark_resolution - 0.5
+        i0 = torch.stack([u[:, 0].detach().floor().clamp(0, nx - 2), u[:, 1].detach().floor().clamp(0, ny - 2)], 1)
+        w = (u - i0).clamp(0.0, 1.0)
+        ix, iy = i0[:, 0].long(), i0[:, 1].long()
+        flat = g.reshape(g.shape[0], -1)
+        def at(jy, jx):
+            return flat[:, jy * nx + jx].T
+
+        wx, wy = w[:, :1], w[:, 1:]
+        return ((1 - wx) * (1 - wy) * at(iy, ix) + wx * (1 - wy) * at(iy, ix + 1) + (1 - wx) * wy * at(iy + 1, ix)
+                + wx * wy * at(iy + 1, ix + 1))
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.centre) / self.half_extent
 
     def embedding(self, x: torch.Tensor) -> torch.Tensor:
+        return self._encode(x)[0]
+
+    def _encode(self, x: torch.Tensor):
+        """``(e(p), landmark features or None)``."""
         p = self.normalise(x)
         if self.grids is not None:
-            return self.embed(torch.cat([p, *(_smooth_lookup(g, p) for g in self.grids)], dim=-1))
+            return self.embed(torch.cat([p, *(_smooth_lookup(g, p) for g in self.grids)], dim=-1)), None
         a = (2.0 * math.pi) * (p @ self.freqs)
-        return self.embed(torch.cat([p, torch.sin(a), torch.cos(a)], dim=-1))
+        f = self.landmark_features(x) if self.uses_landmarks else None
+        parts = [p, torch.sin(a), torch.cos(a)] + ([f] if f is not None else [])
+        return self.embed(torch.cat(parts, dim=-1)), f
 
     def tau(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
         """The bounded factor ``tau = max_speed * r / (1 + r)``, ``r = softplus(y)``, in ``(0, max_speed)`` [m/s]:
         a sigmoid-like squashing whose approach to ``max_speed`` is polynomial (``1 - 1/y``), not exponential, so a
         large ``y`` never saturates to exactly ``max_speed`` in float32 with a zero gradient (a plain sigmoid did,
         over open space, and then could not learn the slow band along obstacles)."""
-        es, eg = self.embedding(xs), self.embedding(xg)
-        y = self.head(torch.cat([torch.maximum(es, eg), torch.minimum(es, eg)], dim=-1)).squeeze(-1)
-        r = nn.functional.softplus(y)
-        return self.max_speed * r / (1.0 + r)
+        (es, fs), (eg, fg) = self._encode(xs), self._encode(xg)
+        sym = [torch.maximum(es, eg), torch.minimum(es, eg)]
+        if not self.uses_landmarks:
+            y = self.head(torch.cat(sym, dim=-1)).squeeze(-1)
+            r = nn.functional.softplus(y)
+            return self.max_speed * r / (1.0 + r)
+        k = self.config.landmark_sharpness
+        # soft min_k (L_k(xs) + L_k(xg)) and soft max_k |L_k(xs) - L_k(xg)|
+        upper = -torch.logsumexp(-k * (fs + fg), -1) / k
+        lower = (torch.logsumexp(k * (fs - fg).abs(), -1) - math.log(fs.shape[-1])) / k
+        reach = torch.linalg.vector_norm(xg - xs, dim=-1) / (self.max_speed * self.landmark_scale)
+        log_ru = torch.log(reach.clamp_min(1e-9)) - torch.log(upper.clamp_min(1e-9))
+        log_rl = torch.log(reach.clamp_min(1e-9)) - torch.log(lower.clamp_min(1e-9))
+        y = self.head(torch.cat(sym + [log_ru.unsqueeze(-1), log_rl.unsqueeze(-1)], dim=-1)).squeeze(-1)
+        rho = torch.exp(log_ru).clamp(1e-4, 1.0 - 1e-4)
+        return self.max_speed * torch.sigmoid(torch.log(rho) - torch.log1p(-rho) + y)
 
     def forward(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
         """``T [N]`` [s] for starts ``xs [N, 2]`` and goals ``xg [N, 2]`` [m]; a single goal ``[2]`` or ``[1, 2]``

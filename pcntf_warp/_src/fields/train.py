@@ -117,6 +117,43 @@ def sample_free(grid, mask: np.ndarray, n: int, rng: np.random.Generator) -> np.
     return np.stack([grid.origin[0] + (ix[k] + u[:, 0]) * h, grid.origin[1] + (iy[k] + u[:, 1]) * h], axis=1)
 
 
+def fill_unreached(T: np.ndarray) -> np.ndarray:
+    """``T [ny, nx]`` with its non-finite cells (obstacles, unreachable space) filled by repeatedly averaging
+    their finite 4-neighbours, so that bilinear reads next to walls stay finite and continuous."""
+    T = np.array(T, dtype=np.float64)
+    bad = ~np.isfinite(T)
+    if bad.all():
+        raise ArgumentError("an arrival-time grid without any reached cell cannot be filled")
+    while bad.any():
+        val = np.pad(np.where(bad, 0.0, T), 1)
+        known = np.pad(~bad, 1).astype(np.float64)
+        # sum and count of the known 4-neighbours of every cell (up, down, left, right)
+        acc = val[:-2, 1:-1] + val[2:, 1:-1] + val[1:-1, :-2] + val[1:-1, 2:]
+        cnt = known[:-2, 1:-1] + known[2:, 1:-1] + known[1:-1, :-2] + known[1:-1, 2:]
+        grow = bad & (cnt > 0)
+        T[grow] = acc[grow] / cnt[grow]
+        bad &= ~grow
+    return T
+
+
+def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(times [count, ny, nx] [s], points [count, 2] [m])``: grid-solver arrival times (order 2, ``speed``'s
+    cell-constant form) from ``count`` landmarks spread over ``mask`` by farthest-point sampling from a seeded
+    start, unreached cells filled (:func:`fill_unreached`)."""
+    from ..eikonal.solver import EikonalConfig, solve_eikonal
+
+    cand = sample_free(grid, mask, max(4096, 8 * count), np.random.default_rng(seed))
+    order = [0]
+    dist = np.linalg.norm(cand - cand[0], axis=1)
+    for _ in range(count - 1):
+        order.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(cand - cand[order[-1]], axis=1))
+    S = speed.grid(grid)
+    cfg = EikonalConfig(order=2)
+    times = np.stack([fill_unreached(solve_eikonal(grid, tuple(cand[i]), S, config=cfg).T) for i in order])
+    return times, cand[order]
+
+
 def grid_targets(grid, speed: GeoSpeed, goals: np.ndarray, points_per_goal: int, mask, rng, exclude: float,
                  device: str = "cpu"):
     """Supervision from the grid solver: ``(xs [K, 2], xg [K, 2], T [K], grad_xs T [K, 2])`` at
@@ -184,7 +221,11 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
     pool_t, pool_s_t = torch.as_tensor(pool, **f32), torch.as_tensor(pool_s, **f32)
 
     centre, half = scene_box(grid)
-    model = TimeField(config, centre, half, max_speed=speed.max_speed).to(dev)
+    model = TimeField(config, centre, half, max_speed=speed.max_speed, landmark_grid=grid.shape)
+    if model.uses_landmarks:
+        times, _ = landmark_times(grid, speed, config.landmarks, mask, train.seed + 7)
+        model.set_landmarks(times, grid.origin, grid.resolution)
+    model = model.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     total = train.steps
     gen = torch.Generator(device="cpu").manual_seed(int(train.seed) + 1)

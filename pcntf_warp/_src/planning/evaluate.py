@@ -211,15 +211,16 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
     from ..fields.model import FieldConfig, GeoSpeed, scene_hash
     from ..fields.train import FieldTrainConfig, train_field
 
+    config = FieldConfig.quick() if cfg.quick else FieldConfig()
     steps_tag = "quick" if cfg.quick else f"s{cfg.field_steps or 'preset'}"
-    path = cache / "fields" / f"{scene_hash(scene.grid)[:16]}_{steps_tag}.pt"
+    path = cache / "fields" / f"{scene_hash(scene.grid)[:16]}_{config.encoding}_{steps_tag}.pt"
     if path.exists():
         return load_field(path, grid=scene.grid)[0]
     train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig()
     if cfg.field_steps is not None:
         train = train.with_steps(cfg.field_steps)
     t0 = time.perf_counter()
-    res = train_field(scene, FieldConfig.quick() if cfg.quick else FieldConfig(), train)
+    res = train_field(scene, config, train)
     speed = GeoSpeed.for_robot(scene.robot)
     save_field(path, res.model, speed=speed, grid=scene.grid)
     log(f"trained the time field of {scene.path or 'the scene'} in "
