@@ -31,6 +31,12 @@ def init_warp():
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
+    # Warp 1.19 keeps the CPU tile arena of every launch behind one process-wide pointer (not thread-local, see
+    # warp/native/tile.h) when tiles live in stack memory: two CPU launches from different threads (run_sharded)
+    # race on it and write through a pointer into the other thread's finished stack frame, which corrupted the
+    # heap about once in ten runs of test_eikonal + test_env + test_examples ("malloc(): unaligned tcache chunk").
+    # No kernel of this project uses tiles, so the arena is not needed.
+    wp.config.enable_tiles_in_stack_memory = False
     with tempfile.TemporaryFile() as captured:
         try:
             saved = os.dup(2)
