@@ -53,7 +53,7 @@ def _model(scene, seed=0, encoding="fourier"):
     m = TimeField(config, *scene_box(scene.grid), landmark_grid=scene.grid.shape)
     if m.uses_landmarks:
         speed = GeoSpeed.for_robot(scene.robot)
-        times, _ = landmark_times(scene.grid, speed, config.landmarks, reachable_mask(scene.grid, speed), seed)
+        times = landmark_times(scene.grid, speed, config.landmarks, reachable_mask(scene.grid, speed), seed)
         m.set_landmarks(times, scene.grid.origin, scene.grid.resolution)
     return m
 

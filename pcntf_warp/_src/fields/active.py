@@ -36,7 +36,7 @@ from ..errors import ArgumentError
 from ..scenes.grid import FREE, UNKNOWN, SceneGrid
 from .model import GeoSpeed, TimeField
 from .online import OnlineMap
-from .train import ntf_speed_loss
+from .train import farthest_point_order, ntf_speed_loss
 
 
 @dataclass(frozen=True)
@@ -231,12 +231,7 @@ def tour_poses(grid: SceneGrid, spots: int, headings: int = 8, clearance: float 
         raise ArgumentError(f"the scene has no free cell with {clearance} m of clearance for an observation tour")
     xs, ys = grid.cell_centers()
     pts = np.stack([xs[cand[:, 1]], ys[cand[:, 0]]], 1)
-    rng = np.random.default_rng(seed)
-    order = [int(rng.integers(len(pts)))]
-    dist = np.linalg.norm(pts - pts[order[0]], axis=1)
-    for _ in range(min(spots, len(pts)) - 1):
-        order.append(int(np.argmax(dist)))
-        dist = np.minimum(dist, np.linalg.norm(pts - pts[order[-1]], axis=1))
+    order = farthest_point_order(pts, spots, first=np.random.default_rng(seed).integers(len(pts)))
     yaws = np.linspace(-np.pi, np.pi, headings, endpoint=False)
     return np.array([(*pts[i], a) for i in order for a in yaws])
 

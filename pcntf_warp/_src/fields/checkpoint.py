@@ -54,7 +54,6 @@ def save_field(path, model: TimeField, *, speed: GeoSpeed, grid=None, scene_dige
         "speed": speed.to_dict(),
         "scene_hash": scene_digest,
         "box": {"centre": [float(v) for v in model.centre.tolist()], "half_extent": float(model.half_extent)},
-        "landmark_grid": list(model.landmark_times.shape[1:]) if model.uses_landmarks else None,
         "meta": dict(meta or {}),
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
     }
@@ -97,7 +96,10 @@ def load_field(path, *, grid=None, device="cpu") -> tuple[TimeField, dict]:
         centre, half = tuple(float(v) for v in box["centre"]), float(box["half_extent"])
         if len(centre) != 2 or not all(math.isfinite(v) for v in (*centre, half)) or half <= 0:
             raise ArgumentError(f"bad scene box {box!r}")
-        model = TimeField(config, centre, half, max_speed=speed.max_speed, landmark_grid=payload.get("landmark_grid"))
+        # a landmark field's grid shape is that of its stored landmark times
+        times = payload["state_dict"].get("landmark_times") if isinstance(payload["state_dict"], dict) else None
+        grid_shape = tuple(times.shape[1:]) if isinstance(times, torch.Tensor) else None
+        model = TimeField(config, centre, half, max_speed=speed.max_speed, landmark_grid=grid_shape)
     except (PcntfError, TypeError, ValueError, KeyError) as exc:
         raise CheckpointError(f"{where} holds an invalid configuration: {exc}") from None
     state = payload["state_dict"]

@@ -257,10 +257,17 @@ def _smooth_lookup(grid: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     i0 = u.detach().floor().clamp(0, r - 1)
     f = u - i0
     w = f * f * (3.0 - 2.0 * f)
+    return _blend_corners(grid, i0, w)
+
+
+def _blend_corners(grid: torch.Tensor, i0: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``[N, C]``: the values of a ``[C, ny, nx]`` grid at the four nodes ``(ix, iy) .. (ix + 1, iy + 1)`` of
+    ``i0 [N, 2]`` (x, y), blended with the per-axis weights ``w [N, 2]`` of the upper nodes."""
+    nx = grid.shape[-1]
     ix, iy = i0[:, 0].long(), i0[:, 1].long()
     flat = grid.reshape(grid.shape[0], -1)
     def at(jy, jx):
-        return flat[:, jy * (r + 1) + jx].T
+        return flat[:, jy * nx + jx].T
 
     wx, wy = w[:, :1], w[:, 1:]
     return ((1 - wx) * (1 - wy) * at(iy, ix) + wx * (1 - wy) * at(iy, ix + 1) + (1 - wx) * wy * at(iy + 1, ix)
@@ -344,15 +351,7 @@ class TimeField(nn.Module):
         ny, nx = g.shape[1:]
         u = (x - self.landmark_origin) / self.landmark_resolution - 0.5
         i0 = torch.stack([u[:, 0].detach().floor().clamp(0, nx - 2), u[:, 1].detach().floor().clamp(0, ny - 2)], 1)
-        w = (u - i0).clamp(0.0, 1.0)
-        ix, iy = i0[:, 0].long(), i0[:, 1].long()
-        flat = g.reshape(g.shape[0], -1)
-        def at(jy, jx):
-            return flat[:, jy * nx + jx].T
-
-        wx, wy = w[:, :1], w[:, 1:]
-        return ((1 - wx) * (1 - wy) * at(iy, ix) + wx * (1 - wy) * at(iy, ix + 1) + (1 - wx) * wy * at(iy + 1, ix)
-                + wx * wy * at(iy + 1, ix + 1))
+        return _blend_corners(g, i0, (u - i0).clamp(0.0, 1.0))
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.centre) / self.half_extent
@@ -371,10 +370,11 @@ class TimeField(nn.Module):
         return self.embed(torch.cat(parts, dim=-1)), f
 
     def tau(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
-        """The bounded factor ``tau = max_speed * r / (1 + r)``, ``r = softplus(y)``, in ``(0, max_speed)`` [m/s]:
-        a sigmoid-like squashing whose approach to ``max_speed`` is polynomial (``1 - 1/y``), not exponential, so a
-        large ``y`` never saturates to exactly ``max_speed`` in float32 with a zero gradient (a plain sigmoid did,
-        over open space, and then could not learn the slow band along obstacles)."""
+        """The bounded factor ``tau`` in ``(0, max_speed)`` [m/s]. Landmark fields: the landmark bound's
+        ``max_speed * sigmoid(logit(rho) + y)`` (see the module docstring). Otherwise ``max_speed * r / (1 + r)``,
+        ``r = softplus(y)``: a sigmoid-like squashing whose approach to ``max_speed`` is polynomial (``1 - 1/y``), not
+        exponential, so a large ``y`` never saturates to exactly ``max_speed`` in float32 with a zero gradient (a
+        plain sigmoid did, over open space, and then could not learn the slow band along obstacles)."""
         (es, fs), (eg, fg) = self._encode(xs), self._encode(xg)
         sym = [torch.maximum(es, eg), torch.minimum(es, eg)]
         if not self.uses_landmarks:

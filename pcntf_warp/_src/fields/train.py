@@ -136,22 +136,28 @@ def fill_unreached(T: np.ndarray) -> np.ndarray:
     return T
 
 
-def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(times [count, ny, nx] [s], points [count, 2] [m])``: grid-solver arrival times (order 2, ``speed``'s
-    cell-constant form) from ``count`` landmarks spread over ``mask`` by farthest-point sampling from a seeded
-    start, unreached cells filled (:func:`fill_unreached`)."""
+def farthest_point_order(points: np.ndarray, count: int, first: int = 0) -> list[int]:
+    """Indices of ``min(count, len(points))`` of ``points [N, 2]``, greedily farthest from those already taken,
+    starting at ``first``."""
+    order = [int(first)]
+    dist = np.linalg.norm(points - points[order[0]], axis=1)
+    for _ in range(min(count, len(points)) - 1):
+        order.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(points - points[order[-1]], axis=1))
+    return order
+
+
+def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> np.ndarray:
+    """``[count, ny, nx]`` grid-solver arrival times [s] (order 2, ``speed``'s cell-constant form) from ``count``
+    landmarks spread over ``mask`` (:func:`farthest_point_order` over seeded free points), unreached cells filled
+    (:func:`fill_unreached`)."""
     from ..eikonal.solver import EikonalConfig, solve_eikonal
 
     cand = sample_free(grid, mask, max(4096, 8 * count), np.random.default_rng(seed))
-    order = [0]
-    dist = np.linalg.norm(cand - cand[0], axis=1)
-    for _ in range(count - 1):
-        order.append(int(np.argmax(dist)))
-        dist = np.minimum(dist, np.linalg.norm(cand - cand[order[-1]], axis=1))
     S = speed.grid(grid)
     cfg = EikonalConfig(order=2)
-    times = np.stack([fill_unreached(solve_eikonal(grid, tuple(cand[i]), S, config=cfg).T) for i in order])
-    return times, cand[order]
+    return np.stack([fill_unreached(solve_eikonal(grid, tuple(cand[i]), S, config=cfg).T)
+                     for i in farthest_point_order(cand, count)])
 
 
 def grid_targets(grid, speed: GeoSpeed, goals: np.ndarray, points_per_goal: int, mask, rng, exclude: float,
@@ -223,8 +229,8 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
     centre, half = scene_box(grid)
     model = TimeField(config, centre, half, max_speed=speed.max_speed, landmark_grid=grid.shape)
     if model.uses_landmarks:
-        times, _ = landmark_times(grid, speed, config.landmarks, mask, train.seed + 7)
-        model.set_landmarks(times, grid.origin, grid.resolution)
+        model.set_landmarks(landmark_times(grid, speed, config.landmarks, mask, train.seed + 7), grid.origin,
+                            grid.resolution)
     model = model.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     total = train.steps
