@@ -34,6 +34,8 @@ def register_eval(es) -> None:
     n.add_argument("--generic", default="runs/generic", help="generic-WM training folder (default runs/generic)")
     n.add_argument("--physics", default="runs/physics", help="folder with elwm_physics.pt and generic_physics.pt "
                    "(train/train_physics_decoders.py; default runs/physics)")
+    n.add_argument("--finetuned", default="runs/finetune",
+                   help="folder of `pcntf train finetune` for the method pcntf-ft (default runs/finetune)")
     n.add_argument("--fields", default="runs/fields", help="cache of per-scene time fields and benchmark scenes "
                    "(default runs/fields; trained once per scene)")
     n.add_argument("--field-steps", type=positive_int, default=None,
@@ -56,7 +58,14 @@ def run(args) -> int:
 
     from ..errors import ArgumentError
     from ..io import _json_default, claim_output, write_json
-    from ..planning.evaluate import NavConfig, evaluate_nav, load_world_models, scene_field, suite_scenes
+    from ..planning.evaluate import (
+        NavConfig,
+        evaluate_nav,
+        finetuned_field,
+        load_world_models,
+        scene_field,
+        suite_scenes,
+    )
     from ..planning.methods import METHODS
     from ..scenes.loader import load_scene
 
@@ -74,7 +83,7 @@ def run(args) -> int:
     torch.set_num_threads(args.threads)
     cache = Path(args.fields)
     wms = {METHODS[m].world_model for m in methods} - {None}
-    models = load_world_models(wms, args.elwm, args.generic, args.physics)
+    models = load_world_models(wms, args.elwm, args.generic, args.physics, args.finetuned)
     if args.suite:
         per = -(-cfg.episodes // cfg.scenes)
         paths, scenes = suite_scenes(args.suite, cfg.scenes, per, cache)
@@ -84,6 +93,9 @@ def run(args) -> int:
     if any(METHODS[m].field == "neural" for m in methods):
         for i, scene in enumerate(scenes):
             models.fields[i] = scene_field(scene, cache, cfg, log=log)
+            tuned = finetuned_field(scene, args.finetuned) if "pcntf-ft" in methods else None
+            if tuned is not None:
+                models.finetuned_fields[i] = tuned
     out.mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
 

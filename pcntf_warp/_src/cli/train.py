@@ -49,6 +49,10 @@ def register(sub) -> None:
 
     register_field(ts)
 
+    from .finetune import register_train as register_finetune
+
+    register_finetune(ts)
+
 
 def _init_distributed(device):
     """Join the torchrun process group when ``WORLD_SIZE`` > 1 (gloo on CPU, nccl on CUDA); return the device

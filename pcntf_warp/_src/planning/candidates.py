@@ -35,13 +35,25 @@ class CommandLimits:
         return cls(-REVERSE_FRACTION * robot.max_speed, robot.max_speed, robot.max_yaw_rate, robot.max_accel,
                    2.0 * robot.max_accel / robot.wheel_base, dt)
 
-    def clip_velocity(self, cmd: np.ndarray) -> np.ndarray:
+    def clip_velocity(self, cmd):
+        """``cmd [..., 2]`` (NumPy or torch) inside the velocity limits."""
+        if not isinstance(cmd, np.ndarray) and hasattr(cmd, "clamp"):
+            import torch
+
+            return torch.stack([cmd[..., 0].clamp(self.v_min, self.v_max), cmd[..., 1].clamp(-self.w_max, self.w_max)],
+                               -1)
         return np.stack([np.clip(cmd[..., 0], self.v_min, self.v_max), np.clip(cmd[..., 1], -self.w_max, self.w_max)],
                         -1)
 
-    def clip_step(self, cmd: np.ndarray, prev: np.ndarray) -> np.ndarray:
-        """``cmd`` inside the velocity limits and within one step's acceleration of ``prev``."""
+    def clip_step(self, cmd, prev):
+        """``cmd`` inside the velocity limits and within one step's acceleration of ``prev`` (NumPy arrays, or torch
+        tensors: then the gradient of a clipped component is zero, that of the others one)."""
         dv, dw = self.accel * self.dt, self.yaw_accel * self.dt
+        if not isinstance(cmd, np.ndarray) and hasattr(cmd, "clamp"):
+            import torch
+
+            step = torch.tensor([dv, dw], dtype=cmd.dtype, device=cmd.device)
+            return self.clip_velocity(torch.minimum(torch.maximum(cmd, prev - step), prev + step))
         out = np.stack([np.clip(cmd[..., 0], prev[..., 0] - dv, prev[..., 0] + dv),
                         np.clip(cmd[..., 1], prev[..., 1] - dw, prev[..., 1] + dw)], -1)
         return self.clip_velocity(out)

@@ -174,46 +174,77 @@ class NavModels:
 
     elwm: object = None
     generic: object = None
+    finetuned: object = None  # the fine-tuned ELWM (``pcntf-ft``)
     decoders: dict = field(default_factory=dict)  # world-model name -> PhysicsDecoders
     fields: dict = field(default_factory=dict)  # scene index -> TimeField
+    finetuned_fields: dict = field(default_factory=dict)  # scene index -> fine-tuned TimeField, where there is one
+
+    def world_model(self, name: str | None):
+        """The world model a method's ``predictor`` names (``elwm``, ``generic``, ``elwm-ft``), or None."""
+        return {"elwm": self.elwm, "generic": self.generic, "elwm-ft": self.finetuned}.get(name)
 
 
-def load_world_models(names, elwm_dir, generic_dir, physics_dir) -> NavModels:
-    """Load the world models and decoders ``names`` (``elwm``, ``generic``) need, with errors naming the option."""
+def load_world_models(names, elwm_dir, generic_dir, physics_dir, finetuned_dir=None) -> NavModels:
+    """Load the world models and decoders ``names`` (``elwm``, ``generic``, ``elwm-ft``) need, with errors naming
+    the option; ``elwm-ft`` reads ``finetuned_dir`` (``pcntf train finetune --out``: ``elwm/``, ``physics/``)."""
     from ..errors import CheckpointError
     from ..wm.checkpoint import load_checkpoint
     from ..wm.physics import load_physics_decoders
 
     models = NavModels()
-    for name, folder in (("elwm", elwm_dir), ("generic", generic_dir)):
+    def sub(root, *parts):
+        return None if root is None else Path(root).joinpath(*parts)
+
+    sources = (("elwm", elwm_dir, sub(physics_dir, "elwm_physics.pt"), "elwm"),
+               ("generic", generic_dir, sub(physics_dir, "generic_physics.pt"), "generic"),
+               ("elwm-ft", sub(finetuned_dir, "elwm"), sub(finetuned_dir, "physics", "elwm_physics.pt"), "finetuned"))
+    for name, folder, path, option in sources:
         if name not in names:
             continue
-        if not Path(folder).exists():
-            raise CheckpointError(f"--{name}: no world model at {folder} (train one with `pcntf train wm --model "
-                                  f"{name} --out {folder}`, about {12 if name == 'elwm' else 3} min on 2 cores, then "
-                                  f"`python train/train_physics_decoders.py`)")
-        wm = load_checkpoint(folder, expect=name, label=f"--{name}")
-        path = Path(physics_dir) / f"{name}_physics.pt"
-        dec = load_physics_decoders(path, label="--physics")
+        kind = "elwm" if name == "elwm-ft" else name
+        if folder is None or not Path(folder).exists():
+            hint = (f"fine-tune one with `pcntf train finetune --out {finetuned_dir}`" if name == "elwm-ft" else
+                    f"train one with `pcntf train wm --model {name} --out {folder}`, about "
+                    f"{12 if name == 'elwm' else 3} min on 2 cores, then `python train/train_physics_decoders.py`")
+            raise CheckpointError(f"--{option}: no world model at {folder} ({hint})")
+        wm = load_checkpoint(folder, expect=kind, label=f"--{option}")
+        dec = load_physics_decoders(path, label="--finetuned" if name == "elwm-ft" else "--physics")
         ctx, lat = wm.cfg.slow_dim + wm.cfg.meta_dim, wm.cfg.d_z
         got = (dec.ctx_dim, dec.latent_dim)
         if got != (ctx, lat):
             raise CheckpointError(f"--physics: {path} reads contexts of {got[0]} and latents of {got[1]}, the "
-                                  f"--{name} model {folder} gives {ctx} and {lat} (decoders of another model?)")
-        setattr(models, name, wm)
+                                  f"--{option} model {folder} gives {ctx} and {lat} (decoders of another model?)")
+        setattr(models, "finetuned" if name == "elwm-ft" else name, wm)
         models.decoders[name] = dec
     return models
+
+
+def finetuned_field(scene, finetuned_dir):
+    """The fine-tuned field of ``scene`` under ``finetuned_dir/fields`` (by scene hash), or None."""
+    from ..fields.checkpoint import load_field
+    from ..fields.model import scene_hash
+
+    path = Path(finetuned_dir) / "fields" / f"{scene_hash(scene.grid)[:16]}.pt"
+    return load_field(path, grid=scene.grid)[0] if path.is_file() else None
+
+
+def field_cache_name(scene, cfg: NavConfig) -> str:
+    """The file name of a scene's cached neural field under ``cache/fields``: scene hash, encoding, steps."""
+    from ..fields.model import FieldConfig, scene_hash
+
+    config = FieldConfig.quick() if cfg.quick else FieldConfig()
+    steps_tag = "quick" if cfg.quick else f"s{cfg.field_steps or 'preset'}"
+    return f"{scene_hash(scene.grid)[:16]}_{config.encoding}_{steps_tag}.pt"
 
 
 def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
     """The scene's neural time field (clearance speed), trained once and cached in ``cache`` by scene hash."""
     from ..fields.checkpoint import load_field, save_field
-    from ..fields.model import FieldConfig, GeoSpeed, scene_hash
+    from ..fields.model import FieldConfig, GeoSpeed
     from ..fields.train import FieldTrainConfig, train_field
 
     config = FieldConfig.quick() if cfg.quick else FieldConfig()
-    steps_tag = "quick" if cfg.quick else f"s{cfg.field_steps or 'preset'}"
-    path = cache / "fields" / f"{scene_hash(scene.grid)[:16]}_{config.encoding}_{steps_tag}.pt"
+    path = cache / "fields" / field_cache_name(scene, cfg)
     if path.exists():
         return load_field(path, grid=scene.grid)[0]
     train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig()
@@ -252,13 +283,15 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
     if spec.field == "grid":
         field_ = GridTimeToGo(g, blocked, goals, speeds)
     else:
-        field_ = NeuralTimeToGo(models.fields[eps[0].scene], g, blocked, goals, s_geo)
+        si = eps[0].scene
+        tuned = models.finetuned_fields.get(si) if spec.predictor == "elwm-ft" else None
+        field_ = NeuralTimeToGo(tuned if tuned is not None else models.fields[si], g, blocked, goals, s_geo)
     if spec.predictor == "kinematic":
         pred = KinematicPredictor()
     elif spec.predictor == "simulator":
         pred = SimulatorPredictor([scene], params, np.zeros(len(eps), np.int64), history)
     else:
-        wm = getattr(models, spec.predictor)
+        wm = models.world_model(spec.predictor)
         meta = np.array([meta_vector(e.regime.robot(robot)) for e in eps], np.float32)
         pred = WorldModelPredictor(wm, models.decoders[spec.predictor], meta, spec.predictor, spec.shuffle_M)
     return Planner(spec.name, g, robot, field_, pred, speeds, condition=spec.speed == "eff", config=plan_cfg,
@@ -273,7 +306,8 @@ def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int,
     from ..env.vector import EnvConfig, NavVectorEnv, history_for
     from .predictors import History
 
-    hist_len = models.elwm.cfg.history if models.elwm is not None else 8
+    wm = models.world_model(spec.world_model) or models.elwm
+    hist_len = wm.cfg.history if wm is not None else 8
     params = np.stack([e.regime.params(scene.robot) for e in eps])
     history = max(3, history_for([e.regime.actuation_delay for e in eps], 0.1))
     limits = np.array([int(math.ceil(e.time_limit / 0.1)) for e in eps])

@@ -12,7 +12,12 @@ method                    predictor                       field          field s
 ``pcntf-nocond``          ELWM + physics decoders         neural         ``s_geo``            rank
 ``pcntf-shuffledM``       ELWM, ``M`` shuffled            neural         ``s_eff`` (decoded)  rank
 ``pcntf-generic``         generic WM + its decoders       neural         ``s_eff`` (decoded)  rank
+``pcntf-ft``              fine-tuned ELWM + decoders      neural (ft)    ``s_eff`` (decoded)  rank
 ========================  ==============================  =============  ===================  ========
+
+``pcntf-ft`` is PC-NTF with the models of ``pcntf train finetune`` (default folder ``runs/finetune``); its field is
+the scene's fine-tuned one when fine-tuning covered the scene, else the scene's standard field (benchmark scenes
+are never fine-tuning scenes).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class MethodSpec:
     name: str
-    predictor: str  # "kinematic" | "elwm" | "generic" | "simulator"
+    predictor: str  # "kinematic" | "elwm" | "generic" | "elwm-ft" | "simulator"
     field: str  # "neural" | "grid"
     speed: str  # "geo" | "eff" | "true"
     search: str = "rank"  # "rank" | "cem"
@@ -31,7 +36,7 @@ class MethodSpec:
 
     @property
     def world_model(self) -> str | None:
-        return self.predictor if self.predictor in ("elwm", "generic") else None
+        return self.predictor if self.predictor in ("elwm", "generic", "elwm-ft") else None
 
 
 METHODS = {m.name: m for m in (
@@ -44,6 +49,7 @@ METHODS = {m.name: m for m in (
     MethodSpec("pcntf-nocond", "elwm", "neural", "geo"),
     MethodSpec("pcntf-shuffledM", "elwm", "neural", "eff", shuffle_M=True),
     MethodSpec("pcntf-generic", "generic", "neural", "eff"),
+    MethodSpec("pcntf-ft", "elwm-ft", "neural", "eff"),
 )}
 
 #: What ``pcntf eval nav`` runs without ``--methods``.

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from ..errors import ArgumentError
 from .candidates import CandidateConfig, CommandLimits, candidate_commands
@@ -55,11 +56,11 @@ class PlannerConfig:
     seed: int = 0
 
 
-def candidate_costs(pred: Prediction, t_end: np.ndarray, speed_at: np.ndarray, cands: np.ndarray, prev: np.ndarray,
-                    infeasible: np.ndarray, cost: CostConfig) -> np.ndarray:
+def candidate_costs(pred: Prediction, t_end, speed_at, cands, prev, infeasible, cost: CostConfig):
     """``[E, N]`` cost of each candidate ``cands [E, N, H, 2]``: ``T(x_hat_{t+H}) + dT_phys`` plus the penalties of
     :class:`CostConfig`; ``inf`` where infeasible (a predicted pose unsafe, or the end unreachable). ``speed_at
-    [E, N, H+1]`` is the field's speed at the predicted positions.
+    [E, N, H+1]`` is the field's speed at the predicted positions. NumPy in, NumPy out; torch tensors in, a
+    differentiable torch tensor out (the fine-tuning loop's soft selection ranks with the same costs).
 
     ``dT_phys`` and the tracking, slip and speed-limit penalties count what is particular to the candidate: the
     part beyond the median over the candidates that command at least half the largest commanded progress (what the
@@ -67,18 +68,33 @@ def candidate_costs(pred: Prediction, t_end: np.ndarray, speed_at: np.ndarray, c
     predicted, not the commanded, terminal state); charging it again made standing still, which commands no
     progress and so has no delay, slip or excess speed, the cheapest choice from rest and on hard ground (measured:
     the oracle stalled from rest, and later on friction x0.12 and rolling x2.6). Contact stays absolute."""
-    progress = np.abs(cands[..., 0]).sum(-1)
-    substantial = progress >= 0.5 * progress.max(axis=1, keepdims=True)
+    if isinstance(t_end, np.ndarray):
+        as_t = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
+        p = Prediction(None, as_t(pred.speed), as_t(pred.dT), as_t(pred.tracking), as_t(pred.slip), as_t(pred.contact))
+        return candidate_costs(p, as_t(t_end), as_t(speed_at), as_t(cands), as_t(prev),
+                               torch.as_tensor(np.asarray(infeasible, bool)), cost).numpy()
+    progress = cands[..., 0].abs().sum(-1)
+    substantial = progress >= 0.5 * progress.amax(1, keepdim=True)
 
     def own(x):
-        base = np.nanmedian(np.where(substantial, x, np.nan), axis=1, keepdims=True)
-        return np.clip(x - np.nan_to_num(base), 0.0, None)
+        base = torch.nanquantile(torch.where(substantial, x, torch.full_like(x, float("nan"))), 0.5, dim=1,
+                                 keepdim=True)
+        return (x - torch.nan_to_num(base)).clamp_min(0.0)
 
-    over = np.clip(np.abs(pred.speed) - speed_at, 0.0, None).mean(-1)
-    change = ((cands[:, :, 0] - prev[:, None]) ** 2).sum(-1)
+    over = (pred.speed.abs() - speed_at).clamp_min(0.0).mean(-1)
+    change = (cands[:, :, 0] - prev[:, None]).square().sum(-1)
     c = (t_end + cost.delay * own(pred.dT) + cost.tracking * own(pred.tracking) + cost.speed_limit * own(over)
          + cost.smoothness * change + cost.contact * pred.contact + cost.slip * own(pred.slip))
-    return np.where(infeasible | ~np.isfinite(t_end), np.inf, c)
+    return torch.where(infeasible | ~torch.isfinite(t_end), torch.full_like(c, float("inf")), c)
+
+
+def descent_headings(grad: np.ndarray, pose: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    """``[E]`` nominal headings [rad]: along ``-grad T [E, 2]`` at the robots' poses, straight to the goal where
+    the field is flat."""
+    g = -np.asarray(grad, np.float64).copy()
+    flat = np.linalg.norm(g, axis=1) < 1e-6
+    g[flat] = (goals - pose[:, :2])[flat]
+    return np.arctan2(g[:, 1], g[:, 0])
 
 
 class Planner:
@@ -130,11 +146,7 @@ class Planner:
         t0 = time.perf_counter()
         pose = sub.pose
         _, grad = self.field.query_subset(idx, pose[:, None, :2])
-        g = -grad[:, 0]
-        to_goal = self.field.goals[idx] - pose[:, :2]
-        flat = np.linalg.norm(g, axis=1) < 1e-6
-        g[flat] = to_goal[flat]
-        nominal = np.arctan2(g[:, 1], g[:, 0])
+        nominal = descent_headings(grad[:, 0], pose, self.field.goals[idx])
         times["field_query"] = time.perf_counter() - t0
         if self.kind == "rank":
             t0 = time.perf_counter()

@@ -85,12 +85,13 @@ class KinematicPredictor:
         return Prediction(poses, speed, zeros, zeros, zeros, zeros)
 
 
-def to_world(pose: np.ndarray, rel: np.ndarray) -> np.ndarray:
-    """Poses ``rel [..., 3]`` relative to ``pose [..., 3]`` -> world frame."""
-    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+def to_world(pose, rel):
+    """Poses ``rel [..., 3]`` relative to ``pose [..., 3]`` -> world frame (NumPy arrays, or torch tensors)."""
+    xp = torch if isinstance(rel, torch.Tensor) else np
+    c, s = xp.cos(pose[..., 2]), xp.sin(pose[..., 2])
     x = pose[..., 0] + c * rel[..., 0] - s * rel[..., 1]
     y = pose[..., 1] + s * rel[..., 0] + c * rel[..., 1]
-    return np.stack([x, y, pose[..., 2] + rel[..., 2]], -1)
+    return xp.stack([x, y, pose[..., 2] + rel[..., 2]], -1)
 
 
 class WorldModelPredictor:
@@ -193,14 +194,30 @@ class SimulatorPredictor:
         r = self._engine.result
         st = r.states.reshape(e, n, h + 1, -1)
         poses = st[..., :3].astype(np.float64)
-        psi = st[..., 2]
-        speed = np.cos(psi) * st[..., 3] + np.sin(psi) * st[..., 4]
-        step_len = np.linalg.norm(np.diff(r.substates[..., :2], axis=1), axis=2)
-        p_exec = step_len.sum(1).reshape(e, n)
-        p_cmd = np.abs(commands[..., 0]).sum(-1) * self.dt
-        d_t = np.where(p_cmd > 1e-3, h * self.dt * np.clip(1.0 - p_exec / np.maximum(p_cmd, 1e-3), 0.0, None), 0.0)
-        tracking = np.sqrt(((speed[..., 1:] - commands[..., 0]) ** 2).mean(-1))
-        en = r.energy.reshape(e, n, -1, 4).sum(2)
-        slip = np.clip(en[..., 1] / np.maximum(en[..., 0], 1e-3), 0.0, 1.0)
-        contact = (r.contact.reshape(e, n, -1).max(-1) > 0).astype(np.float64)
-        return Prediction(poses, speed, d_t, tracking, slip, contact, {"rollout": time.perf_counter() - t0})
+        t = lambda a: torch.as_tensor(np.asarray(a))  # noqa: E731
+        c = execution_consequences(t(commands.reshape(e * n, h, 2)), t(r.substates), t(r.energy), t(r.contact),
+                                   self.sim.substeps, self.dt)
+        get = lambda k: c[k].double().numpy().reshape(e, n)  # noqa: E731
+        speed = c["speed"].double().numpy().reshape(e, n, h + 1)
+        return Prediction(poses, speed, get("dT"), get("tracking"), get("slip"), get("contact"),
+                          {"rollout": time.perf_counter() - t0})
+
+
+def execution_consequences(commands, substates, energy, contact, substeps: int, dt: float) -> dict:
+    """What executing ``commands [B, H, 2]`` did in the simulator (``substates [B, H S + 1, 10]``, ``energy
+    [B, H S, 4]``, ``contact [B, H S]``, torch): body speed ``[B, H + 1]`` [m/s] at the control steps, and
+    ``[B]``: the execution delay ``dT`` [s] (the commanded progress's extra time), RMS ``tracking`` error [m/s],
+    ``slip`` fraction of the actuator work, ``contact`` (1 if the footprint touched an obstacle). The oracle's
+    predictions and the fine-tuning loop's consistency targets alike."""
+    st = substates[:, ::substeps]
+    psi = st[..., 2]
+    speed = torch.cos(psi) * st[..., 3] + torch.sin(psi) * st[..., 4]
+    p_exec = torch.linalg.vector_norm(substates[:, 1:, :2] - substates[:, :-1, :2], dim=-1).sum(1)
+    p_cmd = commands[..., 0].abs().sum(-1) * dt
+    d_t = torch.where(p_cmd > 1e-3, commands.shape[1] * dt * (1.0 - p_exec / p_cmd.clamp_min(1e-3)).clamp_min(0.0),
+                      torch.zeros_like(p_cmd))
+    tracking = (speed[:, 1:] - commands[..., 0]).square().mean(-1).sqrt()
+    en = energy.sum(1)
+    slip = (en[:, 1] / en[:, 0].clamp_min(1e-3)).clamp(0.0, 1.0)
+    hit = (contact.amax(1) > 0).to(substates.dtype)
+    return {"speed": speed, "dT": d_t, "tracking": tracking, "slip": slip, "contact": hit}

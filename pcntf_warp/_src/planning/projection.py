@@ -76,8 +76,18 @@ def project(cmd: np.ndarray, prev: np.ndarray, pose: np.ndarray, unsafe: np.ndar
             config: ProjectionConfig = ProjectionConfig()) -> tuple[np.ndarray, np.ndarray]:
     """``(safe commands [E, 2], flags [E])`` for planned commands ``cmd [E, 2]`` after ``prev [E, 2]`` at ``pose
     [E, 3]``; ``unsafe`` from :func:`unsafe_mask` on the map the robot has observed (see the module docstring)."""
+    out, flags, _ = project_decisions(cmd, prev, pose, unsafe, grid, limits, config)
+    return out, flags
+
+
+def project_decisions(cmd, prev, pose, unsafe, grid, limits: CommandLimits,
+                      config: ProjectionConfig = ProjectionConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`project` and the factor ``[E, 2]`` its safety reductions applied to the limited command (1 admitted;
+    ``(1/2 or 1/4, 1)`` slowed; ``(0, 1)`` turn only; ``(0, 0)`` emergency stop), so that a differentiable
+    closed loop can apply the same decisions to a torch command."""
     out = limits.clip_step(np.asarray(cmd, np.float64), np.asarray(prev, np.float64))
     flags = np.full(len(out), ADMITTED)
+    factor = np.ones((len(out), 2))
     ok = arc_is_safe(unsafe, grid, pose, out, config, limits.dt)
     for scale in (0.5, 0.25):
         if ok.all():
@@ -85,13 +95,11 @@ def project(cmd: np.ndarray, prev: np.ndarray, pose: np.ndarray, unsafe: np.ndar
         trial = out.copy()
         trial[~ok, 0] *= scale
         good = ~ok & arc_is_safe(unsafe, grid, pose, trial, config, limits.dt)
-        out[good], flags[good] = trial[good], SLOWED
+        out[good], flags[good], factor[good, 0] = trial[good], SLOWED, scale
         ok |= good
     out[~ok, 0] = 0.0
-    flags[~ok] = TURN_ONLY
+    flags[~ok], factor[~ok, 0] = TURN_ONLY, 0.0
     stuck = _hits(unsafe, grid, pose[:, :2])
     out[stuck] = 0.0
-    flags[stuck] = EMERGENCY_STOP
-    return out.astype(np.float32), flags
-
-
+    flags[stuck], factor[stuck] = EMERGENCY_STOP, 0.0
+    return out.astype(np.float32), flags, factor

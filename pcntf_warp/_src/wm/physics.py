@@ -281,15 +281,16 @@ def evaluate_physics_decoders(dec: PhysicsDecoders, lat: dict, speeds: SceneSpee
     return out
 
 
-def save_physics_decoders(path, dec: PhysicsDecoders, world_model: str) -> None:
-    """Write the decoders (state_dict, configuration, dimensions, the world model they read) atomically."""
+def save_physics_decoders(path, dec: PhysicsDecoders, world_model: str, meta: dict | None = None) -> None:
+    """Write the decoders (state_dict, configuration, dimensions, the world model they read, and ``meta``: e.g. what
+    they were fine-tuned from) atomically."""
     from ..io import atomic_path
 
     dims = dict(ctx_dim=dec.ctx_dim, latent_dim=dec.latent_dim, n_materials=dec.n_materials,
                 max_speed=float(dec.max_speed))
     with atomic_path(path) as tmp:
         torch.save({"kind": "physics_decoders", "config": asdict(dec.cfg), "dims": dims,
-                    "state_dict": dec.state_dict(), "world_model": str(world_model)}, tmp)
+                    "state_dict": dec.state_dict(), "world_model": str(world_model), "meta": dict(meta or {})}, tmp)
 
 
 def load_physics_decoders(path, label: str = "--physics") -> PhysicsDecoders:

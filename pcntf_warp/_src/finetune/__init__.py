@@ -1,0 +1,1 @@
+"""End-to-end fine-tuning through the differentiable simulator (see :mod:`.train`)."""

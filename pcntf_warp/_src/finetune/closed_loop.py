@@ -1,0 +1,408 @@
+"""The differentiable closed loop: PC-NTF's replanning cycle with a soft selection, executed by the simulator
+through its adjoint, over a truncated segment of ``K`` cycles.
+
+Every cycle, in the planner's order (:mod:`..planning.planner`):
+
+1. the field's descent direction and the shared candidates, from what the robot sensed (:func:`sense`);
+2. ELWM encodes the sensed history and rolls every candidate out; the physics decoders give the consequence heads
+   and, once per segment (the planner's physics condition), ``s_eff`` over the map;
+3. the candidate costs, :func:`~..planning.planner.candidate_costs` (the planner's own, on torch tensors), with the
+   field's ``T`` at the predicted terminal states;
+4. **soft selection**: weights ``softmax(-(c - mean c) / (temperature * sd c))`` over the feasible candidates
+   (``sd``: the costs' spread, so the temperature is relative and one schedule suits a robot whose candidates differ
+   by 0.1 s as well as one whose differ by 5 s), the command their weighted first command; as the temperature
+   falls it becomes the planner's argmin;
+5. **the projection, masked**: :func:`~..planning.projection.project_decisions` decides on the detached command
+   and its decisions are applied to the torch command: the acceleration and velocity clipping by ``clamp`` (a
+   clipped component passes no gradient), a safety reduction as the constant factor it applied (1/2 or 1/4 of the
+   forward speed; turn-only zeroes it and its gradient, an emergency stop both components). Not straight-through:
+   a gradient never claims that a command the projection replaced was executed;
+6. one control step of the simulator: :class:`WarpStep` (the Warp kernels and their adjoints, float32) or
+   :class:`ReferenceStep` (``rollout_reference`` on float64 torch, for the finite-difference check).
+
+**What is differentiated**: parameters -> costs -> soft commands -> simulated states -> losses, and through the
+simulator's command history (actuation delay) from one cycle's command to later states. **What is held**: what the
+robot senses (rendered RGB-D, IMU and odometry, the observed pose the candidates start from, and so the candidate
+set itself). Rendering is not differentiable, so sensing is an input of the segment; this is the truncation
+every closed-loop gradient through a non-differentiable sensor makes, and it is what :class:`RecordedSensing`
+replays for the finite-difference check. Contacts: the simulator's contact flag carries no gradient; the loss's
+collision term is a differentiable clearance penalty on the signed distance along the simulated substeps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..errors import ArgumentError
+from ..planning.candidates import CandidateConfig, CommandLimits, candidate_commands
+from ..planning.planner import CostConfig, candidate_costs, descent_headings
+from ..planning.predictors import Prediction, execution_consequences, to_world
+from ..planning.projection import ProjectionConfig, project_decisions, unsafe_mask
+from ..sim.reference import _Ops, ground_sample
+
+
+@dataclass
+class Sensed:
+    """What the robots sensed at one cycle, the constants of the differentiable segment: the world models' inputs
+    ``rgbd [E, L, 4, H, W]`` and ``proprio [E, L, 7]``, the observed ``pose [E, 3]``, the shared candidates
+    ``[E, N, H, 2]`` built from it, and which robots still run ``[E]``."""
+
+    rgbd: np.ndarray
+    proprio: np.ndarray
+    pose: np.ndarray
+    candidates: np.ndarray
+    running: np.ndarray
+
+
+def sense(hist, field_model, goals: np.ndarray, prev: np.ndarray, limits: CommandLimits,
+          candidates: CandidateConfig, running: np.ndarray) -> Sensed:
+    """:class:`Sensed` from a :class:`~..planning.predictors.History`: the field's descent direction at the observed
+    poses (no gradient) and the shared candidates around it (steps 1-2 of the cycle)."""
+    pose = np.asarray(hist.pose, np.float64)
+    dtype = next(field_model.parameters()).dtype
+    xs = torch.as_tensor(pose[:, :2], dtype=dtype)
+    _, grad, _ = field_model.time_and_grad(xs, torch.as_tensor(goals, dtype=dtype), goal_grad=False)
+    nominal = descent_headings(grad.detach().double().numpy(), pose, goals)
+    cands = candidate_commands(pose, nominal, np.asarray(prev, np.float64), limits, candidates)
+    return Sensed(np.asarray(hist.rgbd, np.float32), np.asarray(hist.proprio, np.float32), pose, cands,
+                  np.asarray(running, bool).copy())
+
+
+class RecordedSensing:
+    """Sensing replayed from a list of :class:`Sensed` (one per cycle): the finite-difference check drives the same
+    segment with perturbed parameters under the same observations."""
+
+    def __init__(self, frames: list[Sensed]):
+        self.frames, self.k = list(frames), 0
+
+    def sense(self) -> Sensed:
+        return self.frames[self.k]
+
+    def advance(self, commands: np.ndarray) -> None:
+        self.k += 1
+
+
+class WarpStep:
+    """One control step of the Warp simulator, differentiable (:func:`~..sim.autograd.rollout_torch`): ``(command
+    [E, 2], command history [E, D, 2], state [E, 10]) -> (substates [E, S + 1, 10], energy [E, S, 4], contact
+    [E, S])``, float32."""
+
+    def __init__(self, worlds, world, params: torch.Tensor, config=None, threads: int | None = 1):
+        from ..sim.config import SimConfig
+
+        self.worlds, self.world, self.params = worlds, world, params.float()
+        self.config, self.threads = config or SimConfig(), threads
+
+    def __call__(self, cmd, past, state):
+        from ..sim.autograd import rollout_torch
+
+        r = rollout_torch(self.worlds, self.world, self.params, cmd.float()[:, None], past.float(), state.float(),
+                          self.config, threads=self.threads)
+        return r.substates, r.energy, r.contact
+
+
+class ReferenceStep:
+    """The same step with the float64 torch reference simulator (``rollout_reference``), differentiated by torch
+    autograd: the finite-difference check's ground truth."""
+
+    def __init__(self, grid, params: torch.Tensor, config=None):
+        from ..sim.config import SimConfig
+        from ..sim.reference import reference_fields
+
+        self.fields = reference_fields(grid, torch, dtype=torch.float64)
+        self.origin, self.res = tuple(float(v) for v in grid.origin), float(grid.resolution)
+        self.params, self.config = params.double(), config or SimConfig()
+
+    def __call__(self, cmd, past, state):
+        from ..sim.reference import rollout_reference
+
+        return rollout_reference(torch, self.fields, self.origin, self.res, self.params, cmd.double()[:, None],
+                                 past.double(), state.double(), self.config)
+
+
+def bilinear(grid_stack: torch.Tensor, grid, xy: torch.Tensor) -> torch.Tensor:
+    """``[P, C]`` values of ``C`` maps ``grid_stack [ny, nx, C]`` on ``grid`` at world points ``xy [P, 2]`` [m]:
+    the interpolation the planner's ``SceneGrid.sample`` and the simulator's ground lookup use."""
+    value, _, _ = ground_sample(_Ops(torch), grid_stack, grid.origin, float(grid.resolution), xy[:, 0], xy[:, 1])
+    return value
+
+
+@dataclass(frozen=True)
+class SoftPlanConfig:
+    """The soft selection and the segment's losses (each loss term in seconds of time-to-go)."""
+
+    candidates: CandidateConfig = field(default_factory=CandidateConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    collision_margin: float = 0.05  # [m] beyond the footprint where the clearance penalty starts
+    w_collision: float = 5.0  # [s] per (penetration / margin)^2, mean over substeps, summed over cycles
+    w_consistency: float = 1.0  # [s] per unit of the standardised consistency error
+    w_eikonal: float = 0.1  # [s] per unit of the NTFields loss
+    eikonal_points: int = 512
+
+    def __post_init__(self):
+        for name in ("collision_margin", "w_collision", "w_consistency", "w_eikonal"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ArgumentError(f"SoftPlanConfig.{name} must be finite and >= 0, got {v!r}")
+        if self.collision_margin <= 0 or self.eikonal_points < 1:
+            raise ArgumentError("SoftPlanConfig.collision_margin must be > 0 [m] and eikonal_points >= 1")
+
+
+@dataclass
+class CycleRecord:
+    command: torch.Tensor  # [E, 2] executed (after the projection)
+    substates: torch.Tensor  # [E, S + 1, 10]
+    energy: torch.Tensor  # [E, S, 4]
+    contact: torch.Tensor  # [E, S]
+    running: np.ndarray  # [E] at the start of the cycle
+    entropy: float  # mean entropy of the soft weights [nats]
+
+
+@dataclass
+class Segment:
+    """A driven segment: the state encoded at its first cycle (the consistency rollout starts there), the decoded
+    ``s_eff`` it planned with, the cycles, and the final state."""
+
+    start_latent: object
+    speed: torch.Tensor  # [E, ny, nx]
+    cycles: list[CycleRecord]
+    state: torch.Tensor  # [E, 10]
+    past: torch.Tensor  # [E, D, 2]
+
+
+class SoftPlanner:
+    """PC-NTF's cycle with a differentiable soft selection for the robots of one scene (see the module docstring).
+
+    ``model``: ELWM; ``decoders``: its :class:`~..wm.physics.PhysicsDecoders`; ``field_model``: the scene's
+    :class:`~..fields.model.TimeField`; ``meta [E, 8]``: the robots' nominal descriptors; ``goals [E, 2]`` [m].
+    """
+
+    def __init__(self, model, decoders, field_model, scene, goals: np.ndarray, meta: np.ndarray,
+                 config: SoftPlanConfig = SoftPlanConfig(), dt: float = 0.1):
+        from ..eikonal.speed import footprint_blocked
+        from ..wm.physics import speed_inputs
+
+        self.model, self.decoders, self.field = model, decoders, field_model
+        self.scene, self.grid, self.robot, self.config, self.dt = scene, scene.grid, scene.robot, config, dt
+        self.dtype = next(model.parameters()).dtype
+        self.goals = np.asarray(goals, np.float64)
+        self.goals_t = torch.as_tensor(self.goals, dtype=self.dtype)
+        self.meta = torch.as_tensor(np.asarray(meta), dtype=self.dtype)
+        self.limits = CommandLimits.for_robot(scene.robot, dt)
+        r = scene.robot.footprint_radius
+        self.unsafe_plan = unsafe_mask(self.grid, r, config.cost.margin)
+        self.unsafe_exec = unsafe_mask(self.grid, r, config.projection.margin)
+        self.blocked = footprint_blocked(self.grid, r)
+        self._speed_in = speed_inputs(self.grid, r)
+        self._free = torch.as_tensor(self.grid.free, dtype=self.dtype)
+        self._sdf = torch.as_tensor(np.asarray(self.grid.sdf, np.float64), dtype=self.dtype)[..., None]
+
+    def as_t(self, a) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(a), dtype=self.dtype)
+
+    # -- the cycle -----------------------------------------------------------------------------------------------
+    def encode(self, s: Sensed):
+        return self.model.encode(self.as_t(s.rgbd), self.as_t(s.proprio), self.meta)
+
+    def speed_grid(self, latent) -> torch.Tensor:
+        """``[E, ny, nx]`` decoded ``s_eff`` [m/s] (differentiable; at least 1 mm/s on free cells, 0 elsewhere, as
+        the planner's physics condition)."""
+        free, mat, near, clear = self._speed_in
+        mat_t, near_t, clear_t = (self.as_t(a) for a in (mat, near, clear))
+        out = []
+        flat = free[:, 0] * self.grid.shape[1] + free[:, 1]
+        for i in range(len(latent)):
+            ctx = latent.ctx[i : i + 1].expand(len(free), -1)
+            v = self.decoders.speed(ctx, mat_t, near_t, clear_t).clamp_min(1e-3)
+            g = torch.zeros(self.grid.shape[0] * self.grid.shape[1], dtype=v.dtype).index_put((torch.as_tensor(flat),),
+                                                                                            v)
+            out.append(g.view(self.grid.shape))
+        return torch.stack(out) * self._free
+
+    def predict(self, s: Sensed, latent) -> Prediction:
+        """ELWM's prediction of every candidate (torch, differentiable), poses in the world frame."""
+        cands = self.as_t(s.candidates)
+        e, n, h = cands.shape[:3]
+        st = latent.repeat_interleave(n)
+        cmd = cands.reshape(e * n, h, 2)
+        roll = self.model.rollout(st, cmd)
+        motion = self.model.decode(st, roll)
+        cons = self.decoders.consequences(st.ctx, st.z, roll.z[:, -1], cmd)
+        pose = self.as_t(s.pose)
+        rel = motion.pose.reshape(e, n, h, 3)
+        poses = torch.cat([pose[:, None, None].expand(e, n, 1, 3), to_world(pose[:, None, None], rel)], 2)
+        return Prediction(poses, motion.twist[..., 0].reshape(e, n, h + 1), cons["dT"].reshape(e, n),
+                          cons["tracking"].reshape(e, n), cons["slip"].reshape(e, n),
+                          torch.sigmoid(cons["contact_logit"]).reshape(e, n))
+
+    def costs(self, s: Sensed, pred: Prediction, speed: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
+        """``[E, N]`` candidate costs (``inf`` where infeasible), as the planner's ``_evaluate``."""
+        e, n, h1 = pred.poses.shape[:3]
+        end = pred.poses[:, :, -1, :2].reshape(e * n, 2)
+        t_end = self.field(end, self.goals_t.repeat_interleave(n, 0)).reshape(e, n)
+        xy = pred.poses[..., :2].reshape(-1, 2)
+        at = bilinear(speed.permute(1, 2, 0), self.grid, xy).reshape(e, n, h1, e)
+        speed_at = at[torch.arange(e), :, :, torch.arange(e)]  # each robot's own s_eff
+        c = self.grid.cell_of(xy.detach().double().numpy())
+        ny, nx = self.grid.shape
+        inside = (c[:, 0] >= 0) & (c[:, 0] < nx) & (c[:, 1] >= 0) & (c[:, 1] < ny)
+        ix, iy = np.clip(c[:, 0], 0, nx - 1), np.clip(c[:, 1], 0, ny - 1)
+        bad = (~inside | self.unsafe_plan[iy, ix]).reshape(e, n, h1)[:, :, 1:].any(-1)
+        end_blocked = (~inside | self.blocked[iy, ix]).reshape(e, n, h1)[:, :, -1]
+        return candidate_costs(pred, t_end, speed_at, self.as_t(s.candidates), prev,
+                               torch.as_tensor(bad | end_blocked), self.config.cost)
+
+    def command(self, s: Sensed, latent, speed: torch.Tensor, prev: torch.Tensor, temperature: float):
+        """The executed command ``[E, 2]`` after the soft selection and the masked projection, and the soft
+        weights' mean entropy."""
+        pred = self.predict(s, latent)
+        cost = self.costs(s, pred, speed, prev)
+        feasible = torch.isfinite(cost)
+        c = torch.where(feasible, cost, torch.zeros_like(cost))
+        count = feasible.sum(1, keepdim=True).clamp_min(1)
+        mean = c.sum(1, keepdim=True) / count
+        spread = (torch.where(feasible, c - mean, torch.zeros_like(c)).square().sum(1, keepdim=True) / count).sqrt()
+        logits = torch.where(feasible, -(c - mean) / (temperature * (spread + 1e-3)),
+                             torch.full_like(c, float("-inf")))
+        any_ok = feasible.any(1, keepdim=True)
+        w = torch.softmax(torch.where(any_ok, logits, torch.zeros_like(logits)), 1) * any_ok
+        first = (w[..., None] * self.as_t(s.candidates)[:, :, 0]).sum(1)  # nothing feasible: a stop
+        ent = -(w * torch.log(w.clamp_min(1e-12))).sum(1).mean()
+        _, _, factor = project_decisions(first.detach().double().numpy(), prev.detach().double().numpy(), s.pose,
+                                         self.unsafe_exec, self.grid, self.limits, self.config.projection)
+        executed = self.limits.clip_step(first, prev) * self.as_t(factor)
+        return executed, float(ent.detach())
+
+
+def drive_segment(planner: SoftPlanner, step, sensing, state: torch.Tensor, past: torch.Tensor, cycles: int,
+                  temperature: float) -> Segment:
+    """``cycles`` differentiable cycles from the simulator ``state [E, 10]`` and command history ``past [E, D, 2]``
+    (the executed commands, newest last); ``sensing`` gives each cycle's :class:`Sensed` and is advanced with the
+    executed commands (the environment steps its own copy of the simulation for the next observation)."""
+    if not (np.isfinite(temperature) and temperature > 0):
+        raise ArgumentError(f"temperature must be > 0 [s], got {temperature!r}")
+    records, start, speed = [], None, None
+    for k in range(cycles):
+        s = sensing.sense()
+        latent = planner.encode(s)
+        if k == 0:
+            start, speed = latent, planner.speed_grid(latent)
+        run = torch.as_tensor(s.running)
+        prev = past[:, -1].to(planner.dtype)
+        cmd, ent = planner.command(s, latent, speed, prev, temperature)
+        cmd = torch.where(run[:, None], cmd, torch.zeros_like(cmd))
+        sub, energy, contact = step(cmd, past, state)
+        sub = sub.to(planner.dtype)
+        hold = ~run[:, None, None]
+        sub = torch.where(hold, state.to(planner.dtype)[:, None].expand_as(sub), sub)
+        energy = torch.where(hold, torch.zeros_like(energy), energy).to(planner.dtype)
+        contact = torch.where(hold[..., 0], torch.zeros_like(contact), contact)
+        records.append(CycleRecord(cmd, sub, energy, contact, s.running.copy(), ent))
+        state = sub[:, -1]
+        past = torch.cat([past[:, 1:].to(planner.dtype), cmd[:, None]], 1)
+        sensing.advance(cmd.detach().float().numpy())
+    return Segment(start, speed, records, state, past)
+
+
+def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, critic_params: dict,
+                   eikonal_points: np.ndarray | None = None, substeps: int = 4) -> dict:
+    """The fine-tuning losses of a driven segment (tensors; ``total`` is their weighted sum, in seconds):
+
+    - ``time``: the field's time-to-go at the reached state plus the elapsed time, mean over the robots running at
+      the segment's start; the field enters with ``critic_params`` (detached): the cost-to-go is the critic, so
+      the field cannot lower the loss by lowering its own ``T`` where the robots end up (the field learns only
+      through the ranking it provides; the gradient is exact for the critic held fixed);
+    - ``collision``: the squared penetration of the simulated substeps into the margin around the footprint;
+    - ``consistency``: :func:`consistency_loss` on the executed segment (commands and simulation as data, so it
+      teaches the models what happened and never steers the planner towards predictable commands); robots running
+      through the whole segment;
+    - ``eikonal``: the field's NTFields loss under its clearance speed ``s_geo`` at ``eikonal_points`` (the field
+      keeps solving its Eikonal equation while it is tuned).
+    """
+    from torch.func import functional_call
+
+    from ..fields.model import GeoSpeed
+    from ..fields.train import ntf_speed_loss
+
+    cfg, dt = planner.config, planner.dt
+    run0 = torch.as_tensor(seg.cycles[0].running)
+    out = {}
+    zero = torch.zeros((), dtype=planner.dtype)
+    if not bool(run0.any()):
+        return {"total": zero, "time": zero, "collision": zero, "consistency": zero, "eikonal": zero}
+    elapsed = dt * torch.as_tensor(np.stack([c.running for c in seg.cycles]).sum(0), dtype=planner.dtype)
+    t_go = functional_call(planner.field, critic_params, (seg.state[:, :2], planner.goals_t))
+    out["time"] = (t_go + elapsed)[run0].mean()
+    subs = torch.cat([c.substates[:, 1:] for c in seg.cycles], 1)  # [E, K S, 10]
+    sdf = bilinear(planner._sdf, planner.grid, subs[..., :2].reshape(-1, 2)).reshape(subs.shape[:2])
+    depth = (planner.robot.footprint_radius + cfg.collision_margin - sdf).clamp_min(0.0) / cfg.collision_margin
+    out["collision"] = depth.square().mean(1)[run0].sum() / run0.sum() * len(seg.cycles)
+
+    whole = torch.as_tensor(seg.cycles[-1].running)
+    if bool(whole.any()) and cfg.w_consistency > 0:
+        full = torch.cat([seg.cycles[0].substates[:, :1]] + [c.substates[:, 1:] for c in seg.cycles], 1)
+        out["consistency"] = consistency_loss(
+            planner, seg.start_latent.index(whole), torch.stack([c.command for c in seg.cycles], 1).detach()[whole],
+            full.detach()[whole], torch.cat([c.energy for c in seg.cycles], 1).detach()[whole],
+            torch.cat([c.contact for c in seg.cycles], 1).detach()[whole], params[whole], substeps)
+    else:
+        out["consistency"] = zero
+    if eikonal_points is not None and cfg.w_eikonal > 0:
+        pts = planner.as_t(eikonal_points)
+        goals = planner.goals_t[torch.as_tensor(np.arange(len(pts)) % len(planner.goals))]
+        _, grad, _ = planner.field.time_and_grad(pts, goals, create_graph=True)
+        s_geo = planner.as_t(GeoSpeed.for_robot(planner.robot).at(planner.grid, eikonal_points))
+        out["eikonal"] = ntf_speed_loss(grad, s_geo).mean()
+    else:
+        out["eikonal"] = zero
+    out["total"] = (out["time"] + cfg.w_collision * out["collision"] + cfg.w_consistency * out["consistency"]
+                    + cfg.w_eikonal * out["eikonal"])
+    return out
+
+
+def consistency_loss(planner: SoftPlanner, latent, commands, substates, energy, contact, params, substeps: int):
+    """ELWM and its decoders against one executed segment, given as data: the rollout of ``commands [W, K, 2]``
+    from ``latent`` decoded to motion (the world model's decoder loss), its energy flows against the simulated
+    kinetic-energy change, actuator work and losses (standardised as in training), and the consequence heads
+    against :func:`execution_consequences` of ``substates [W, K S + 1, 10]``, ``energy``, ``contact``."""
+    from ..wm.decoders import Motion, relative_pose
+    from ..wm.losses import decoder_loss, physical_energy_predictions
+
+    model = planner.model
+    roll = model.rollout(latent, commands)
+    pred = model.decode(latent, roll)
+    ctrl = substates[:, ::substeps]  # [W, K + 1, 10]
+    psi = ctrl[..., 2]
+    twist = torch.stack([torch.cos(psi) * ctrl[..., 3] + torch.sin(psi) * ctrl[..., 4], ctrl[..., 5]], -1)
+    poses = ctrl[..., :3]
+    step_len = torch.linalg.vector_norm(substates[:, 1:, :2] - substates[:, :-1, :2], dim=-1)
+    target = Motion(twist=twist, increments=relative_pose(poses[:, 1:], poses[:, :-1]),
+                    progress=step_len.reshape(len(substates), -1, substeps).sum(-1),
+                    pose=relative_pose(poses[:, 1:], poses[:, :1]))
+    parts = [decoder_loss(pred, target, model.norm)[0]]
+    if roll.energy is not None:
+        p = torch.as_tensor(params).to(planner.dtype)
+        mass, inertia = p[:, 0:1], p[:, 1:2]
+        ke = 0.5 * (mass * (ctrl[..., 3] ** 2 + ctrl[..., 4] ** 2) + inertia * ctrl[..., 5] ** 2)
+        step_e = energy.reshape(len(substates), -1, substeps, energy.shape[-1]).sum(2)
+        targets = (ke[:, 1:] - ke[:, :-1], step_e[..., 0], step_e[..., 1:].sum(-1))
+        preds = physical_energy_predictions(model.energy_scale, roll.energy)
+        parts += [((pp - tt) / sd).square().mean() for pp, tt, sd in zip(preds, targets, model.norm.flow_std)]
+    truth = execution_consequences(commands, substates, energy, contact, substeps, planner.dt)
+    heads = planner.decoders.consequences(latent.ctx, latent.z, roll.z[:, -1], commands)
+    huber = torch.nn.functional.huber_loss
+    parts += [huber(heads["dT"], truth["dT"], delta=0.1), huber(heads["tracking"], truth["tracking"], delta=0.1),
+              huber(heads["slip"], truth["slip"], delta=0.1),
+              torch.nn.functional.binary_cross_entropy_with_logits(heads["contact_logit"], truth["contact"])]
+    return sum(parts) / len(parts)
+
+
+def detached_parameters(module: torch.nn.Module, copy: bool = False) -> dict:
+    """The module's parameters and buffers, detached (``copy``: cloned, a snapshot that later in-place updates
+    leave alone): the critic of :func:`segment_losses`."""
+    take = (lambda v: v.detach().clone()) if copy else (lambda v: v.detach())  # noqa: E731
+    return {**{k: take(v) for k, v in module.named_parameters()}, **{k: take(v) for k, v in module.named_buffers()}}
