@@ -3,6 +3,7 @@ the Warp simulator's adjoint), and the loop that tunes ELWM, its physics decoder
 
 Example::
 
+    from pathlib import Path
     from pcntf_warp.finetune import FinetuneConfig, finetune, scene_fields, save_finetuned
     from pcntf_warp.scenes import load_scene
     from pcntf_warp.wm import load_checkpoint
@@ -34,6 +35,7 @@ from ._src.finetune.closed_loop import (
     drive_segment,
     segment_losses,
     sense,
+    soft_weights,
 )
 from ._src.finetune.train import (
     DEFAULT_FINETUNE,
@@ -51,5 +53,5 @@ __all__ = [
     "DEFAULT_FINETUNE", "DEFAULT_SCENES", "FinetuneConfig", "FinetuneResult", "RecordedSensing", "ReferenceStep",
     "Segment", "Sensed", "SoftPlanConfig", "SoftPlanner", "WarpStep", "consistency_loss", "detached_parameters",
     "drive_segment", "finetune", "plot_losses", "save_finetuned", "scene_fields", "segment_losses", "sense",
-    "training_episodes",
+    "soft_weights", "training_episodes",
 ]

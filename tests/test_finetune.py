@@ -29,7 +29,8 @@ SMALL_CANDIDATES = CandidateConfig(speeds=(0.5, 1.0), headings=(0.0, 0.5, -0.5),
 
 def _models(scene, dtype):
     """A small random ELWM (fixed-point solve fully differentiated, so the function is smooth and exactly what
-    autograd differentiates), physics decoders and a Fourier time field, all seeded."""
+    autograd differentiates; its horizon is the segment's, so the consequence heads enter the consistency term),
+    physics decoders and a Fourier time field, all seeded."""
     from pcntf_warp._src.fields.model import FieldConfig, TimeField, scene_box
     from pcntf_warp._src.wm.config import quick_config
     from pcntf_warp._src.wm.models import build_model
@@ -37,7 +38,7 @@ def _models(scene, dtype):
 
     torch.manual_seed(0)
     mcfg, _ = quick_config()
-    mcfg = replace(mcfg, fp_max_iters=0, fp_grad_iters=6, image_hw=(12, 16), horizon=4)
+    mcfg = replace(mcfg, fp_max_iters=0, fp_grad_iters=6, image_hw=(12, 16), horizon=CYCLES)
     model = build_model("elwm", mcfg).to(dtype)
     dec = PhysicsDecoders(mcfg.slow_dim + mcfg.meta_dim, mcfg.d_z, N_MATERIAL_CLASSES, scene.robot.max_speed,
                           PhysicsDecoderConfig(hidden=16)).to(dtype)
@@ -313,3 +314,17 @@ def test_balanced_step_clips_each_part_and_leaves_unreached_parameters_alone():
     assert torch.equal(idle.detach(), before)
     assert norms["grad_norm_task"] == pytest.approx(100.0 * 3 ** 0.5, rel=1e-6)
     assert norms["grad_norm_consistency"] == pytest.approx(float(2 * b_now.norm()), rel=1e-6)
+
+
+def test_soft_weights_with_one_or_no_feasible_candidate_pass_finite_gradients():
+    """Spread 0 (one feasible candidate) and no feasible candidate: weights [1, 0, ..] and all 0, and the gradient
+    through them is finite (a square root at 0 would give NaN)."""
+    from pcntf_warp.finetune import soft_weights
+
+    inf = float("inf")
+    cost = torch.tensor([[3.0, inf, inf], [inf, inf, inf], [1.0, 2.0, 4.0]], dtype=torch.float64, requires_grad=True)
+    w = soft_weights(cost, 0.1)
+    assert w[0].tolist() == [1.0, 0.0, 0.0] and w[1].tolist() == [0.0, 0.0, 0.0]
+    assert float(w[2].sum()) == pytest.approx(1.0) and float(w[2, 0]) > 0.99
+    (g,) = torch.autograd.grad((w * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)).sum(), cost)
+    assert torch.isfinite(g).all() and float(g[2].abs().sum()) > 0.0

@@ -5,7 +5,9 @@ Every cycle, in the planner's order (:mod:`..planning.planner`):
 
 1. the field's descent direction and the shared candidates, from what the robot sensed (:func:`sense`);
 2. ELWM encodes the sensed history and rolls every candidate out; the physics decoders give the consequence heads
-   and, once per segment (the planner's physics condition), ``s_eff`` over the map;
+   and, once per segment, ``s_eff`` over the map (it enters the speed-limit penalty; unlike the planner, the field
+   is not fine-tuned towards it per robot: that conditioning is itself a training loop, not differentiated, so the
+   cycle ranks with the scene's field);
 3. the candidate costs, :func:`~..planning.planner.candidate_costs` (the planner's own, on torch tensors), with the
    field's ``T`` at the predicted terminal states;
 4. **soft selection**: weights ``softmax(-(c - mean c) / (temperature * sd c))`` over the feasible candidates
@@ -260,22 +262,29 @@ class SoftPlanner:
         """The executed command ``[E, 2]`` after the soft selection and the masked projection, and the soft
         weights' mean entropy."""
         pred = self.predict(s, latent)
-        cost = self.costs(s, pred, speed, prev)
-        feasible = torch.isfinite(cost)
-        c = torch.where(feasible, cost, torch.zeros_like(cost))
-        count = feasible.sum(1, keepdim=True).clamp_min(1)
-        mean = c.sum(1, keepdim=True) / count
-        spread = (torch.where(feasible, c - mean, torch.zeros_like(c)).square().sum(1, keepdim=True) / count).sqrt()
-        logits = torch.where(feasible, -(c - mean) / (temperature * (spread + 1e-3)),
-                             torch.full_like(c, float("-inf")))
-        any_ok = feasible.any(1, keepdim=True)
-        w = torch.softmax(torch.where(any_ok, logits, torch.zeros_like(logits)), 1) * any_ok
+        w = soft_weights(self.costs(s, pred, speed, prev), temperature)
         first = (w[..., None] * self.as_t(s.candidates)[:, :, 0]).sum(1)  # nothing feasible: a stop
         ent = -(w * torch.log(w.clamp_min(1e-12))).sum(1).mean()
         _, _, factor = project_decisions(first.detach().double().numpy(), prev.detach().double().numpy(), s.pose,
                                          self.unsafe_exec, self.grid, self.limits, self.config.projection)
         executed = self.limits.clip_step(first, prev) * self.as_t(factor)
         return executed, float(ent.detach())
+
+
+def soft_weights(cost: torch.Tensor, temperature: float) -> torch.Tensor:
+    """``[E, N]`` selection weights ``softmax(-(c - mean c) / (temperature * (sd c + 1 ms)))`` over the finite costs
+    ``cost [E, N]`` (0 on infeasible candidates; all 0 where nothing is feasible: a stop). The spread's square root
+    is taken of a variance floored at 1e-12, so a robot with a single feasible candidate (spread 0) passes a zero,
+    not a NaN, gradient."""
+    feasible = torch.isfinite(cost)
+    c = torch.where(feasible, cost, torch.zeros_like(cost))
+    count = feasible.sum(1, keepdim=True).clamp_min(1)
+    mean = c.sum(1, keepdim=True) / count
+    var = torch.where(feasible, c - mean, torch.zeros_like(c)).square().sum(1, keepdim=True) / count
+    spread = var.clamp_min(1e-12).sqrt()
+    logits = torch.where(feasible, -(c - mean) / (temperature * (spread + 1e-3)), torch.full_like(c, float("-inf")))
+    any_ok = feasible.any(1, keepdim=True)
+    return torch.softmax(torch.where(any_ok, logits, torch.zeros_like(logits)), 1) * any_ok
 
 
 def drive_segment(planner: SoftPlanner, step, sensing, state: torch.Tensor, past: torch.Tensor, cycles: int,
@@ -309,7 +318,7 @@ def drive_segment(planner: SoftPlanner, step, sensing, state: torch.Tensor, past
 
 
 def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, critic_params: dict,
-                   eikonal_points: np.ndarray | None = None, substeps: int = 4) -> dict:
+                   eikonal_points: np.ndarray | None = None) -> dict:
     """The fine-tuning losses of a driven segment (tensors; ``total`` is their weighted sum, in seconds):
 
     - ``time``: the field's time-to-go at the reached state plus the elapsed time, mean over the robots running at
@@ -329,6 +338,7 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
     from ..fields.train import ntf_speed_loss
 
     cfg, dt = planner.config, planner.dt
+    substeps = seg.cycles[0].substates.shape[1] - 1
     run0 = torch.as_tensor(seg.cycles[0].running)
     out = {}
     zero = torch.zeros((), dtype=planner.dtype)
@@ -367,8 +377,9 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
 def consistency_loss(planner: SoftPlanner, latent, commands, substates, energy, contact, params, substeps: int):
     """ELWM and its decoders against one executed segment, given as data: the rollout of ``commands [W, K, 2]``
     from ``latent`` decoded to motion (the world model's decoder loss), its energy flows against the simulated
-    kinetic-energy change, actuator work and losses (standardised as in training), and the consequence heads
-    against :func:`execution_consequences` of ``substates [W, K S + 1, 10]``, ``energy``, ``contact``."""
+    kinetic-energy change, actuator work and losses (standardised as in training), and, when ``K`` is the model's
+    horizon (the heads' own), the consequence heads against :func:`execution_consequences` of ``substates
+    [W, K S + 1, 10]``, ``energy``, ``contact``."""
     from ..wm.decoders import Motion, relative_pose
     from ..wm.losses import decoder_loss, physical_energy_predictions
 
@@ -392,12 +403,13 @@ def consistency_loss(planner: SoftPlanner, latent, commands, substates, energy, 
         targets = (ke[:, 1:] - ke[:, :-1], step_e[..., 0], step_e[..., 1:].sum(-1))
         preds = physical_energy_predictions(model.energy_scale, roll.energy)
         parts += [((pp - tt) / sd).square().mean() for pp, tt, sd in zip(preds, targets, model.norm.flow_std)]
-    truth = execution_consequences(commands, substates, energy, contact, substeps, planner.dt)
-    heads = planner.decoders.consequences(latent.ctx, latent.z, roll.z[:, -1], commands)
-    huber = torch.nn.functional.huber_loss
-    parts += [huber(heads["dT"], truth["dT"], delta=0.1), huber(heads["tracking"], truth["tracking"], delta=0.1),
-              huber(heads["slip"], truth["slip"], delta=0.1),
-              torch.nn.functional.binary_cross_entropy_with_logits(heads["contact_logit"], truth["contact"])]
+    if commands.shape[1] == model.cfg.horizon:  # the heads describe rollouts of the model's horizon only
+        truth = execution_consequences(commands, substates, energy, contact, substeps, planner.dt)
+        heads = planner.decoders.consequences(latent.ctx, latent.z, roll.z[:, -1], commands)
+        huber = torch.nn.functional.huber_loss
+        parts += [huber(heads["dT"], truth["dT"], delta=0.1), huber(heads["tracking"], truth["tracking"], delta=0.1),
+                  huber(heads["slip"], truth["slip"], delta=0.1),
+                  torch.nn.functional.binary_cross_entropy_with_logits(heads["contact_logit"], truth["contact"])]
     return sum(parts) / len(parts)
 
 

@@ -76,7 +76,7 @@ class FinetuneConfig:
 class FinetuneResult:
     model: object
     decoders: object
-    fields: dict  # scene path -> TimeField
+    fields: dict  # scene index -> TimeField
     history: list[dict]
     seconds: float
 
@@ -149,8 +149,7 @@ def finetune(model, decoders, scenes, fields: dict, config: FinetuneConfig = Fin
             seg = drive_segment(planner, warp, sensing, state, past, config.cycles, temp)
             pts = residual_points(scene.grid, config.soft.eikonal_points, goal=goals, blocked=planner.blocked,
                                   seed=config.seed * 100003 + step)
-            losses = segment_losses(planner, seg, torch.as_tensor(params), detached_parameters(fld), pts,
-                                    substeps=sim.substeps)
+            losses = segment_losses(planner, seg, torch.as_tensor(params), detached_parameters(fld), pts)
             norms = balanced_step(opt, [p for g in groups for p in g["params"]], losses, config)
             gap = float(np.abs(env.state - seg.state.detach().numpy()).max())
             rec = {"step": step, "scene": si, "temperature": temp, **norms,
@@ -190,6 +189,8 @@ def balanced_step(opt, params: list, losses: dict, config: FinetuneConfig) -> di
         norm = torch.sqrt(sum((g.double().square().sum() for g in grads if g is not None),
                               torch.zeros((), dtype=torch.float64)))
         norms[name] = float(norm)
+        if not torch.isfinite(norm):
+            raise FloatingPointError(f"fine-tuning: the {name[10:]} gradient is not finite; no step was taken")
         limit = config.max_grad_norm
         scale = min(1.0, limit / (float(norm) + 1e-12)) if limit > 0 else 1.0
         weight = soft.w_consistency if name == "grad_norm_consistency" else 1.0
@@ -224,8 +225,9 @@ class _EnvSensing:
 
 # -- sources and outputs --------------------------------------------------------------------------------------------
 def scene_fields(scenes, cache: Path, quick: bool, log=print) -> tuple[dict, list[str]]:
-    """The scenes' neural time fields as ``pcntf eval nav`` caches them (``cache/fields``; else the shipped
-    ``checkpoints/fields``; else trained and cached in ``cache``), and the file each came from."""
+    """The scenes' neural time fields of 300 steps (``quick``: the quick preset), in the cache layout of ``pcntf eval
+    nav --field-steps 300`` (``cache/fields``; else the shipped ``checkpoints/fields``; else trained and cached in
+    ``cache``), and the file each came from."""
     from ..nav_demo import CHECKPOINTS
     from ..planning.evaluate import NavConfig, field_cache_name, scene_field
 
@@ -240,7 +242,8 @@ def scene_fields(scenes, cache: Path, quick: bool, log=print) -> tuple[dict, lis
 
 
 def save_finetuned(out: Path, result: FinetuneResult, scenes, sources: dict, config: FinetuneConfig) -> dict:
-    """Write the fine-tuned models beside their provenance (see the module docstring); returns ``finetune.json``."""
+    """Write the fine-tuned models beside their provenance and ``losses.png`` to ``out`` (see the module docstring);
+    returns what ``finetune.json`` holds."""
     from ..fields.checkpoint import save_field
     from ..fields.model import GeoSpeed, scene_hash
     from ..io import write_json
@@ -261,7 +264,6 @@ def save_finetuned(out: Path, result: FinetuneResult, scenes, sources: dict, con
                "seconds": result.seconds, "steps": len(result.history), "history": result.history}
     write_json(out / "finetune.json", summary)
     plot_losses(result.history, out / "losses.png")
-    summary["figure"] = str(out / "losses.png")
     return summary
 
 

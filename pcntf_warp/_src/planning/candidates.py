@@ -47,7 +47,8 @@ class CommandLimits:
 
     def clip_step(self, cmd, prev):
         """``cmd`` inside the velocity limits and within one step's acceleration of ``prev`` (NumPy arrays, or torch
-        tensors: then the gradient of a clipped component is zero, that of the others one)."""
+        tensors: then the gradient of a clipped component is zero, that of the others one, split in half on an exact
+        tie with a bound)."""
         dv, dw = self.accel * self.dt, self.yaw_accel * self.dt
         if not isinstance(cmd, np.ndarray) and hasattr(cmd, "clamp"):
             import torch

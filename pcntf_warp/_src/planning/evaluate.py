@@ -212,7 +212,8 @@ def load_world_models(names, elwm_dir, generic_dir, physics_dir, finetuned_dir=N
         ctx, lat = wm.cfg.slow_dim + wm.cfg.meta_dim, wm.cfg.d_z
         got = (dec.ctx_dim, dec.latent_dim)
         if got != (ctx, lat):
-            raise CheckpointError(f"--physics: {path} reads contexts of {got[0]} and latents of {got[1]}, the "
+            label = "--finetuned" if name == "elwm-ft" else "--physics"
+            raise CheckpointError(f"{label}: {path} reads contexts of {got[0]} and latents of {got[1]}, the "
                                   f"--{option} model {folder} gives {ctx} and {lat} (decoders of another model?)")
         setattr(models, "finetuned" if name == "elwm-ft" else name, wm)
         models.decoders[name] = dec
