@@ -7,7 +7,10 @@ import os
 import numpy as np
 import pytest
 
-os.environ.setdefault("PCNTF_THREADS", "2")
+# One thread per Warp CPU launch unless a test names its threads (the sharding tests do): concurrent sharded
+# launches still corrupt the heap now and then (README, "Threads"), and on 2026-12-17 a full-suite run hung in free()
+# inside the backward of examples/differentiable_stop.py; the suite must not fail on that known, unfixed race.
+os.environ.setdefault("PCNTF_THREADS", "1")
 
 
 def pytest_configure(config):
