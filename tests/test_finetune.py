@@ -328,3 +328,19 @@ def test_soft_weights_with_one_or_no_feasible_candidate_pass_finite_gradients():
     assert float(w[2].sum()) == pytest.approx(1.0) and float(w[2, 0]) > 0.99
     (g,) = torch.autograd.grad((w * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)).sum(), cost)
     assert torch.isfinite(g).all() and float(g[2].abs().sum()) > 0.0
+
+
+def test_speed_term_keeps_the_decoder_on_the_simulators_envelope(flat_scene):
+    """With the true-regime envelope ``s*`` given, the segment's decoded ``s_eff`` is held to it by the decoder's own
+    Huber loss (zero when they agree), and its gradient reaches the speed head."""
+    planner, step, frames, pts, params, s0, p0, parts = _setup(flat_scene, torch.float64, "reference")
+    _, seg = _loss(planner, step, frames, pts, params, s0, p0, segment=True)
+    crit = detached_parameters(planner.field)
+    far = segment_losses(planner, seg, torch.as_tensor(params), crit, pts,
+                         speed_targets=np.full((E, *flat_scene.grid.shape), 5.0))
+    near = segment_losses(planner, seg, torch.as_tensor(params), crit, pts,
+                          speed_targets=seg.speed.detach().numpy())
+    assert float(near["speed"]) == pytest.approx(0.0, abs=1e-12) and float(far["speed"]) > 1.0  # ~ |5 - s_eff|
+    head = list(planner.decoders.speed_net.parameters())
+    g = torch.autograd.grad(far["speed"], head, allow_unused=True)
+    assert sum(float(x.abs().sum()) for x in g if x is not None) > 0.0

@@ -318,7 +318,7 @@ def drive_segment(planner: SoftPlanner, step, sensing, state: torch.Tensor, past
 
 
 def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, critic_params: dict,
-                   eikonal_points: np.ndarray | None = None) -> dict:
+                   eikonal_points: np.ndarray | None = None, speed_targets: np.ndarray | None = None) -> dict:
     """The fine-tuning losses of a driven segment (tensors; ``total`` is their weighted sum, in seconds):
 
     - ``time``: the field's time-to-go at the reached state plus the elapsed time, mean over the robots running at
@@ -330,7 +330,12 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
       teaches the models what happened and never steers the planner towards predictable commands); robots running
       through the whole segment;
     - ``eikonal``: the field's NTFields loss under its clearance speed ``s_geo`` at ``eikonal_points`` (the field
-      keeps solving its Eikonal equation while it is tuned).
+      keeps solving its Eikonal equation while it is tuned);
+    - ``speed``: with ``speed_targets [E, ny, nx]`` (the simulator's envelope ``s*`` under each robot's true
+      regime), the speed decoder's own training loss, a Huber loss of the decoded ``s_eff`` on the free cells, so
+      that the decoder stays an estimate of the physics (without it, fine-tuning inflated ``s_eff``, which lowers
+      the speed-limit penalty of fast candidates: measured, bias +0.10 m/s on ``val``). Part of the consistency
+      group in :func:`~.train.balanced_step`.
     """
     from torch.func import functional_call
 
@@ -343,7 +348,7 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
     out = {}
     zero = torch.zeros((), dtype=planner.dtype)
     if not bool(run0.any()):
-        return {"total": zero, "time": zero, "collision": zero, "consistency": zero, "eikonal": zero}
+        return {"total": zero, "time": zero, "collision": zero, "consistency": zero, "eikonal": zero, "speed": zero}
     elapsed = dt * torch.as_tensor(np.stack([c.running for c in seg.cycles]).sum(0), dtype=planner.dtype)
     t_go = functional_call(planner.field, critic_params, (seg.state[:, :2], planner.goals_t))
     out["time"] = (t_go + elapsed)[run0].mean()
@@ -369,8 +374,15 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
         out["eikonal"] = ntf_speed_loss(grad, s_geo).mean()
     else:
         out["eikonal"] = zero
-    out["total"] = (out["time"] + cfg.w_collision * out["collision"] + cfg.w_consistency * out["consistency"]
-                    + cfg.w_eikonal * out["eikonal"])
+    if speed_targets is not None:
+        free = torch.as_tensor(planner.grid.free)
+        target = planner.as_t(speed_targets)[run0][:, free]
+        delta = planner.decoders.cfg.huber_delta  # and divided by it, as the decoder was trained
+        out["speed"] = torch.nn.functional.huber_loss(seg.speed[run0][:, free], target, delta=delta) / delta
+    else:
+        out["speed"] = zero
+    out["total"] = (out["time"] + cfg.w_collision * out["collision"]
+                    + cfg.w_consistency * (out["consistency"] + out["speed"]) + cfg.w_eikonal * out["eikonal"])
     return out
 
 

@@ -101,6 +101,7 @@ def finetune(model, decoders, scenes, fields: dict, config: FinetuneConfig = Fin
     from ..env.vector import EnvConfig, NavVectorEnv, history_for
     from ..planning.predictors import History
     from ..sim.config import SimConfig
+    from ..sim.speed import effective_speed_grid
     from ..sim.worlds import WorldStack
     from .closed_loop import SoftPlanner, WarpStep, detached_parameters, drive_segment, segment_losses
 
@@ -135,6 +136,8 @@ def finetune(model, decoders, scenes, fields: dict, config: FinetuneConfig = Fin
         obs = env.reset([s for s, _, _, _ in eps], params, 0, goals, seed=int(rng.integers(2**31)),
                         max_steps=config.segments_per_episode * config.cycles + 1)
         meta = np.array([meta_vector(r.robot(scene.robot)) for _, _, r, _ in eps], np.float32)
+        s_star = np.stack([effective_speed_grid(scene.grid, r.robot(scene.robot), friction_scale=r.friction_scale,
+                                                rolling_scale=r.rolling_scale) for _, _, r, _ in eps])
         planner = SoftPlanner(model, decoders, fld, scene, goals, meta, config.soft, dt=sim.dt)
         hist = History(model.cfg.history)
         hist.push(obs, env)
@@ -149,7 +152,7 @@ def finetune(model, decoders, scenes, fields: dict, config: FinetuneConfig = Fin
             seg = drive_segment(planner, warp, sensing, state, past, config.cycles, temp)
             pts = residual_points(scene.grid, config.soft.eikonal_points, goal=goals, blocked=planner.blocked,
                                   seed=config.seed * 100003 + step)
-            losses = segment_losses(planner, seg, torch.as_tensor(params), detached_parameters(fld), pts)
+            losses = segment_losses(planner, seg, torch.as_tensor(params), detached_parameters(fld), pts, s_star)
             norms = balanced_step(opt, [p for g in groups for p in g["params"]], losses, config)
             gap = float(np.abs(env.state - seg.state.detach().numpy()).max())
             rec = {"step": step, "scene": si, "temperature": temp, **norms,
@@ -178,8 +181,9 @@ def balanced_step(opt, params: list, losses: dict, config: FinetuneConfig) -> di
     soft = config.soft
     task = losses["time"] + soft.w_collision * losses["collision"] + soft.w_eikonal * losses["eikonal"]
     parts = {"grad_norm_task": task}
-    if losses["consistency"].requires_grad and soft.w_consistency > 0:
-        parts["grad_norm_consistency"] = losses["consistency"]
+    cons = losses["consistency"] + losses.get("speed", torch.zeros(()))
+    if cons.requires_grad and soft.w_consistency > 0:
+        parts["grad_norm_consistency"] = cons
     total: list = [None] * len(params)
     norms = {"grad_norm_task": 0.0, "grad_norm_consistency": 0.0}
     for i, (name, loss) in enumerate(parts.items()):
@@ -279,7 +283,7 @@ def plot_losses(history: list[dict], dest: Path) -> None:
 
     fig, axes = new_figure(1, 2, figsize=(11, 3.8))
     steps = [h["step"] for h in history]
-    for key in ("time", "collision", "consistency", "eikonal"):
+    for key in ("time", "collision", "consistency", "speed", "eikonal"):
         axes[0].plot(steps, [h[key] for h in history], label=key)
     axes[0].set_yscale("symlog", linthresh=1e-2)
     axes[0].set_xlabel("step")
