@@ -68,3 +68,19 @@ def run_case(case: Case, tmp: Path, capsys) -> str:
         stale = list(path.parent.glob(f".{path.name}.*")) if path.parent.exists() else []
         assert not stale, f"{case.id}: temporaries left beside {path}: {stale}"
     return lines[0]
+
+
+def untrained_elwm(fixtures: Path) -> None:
+    """A ``setup``: an untrained default ELWM at ``{fixtures}/elwm`` (a loadable checkpoint of the right kind)."""
+    from pcntf_warp.wm import build_model, save_checkpoint
+
+    save_checkpoint(fixtures / "elwm" / "checkpoint.pt", build_model("elwm"))
+
+
+def elwm_and_wrong_decoders(fixtures: Path) -> None:
+    """A ``setup``: :func:`untrained_elwm` plus ``{fixtures}/phys/elwm_physics.pt`` sized for another model
+    (contexts of 5, latents of 7)."""
+    from pcntf_warp.wm import PhysicsDecoders, save_physics_decoders
+
+    untrained_elwm(fixtures)
+    save_physics_decoders(fixtures / "phys" / "elwm_physics.pt", PhysicsDecoders(5, 7, 7, 1.0), "elsewhere")

@@ -5,28 +5,15 @@ from __future__ import annotations
 
 import pytest
 
-from badinput import SCENES, Case, run_case
+from badinput import SCENES, Case, elwm_and_wrong_decoders, run_case, untrained_elwm
 
 TERRAIN = str(SCENES / "terrain_0.usda")
-
-
-def _elwm(f):
-    from pcntf_warp.wm import build_model, save_checkpoint
-
-    save_checkpoint(f / "elwm" / "checkpoint.pt", build_model("elwm"))
 
 
 def _generic(f):
     from pcntf_warp.wm import build_model, save_checkpoint
 
     save_checkpoint(f / "generic" / "checkpoint.pt", build_model("generic"))
-
-
-def _elwm_and_wrong_decoders(f):
-    from pcntf_warp.wm import PhysicsDecoders, save_physics_decoders
-
-    _elwm(f)
-    save_physics_decoders(f / "phys" / "elwm_physics.pt", PhysicsDecoders(5, 7, 7, 1.0), "elsewhere")
 
 
 def _existing_output(f):
@@ -45,11 +32,11 @@ CASES = [
     Case("generic-as-elwm", (*BASE, "--elwm", "{fixtures}/generic"), ("--elwm",), untouched=("{tmp}/ft",),
          setup=_generic),
     Case("missing-physics", (*BASE, "--elwm", "{fixtures}/elwm", "--physics", "{tmp}/np"),
-         ("--physics", "np/elwm_physics.pt"), untouched=("{tmp}/ft",), setup=_elwm),
+         ("--physics", "np/elwm_physics.pt"), untouched=("{tmp}/ft",), setup=untrained_elwm),
     Case("mismatched-physics", (*BASE, "--elwm", "{fixtures}/elwm", "--physics", "{fixtures}/phys"),
-         ("--physics", "reads contexts of 5"), untouched=("{tmp}/ft",), setup=_elwm_and_wrong_decoders),
+         ("--physics", "reads contexts of 5"), untouched=("{tmp}/ft",), setup=elwm_and_wrong_decoders),
     Case("missing-scene", ("train", "finetune", "--scenes", "{tmp}/gone.usda", "--elwm", "{fixtures}/elwm",
-                           "--out", "{tmp}/ft"), ("gone.usda",), untouched=("{tmp}/ft",), setup=_elwm),
+                           "--out", "{tmp}/ft"), ("gone.usda",), untouched=("{tmp}/ft",), setup=untrained_elwm),
     Case("no-scenes", ("train", "finetune", "--scenes", ",", "--out", "{tmp}/ft"), ("--scenes",),
          untouched=("{tmp}/ft",)),
     Case("zero-steps", (*BASE, "--steps", "0"), ("--steps",)),

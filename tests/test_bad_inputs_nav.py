@@ -5,27 +5,13 @@ from __future__ import annotations
 
 import pytest
 
-from badinput import SCENES, Case, run_case
+from badinput import SCENES, Case, elwm_and_wrong_decoders, run_case, untrained_elwm
 
 ROOMS = str(SCENES / "rooms_0.usda")
 
 
-def _elwm(f):
-    from pcntf_warp.wm import build_model, save_checkpoint
-
-    save_checkpoint(f / "elwm" / "checkpoint.pt", build_model("elwm"))
-
-
-def _elwm_and_wrong_decoders(f):
-    from pcntf_warp.wm import PhysicsDecoders, save_physics_decoders
-
-    _elwm(f)
-    (f / "phys").mkdir()
-    save_physics_decoders(f / "phys" / "elwm_physics.pt", PhysicsDecoders(5, 7, 7, 1.0), "elsewhere")
-
-
 def _not_a_checkpoint(f):
-    _elwm(f)
+    untrained_elwm(f)
     (f / "junk").mkdir()
     (f / "junk" / "elwm_physics.pt").write_text("not torch")
 
@@ -50,15 +36,15 @@ CASES = [
     Case("missing-elwm", (*BASE, "--methods", "pcntf", "--elwm", "{tmp}/none"), ("--elwm", "none"),
          untouched=("{tmp}/out/nav.json",)),
     Case("missing-physics", (*BASE, "--methods", "pcntf", "--elwm", "{fixtures}/elwm", "--physics", "{tmp}/np"),
-         ("--physics", "np/elwm_physics.pt"), untouched=("{tmp}/out/nav.json",), setup=_elwm),
+         ("--physics", "np/elwm_physics.pt"), untouched=("{tmp}/out/nav.json",), setup=untrained_elwm),
     Case("foreign-physics", (*BASE, "--methods", "pcntf", "--elwm", "{fixtures}/elwm", "--physics",
                              "{fixtures}/junk"), ("--physics", "junk/elwm_physics.pt"),
          untouched=("{tmp}/out/nav.json",), setup=_not_a_checkpoint),
     Case("mismatched-physics", (*BASE, "--methods", "pcntf-grid", "--elwm", "{fixtures}/elwm", "--physics",
                                 "{fixtures}/phys"), ("--physics", "reads contexts of 5"),
-         untouched=("{tmp}/out/nav.json",), setup=_elwm_and_wrong_decoders),
+         untouched=("{tmp}/out/nav.json",), setup=elwm_and_wrong_decoders),
     Case("generic-as-elwm", (*BASE, "--methods", "mpc", "--generic", "{fixtures}/elwm"), ("--generic",),
-         untouched=("{tmp}/out/nav.json",), setup=_elwm),
+         untouched=("{tmp}/out/nav.json",), setup=untrained_elwm),
     Case("existing-results", (*BASE, "--methods", "oracle", "--out", "{fixtures}/out"), ("nav.json", "--force"),
          untouched=("{fixtures}/out/nav.json",), setup=_existing_results),
 ]

@@ -41,8 +41,8 @@ import torch
 from ..errors import ArgumentError
 from ..planning.candidates import CandidateConfig, CommandLimits, candidate_commands
 from ..planning.planner import CostConfig, candidate_costs, descent_headings
-from ..planning.predictors import Prediction, execution_consequences, to_world
-from ..planning.projection import ProjectionConfig, project_decisions, unsafe_mask
+from ..planning.predictors import Prediction, decoded_speed_grid, execution_consequences, to_world
+from ..planning.projection import ProjectionConfig, cells_hit, project_decisions, unsafe_mask
 from ..sim.reference import _Ops, ground_sample
 
 
@@ -213,17 +213,8 @@ class SoftPlanner:
     def speed_grid(self, latent) -> torch.Tensor:
         """``[E, ny, nx]`` decoded ``s_eff`` [m/s] (differentiable; at least 1 mm/s on free cells, 0 elsewhere, as
         the planner's physics condition)."""
-        free, mat, near, clear = self._speed_in
-        mat_t, near_t, clear_t = (self.as_t(a) for a in (mat, near, clear))
-        out = []
-        flat = free[:, 0] * self.grid.shape[1] + free[:, 1]
-        for i in range(len(latent)):
-            ctx = latent.ctx[i : i + 1].expand(len(free), -1)
-            v = self.decoders.speed(ctx, mat_t, near_t, clear_t).clamp_min(1e-3)
-            g = torch.zeros(self.grid.shape[0] * self.grid.shape[1], dtype=v.dtype).index_put((torch.as_tensor(flat),),
-                                                                                            v)
-            out.append(g.view(self.grid.shape))
-        return torch.stack(out) * self._free
+        speed = decoded_speed_grid(self.decoders, latent.ctx, self.grid.shape, self._speed_in)
+        return speed.clamp_min(1e-3) * self._free
 
     def predict(self, s: Sensed, latent) -> Prediction:
         """ELWM's prediction of every candidate (torch, differentiable), poses in the world frame."""
@@ -249,12 +240,9 @@ class SoftPlanner:
         xy = pred.poses[..., :2].reshape(-1, 2)
         at = bilinear(speed.permute(1, 2, 0), self.grid, xy).reshape(e, n, h1, e)
         speed_at = at[torch.arange(e), :, :, torch.arange(e)]  # each robot's own s_eff
-        c = self.grid.cell_of(xy.detach().double().numpy())
-        ny, nx = self.grid.shape
-        inside = (c[:, 0] >= 0) & (c[:, 0] < nx) & (c[:, 1] >= 0) & (c[:, 1] < ny)
-        ix, iy = np.clip(c[:, 0], 0, nx - 1), np.clip(c[:, 1], 0, ny - 1)
-        bad = (~inside | self.unsafe_plan[iy, ix]).reshape(e, n, h1)[:, :, 1:].any(-1)
-        end_blocked = (~inside | self.blocked[iy, ix]).reshape(e, n, h1)[:, :, -1]
+        xy_np = xy.detach().double().numpy()
+        bad = cells_hit(self.unsafe_plan, self.grid, xy_np).reshape(e, n, h1)[:, :, 1:].any(-1)
+        end_blocked = cells_hit(self.blocked, self.grid, xy_np).reshape(e, n, h1)[:, :, -1]
         return candidate_costs(pred, t_end, speed_at, self.as_t(s.candidates), prev,
                                torch.as_tensor(bad | end_blocked), self.config.cost)
 
@@ -392,6 +380,7 @@ def consistency_loss(planner: SoftPlanner, latent, commands, substates, energy, 
     kinetic-energy change, actuator work and losses (standardised as in training), and, when ``K`` is the model's
     horizon (the heads' own), the consequence heads against :func:`execution_consequences` of ``substates
     [W, K S + 1, 10]``, ``energy``, ``contact``."""
+    from ..sim.result import Rollout
     from ..wm.decoders import Motion, relative_pose
     from ..wm.losses import decoder_loss, physical_energy_predictions
 
@@ -408,9 +397,7 @@ def consistency_loss(planner: SoftPlanner, latent, commands, substates, energy, 
                     pose=relative_pose(poses[:, 1:], poses[:, :1]))
     parts = [decoder_loss(pred, target, model.norm)[0]]
     if roll.energy is not None:
-        p = torch.as_tensor(params).to(planner.dtype)
-        mass, inertia = p[:, 0:1], p[:, 1:2]
-        ke = 0.5 * (mass * (ctrl[..., 3] ** 2 + ctrl[..., 4] ** 2) + inertia * ctrl[..., 5] ** 2)
+        ke = Rollout(ctrl, None, None, 1, torch.as_tensor(params).to(planner.dtype)).kinetic_energy()
         step_e = energy.reshape(len(substates), -1, substeps, energy.shape[-1]).sum(2)
         targets = (ke[:, 1:] - ke[:, :-1], step_e[..., 0], step_e[..., 1:].sum(-1))
         preds = physical_energy_predictions(model.energy_scale, roll.energy)

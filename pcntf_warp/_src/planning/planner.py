@@ -25,7 +25,7 @@ import torch
 from ..errors import ArgumentError
 from .candidates import CandidateConfig, CommandLimits, candidate_commands
 from .predictors import History, Prediction
-from .projection import ProjectionConfig, project, unsafe_mask
+from .projection import ProjectionConfig, cells_hit, project, unsafe_mask
 
 #: Latency stages of a cycle, in order.
 STAGES = ("field_update", "field_query", "candidates", "encode", "rollout", "decode", "cost", "projection")
@@ -179,11 +179,7 @@ class Planner:
         xy = pred.poses[..., :2].reshape(-1, 2)
         speed_at = np.stack([self.grid.sample(self.speed_grids[i], pred.poses[j, ..., :2].reshape(-1, 2))
                              for j, i in enumerate(idx)]).reshape(e, n, h1)
-        c = self.grid.cell_of(xy)
-        ny, nx = self.grid.shape
-        inside = (c[:, 0] >= 0) & (c[:, 0] < nx) & (c[:, 1] >= 0) & (c[:, 1] < ny)
-        bad = ~inside | self.unsafe_plan[np.clip(c[:, 1], 0, ny - 1), np.clip(c[:, 0], 0, nx - 1)]
-        infeasible = bad.reshape(e, n, h1)[:, :, 1:].any(-1)
+        infeasible = cells_hit(self.unsafe_plan, self.grid, xy).reshape(e, n, h1)[:, :, 1:].any(-1)
         cost = candidate_costs(pred, t_end, speed_at, cands, prev, infeasible, self.config.cost)
         times["cost"] += time.perf_counter() - t0
         return cost

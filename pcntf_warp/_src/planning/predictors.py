@@ -154,13 +154,22 @@ class WorldModelPredictor:
         the physics condition of the robot's field."""
         from ..wm.physics import speed_inputs
 
-        free, mat, near, clear = inputs or speed_inputs(grid, footprint_radius)
-        out = np.zeros((len(state), *grid.shape), np.float32)
-        mat_t, near_t, clear_t = (torch.as_tensor(a) for a in (mat, near, clear))
-        for i in range(len(state)):
-            ctx = state.ctx[i : i + 1].expand(len(free), -1)
-            out[i, free[:, 0], free[:, 1]] = self.decoders.speed(ctx, mat_t, near_t, clear_t).numpy()
-        return out
+        inputs = inputs or speed_inputs(grid, footprint_radius)
+        return decoded_speed_grid(self.decoders, state.ctx, grid.shape, inputs).numpy()
+
+
+def decoded_speed_grid(decoders, ctx: torch.Tensor, shape: tuple[int, int], inputs) -> torch.Tensor:
+    """``[E, ny, nx]`` ``s_eff`` [m/s] decoded for the contexts ``ctx [E, c]`` at the free cells of ``inputs``
+    (:func:`~..wm.physics.speed_inputs`), 0 elsewhere; differentiable (the fine-tuning loop's condition) unless
+    called under ``no_grad`` (the planner's)."""
+    free, mat, near, clear = inputs
+    mat_t, near_t, clear_t = (torch.as_tensor(a, dtype=ctx.dtype) for a in (mat, near, clear))
+    flat = torch.as_tensor(free[:, 0] * shape[1] + free[:, 1])
+    out = []
+    for i in range(len(ctx)):
+        v = decoders.speed(ctx[i : i + 1].expand(len(free), -1), mat_t, near_t, clear_t)
+        out.append(torch.zeros(shape[0] * shape[1], dtype=v.dtype).index_put((flat,), v).view(shape))
+    return torch.stack(out)
 
 
 class SimulatorPredictor:

@@ -42,7 +42,9 @@ def unsafe_mask(grid, footprint_radius: float, margin: float) -> np.ndarray:
     return (np.asarray(grid.sdf) < r) | near_unknown | ~(grid.free | (grid.occupancy == UNKNOWN))
 
 
-def _hits(unsafe: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
+def cells_hit(unsafe: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
+    """Whether the world points ``xy [..., 2]`` [m] lie outside ``grid`` or in a cell of the ``[ny, nx]`` mask
+    ``unsafe``."""
     c = grid.cell_of(xy)
     ny, nx = grid.shape
     inside = (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
@@ -69,7 +71,7 @@ def arc_is_safe(unsafe: np.ndarray, grid, pose: np.ndarray, cmd: np.ndarray, con
     dx = np.where(small, vs * t * np.cos(pose[:, 2:3]), vs / ws * (np.sin(psi) - np.sin(pose[:, 2:3])))
     dy = np.where(small, vs * t * np.sin(pose[:, 2:3]), -vs / ws * (np.cos(psi) - np.cos(pose[:, 2:3])))
     xy = np.stack([pose[:, 0:1] + dx, pose[:, 1:2] + dy], -1)
-    return ~_hits(unsafe, grid, xy).any(-1)
+    return ~cells_hit(unsafe, grid, xy).any(-1)
 
 
 def project(cmd: np.ndarray, prev: np.ndarray, pose: np.ndarray, unsafe: np.ndarray, grid, limits: CommandLimits,
@@ -99,7 +101,7 @@ def project_decisions(cmd, prev, pose, unsafe, grid, limits: CommandLimits,
         ok |= good
     out[~ok, 0] = 0.0
     flags[~ok], factor[~ok, 0] = TURN_ONLY, 0.0
-    stuck = _hits(unsafe, grid, pose[:, :2])
+    stuck = cells_hit(unsafe, grid, pose[:, :2])
     out[stuck] = 0.0
     flags[stuck], factor[stuck] = EMERGENCY_STOP, 0.0
     return out.astype(np.float32), flags, factor
