@@ -367,6 +367,9 @@ def rollout(
     max_dref = params[b, P_MAX_ACCEL] * h / r
     normal = 0.5 * m * settings.gravity  # per drive wheel [N]
     n_sub = settings.steps * settings.substeps
+    # read before the time loop: Warp 1.19's adjoint of an array's ``.shape`` resets the adjoint array's shape,
+    # which inside the loop would make every later (reverse-order) bounds check of that adjoint fail in debug mode
+    history = prev_commands.shape[1]
     # the left wheel sits at +b/2 (rolling speed u_long - b/2 omega), the right one at -b/2
     hb_l = -0.5 * base
     hb_r = 0.5 * base
@@ -389,9 +392,11 @@ def rollout(
 
         # 1-2. delayed, clamped command -> wheel targets -> slew-limited servo references
         ci = int(wp.floor((float(j) * h - delay) / settings.dt + 1.0e-4))
-        cmd = prev_commands[b, wp.max(prev_commands.shape[1] + ci, 0)]
-        if ci >= 0:
-            cmd = commands[b, wp.min(ci, settings.steps - 1)]
+        # both indices stay in bounds whichever branch is taken: the adjoint of a load adds into its slot, so
+        # an out-of-range read here would be an out-of-range write in the backward pass
+        cmd = commands[b, wp.clamp(ci, 0, settings.steps - 1)]
+        if ci < 0:
+            cmd = prev_commands[b, wp.max(history + ci, 0)]
         v_c = smooth_clamp(cmd[0], params[b, P_MAX_SPEED], sharp)
         w_c = smooth_clamp(cmd[1], params[b, P_MAX_YAW_RATE], sharp)
         ref_l1 = ref_l + smooth_clamp((v_c - 0.5 * base * w_c) / r - ref_l, max_dref, sharp)

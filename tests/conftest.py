@@ -7,16 +7,16 @@ import os
 import numpy as np
 import pytest
 
-# One thread per Warp CPU launch unless a test names its threads (the sharding tests do): concurrent sharded
-# launches still corrupt the heap now and then (README, "Threads"), and on 2026-12-17 a full-suite run hung in free()
-# inside the backward of examples/differentiable_stop.py; the suite must not fail on that known, unfixed race.
+# One thread per Warp CPU launch unless a test names its threads (the sharding tests do). Concurrent sharded launches
+# used to corrupt the heap now and then: the cause found (an out-of-bounds adjoint write in the rollout kernel, README
+# "Threads") was not a race, but the suite stays single-threaded so that a race not found yet cannot fail CI.
 os.environ.setdefault("PCNTF_THREADS", "1")
 
 
 def pytest_configure(config):
-    import warp as wp
+    from pcntf_warp._src.runtime import init_warp
 
-    wp.config.log_level = wp.LOG_WARNING
+    init_warp()  # before any test touches Warp, so that PCNTF_WARP_DEBUG=1 (bounds-checked kernels) applies to all
 
 
 @pytest.fixture(scope="session")

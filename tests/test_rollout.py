@@ -334,3 +334,45 @@ def test_run_sharded_waits_for_every_shard_before_raising(failing_shard):
     with pytest.raises(ValueError, match="fails"):
         run_sharded(fn, 4, "cpu", threads=2)
     assert len(finished) == 1
+
+
+@pytest.mark.parametrize("history, delay", [(1, 0.0), (1, 0.2), (3, 0.2)])
+def test_adjoint_writes_nothing_beyond_the_command_history(flat_scene, history, delay):
+    """The kernel once loaded ``prev_commands[b, H + ci]`` even for ``ci >= 0`` (a command from this rollout's own
+    sequence), so the adjoint launch added zero into slots past the history's end: past the last row that was the
+    heap (``-0.0 + 0.0`` flips the sign bit, and a concurrent writer's update is lost), the corruption that crashed
+    test runs now and then. Here the history is a strided view of a wider buffer whose extra columns hold ``-0.0``;
+    after the backward they must be bitwise untouched."""
+    from kernels.layout import PARAM_DIM, STATE_DIM
+    from pcntf_warp._src.runtime import init_warp
+    from pcntf_warp._src.sim.rollout import launch_rollouts
+
+    wp = init_warp()
+    b, steps, guard = 3, 6, 16
+    config = SimConfig()
+    n = steps * config.substeps
+    worlds = WorldStack(flat_scene.grid)
+    robot = ideal_robot(actuation_delay=delay)
+    params = np.tile(robot_params(robot), (b, 1)).astype(np.float32)
+    state0 = np.tile(initial_state(x=1.0, y=1.0), (b, 1)).astype(np.float32)
+    commands = np.tile(np.float32([0.4, 0.3]), (b, steps, 1))
+
+    def arr(values, dtype=float):
+        return wp.array(np.ascontiguousarray(values), dtype=dtype, device="cpu")
+
+    wide = np.full((b, history + guard, 2), -0.0, np.float32)
+    adj_wide = arr(wide, wp.vec2)
+    inputs = [arr(np.zeros(b, np.int32), int), arr(params), arr(commands, wp.vec2), arr(wide, wp.vec2)[:, :history],
+              arr(state0)]
+    out = (wp.zeros((b, n + 1, STATE_DIM), dtype=float), wp.zeros((b, n, 4), dtype=float),
+           wp.zeros((b, n), dtype=float))
+    launch_rollouts(worlds, config, *inputs, out=out, threads=1)
+    adj = dict(params=wp.zeros((b, PARAM_DIM), dtype=float), commands=wp.zeros((b, steps), dtype=wp.vec2),
+               prev_commands=adj_wide[:, :history], state0=wp.zeros((b, STATE_DIM), dtype=float),
+               states=arr(np.ones((b, n + 1, STATE_DIM), np.float32)), energy=wp.zeros((b, n, 4), dtype=float),
+               contact=wp.zeros((b, n), dtype=float))
+    launch_rollouts(worlds, config, *inputs, out=out, adj=adj, threads=1)
+
+    beyond = adj_wide.numpy()[:, history:]
+    assert np.all(beyond == 0.0) and np.all(np.signbit(beyond)), "the adjoint wrote past the command history"
+    assert np.any(adj["commands"].numpy() != 0.0)  # the backward did run

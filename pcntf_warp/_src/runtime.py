@@ -20,7 +20,8 @@ _NO_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"
 
 @lru_cache(maxsize=1)
 def init_warp():
-    """Import and initialise Warp once, quietly; return the module.
+    """Import and initialise Warp once, quietly; return the module (``PCNTF_WARP_DEBUG=1``: debug builds of the
+    kernels, with bounds checks).
 
     The native library writes a notice straight to file descriptor 2 when no CUDA driver exists, which would
     break the one-line error contract of the command line; that notice alone is filtered out, anything else
@@ -37,6 +38,11 @@ def init_warp():
     # heap about once in ten runs of test_eikonal + test_env + test_examples ("malloc(): unaligned tcache chunk").
     # No kernel of this project uses tiles, so the arena is not needed.
     wp.config.enable_tiles_in_stack_memory = False
+    if os.environ.get("PCNTF_WARP_DEBUG") == "1":
+        # bounds-checked debug builds (an out-of-range index aborts with the failed assertion), kept in their own
+        # cache so that they never replace the release builds
+        wp.config.mode = "debug"
+        wp.config.kernel_cache_dir = os.path.join(tempfile.gettempdir(), "pcntf-warp-debug-kernels")
     with tempfile.TemporaryFile() as captured:
         try:
             saved = os.dup(2)
