@@ -30,6 +30,8 @@ from ._src.finetune.closed_loop import (
     SoftPlanConfig,
     SoftPlanner,
     WarpStep,
+    candidate_heads_loss,
+    consistency_group,
     consistency_loss,
     detached_parameters,
     drive_segment,
@@ -51,7 +53,8 @@ from ._src.finetune.train import (
 
 __all__ = [
     "DEFAULT_FINETUNE", "DEFAULT_SCENES", "FinetuneConfig", "FinetuneResult", "RecordedSensing", "ReferenceStep",
-    "Segment", "Sensed", "SoftPlanConfig", "SoftPlanner", "WarpStep", "consistency_loss", "detached_parameters",
+    "Segment", "Sensed", "SoftPlanConfig", "SoftPlanner", "WarpStep", "candidate_heads_loss", "consistency_group",
+    "consistency_loss", "detached_parameters",
     "drive_segment", "finetune", "plot_losses", "save_finetuned", "scene_fields", "segment_losses", "sense",
     "soft_weights", "training_episodes",
 ]

@@ -195,8 +195,8 @@ def test_soft_selection_tends_to_the_planners_argmin(flat_scene):
         latent = planner.encode(s)
         speed = planner.speed_grid(latent)
         cost = planner.costs(s, planner.predict(s, latent), speed, prev).numpy()
-        sharp, ent_sharp = planner.command(s, latent, speed, prev, 1e-4)
-        _, ent_soft = planner.command(s, latent, speed, prev, 10.0)
+        sharp, ent_sharp, _ = planner.command(s, latent, speed, prev, 1e-4)
+        _, ent_soft, _ = planner.command(s, latent, speed, prev, 10.0)
     best = s.candidates[np.arange(E), np.argmin(cost, 1), 0].copy()
     best[~np.isfinite(cost).any(1)] = 0.0  # nothing feasible: the planner stops
     hard, _ = project(best, p0[:, -1], s.pose, planner.unsafe_exec, planner.grid, planner.limits,
@@ -344,3 +344,41 @@ def test_speed_term_keeps_the_decoder_on_the_simulators_envelope(flat_scene):
     head = list(planner.decoders.speed_net.parameters())
     g = torch.autograd.grad(far["speed"], head, allow_unused=True)
     assert sum(float(x.abs().sum()) for x in g if x is not None) > 0.0
+
+
+def test_candidate_heads_are_taught_on_every_candidate_against_the_oracle(flat_scene):
+    """``candidate_heads_loss`` teaches the consequence heads on every candidate of the running robots, with the
+    oracle's targets (the Warp simulator under each robot's true regime, from the true state and history): with
+    the heads replaced by the oracle's own predictions only the contact term's clamp floor remains, a 0.05 s error
+    in ``dT`` adds Huber's ``0.5 * 0.05^2`` over the four terms, a stopped robot is left out, and the gradient of
+    ELWM's own heads reaches the decoders."""
+    from pcntf_warp._src.finetune.closed_loop import candidate_heads_loss
+    from pcntf_warp._src.planning.predictors import History, SimulatorPredictor
+
+    planner, step, frames, _, params, s0, p0, _ = _setup(flat_scene, torch.float64, "warp")
+    h = planner.model.cfg.horizon
+    limits = CommandLimits.for_robot(flat_scene.robot)
+    cands = candidate_commands(frames[0].pose, np.array([0.3, 1.0]), np.full((E, 2), 0.2), limits,
+                               replace(SMALL_CANDIDATES, horizon=h))
+    s = replace(frames[0], candidates=cands)
+    state, past = torch.as_tensor(s0), torch.as_tensor(p0)
+    oracle = SimulatorPredictor([flat_scene], params, np.zeros(E, np.int32), history=p0.shape[1]).predict(
+        History(length=1, state=s0.astype(np.float32), past=p0.astype(np.float32)), cands)
+    as_t = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
+    exact = replace(oracle, dT=as_t(oracle.dT), tracking=as_t(oracle.tracking), slip=as_t(oracle.slip),
+                    contact=as_t(oracle.contact))
+    assert float(exact.dT.abs().max()) > 0.01  # the delayed, loaded robot lags its commands: a real target
+    floor = float(candidate_heads_loss(planner, step, s, exact, past, state))
+    assert floor < 1e-5
+    late = replace(exact, dT=exact.dT + 0.05)
+    assert float(candidate_heads_loss(planner, step, s, late, past, state)) - floor == pytest.approx(
+        0.5 * 0.05**2 / 4, rel=1e-3)
+    one = replace(s, running=np.array([True, False]))  # the stopped robot's wrong heads do not count
+    wrong_second = replace(exact, dT=torch.stack([exact.dT[0], exact.dT[1] + 0.05]))
+    assert float(candidate_heads_loss(planner, step, one, wrong_second, past, state)) < 1e-5
+
+    pred = planner.predict(s, planner.encode(s))
+    loss = candidate_heads_loss(planner, step, s, pred, past, state)
+    heads = [p for n, p in planner.decoders.named_parameters() if n.startswith("consequence_net")]
+    grads = torch.autograd.grad(loss, heads, allow_unused=True)
+    assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)

@@ -105,6 +105,15 @@ class WarpStep:
                           self.config, threads=self.threads)
         return r.substates, r.energy, r.contact
 
+    def rollouts(self, rows: np.ndarray, commands, past, state):
+        """Forward-only rollouts of ``commands [M, H, 2]`` for the robots ``rows [M]`` from their ``past [M, D, 2]``
+        and ``state [M, 10]`` (the candidates' true consequences): ``(substates, energy, contact)`` tensors."""
+        from ..sim.rollout import simulate
+
+        r = simulate(self.worlds, np.asarray(self.world)[rows], self.params.detach().numpy()[rows],
+                     _np32(commands), _np32(past), _np32(state), self.config, threads=self.threads)
+        return torch.as_tensor(r.substates), torch.as_tensor(r.energy), torch.as_tensor(r.contact)
+
 
 class ReferenceStep:
     """The same step with the float64 torch reference simulator (``rollout_reference``), differentiated by torch
@@ -123,6 +132,18 @@ class ReferenceStep:
 
         return rollout_reference(torch, self.fields, self.origin, self.res, self.params, cmd.double()[:, None],
                                  past.double(), state.double(), self.config)
+
+    @torch.no_grad()
+    def rollouts(self, rows: np.ndarray, commands, past, state):
+        """As :meth:`WarpStep.rollouts`, on the reference simulator."""
+        from ..sim.reference import rollout_reference
+
+        return rollout_reference(torch, self.fields, self.origin, self.res, self.params[torch.as_tensor(rows)],
+                                 commands.double(), past.double(), state.double(), self.config)
+
+
+def _np32(t) -> np.ndarray:
+    return t.detach().float().numpy()
 
 
 def bilinear(grid_stack: torch.Tensor, grid, xy: torch.Tensor) -> torch.Tensor:
@@ -143,10 +164,11 @@ class SoftPlanConfig:
     w_collision: float = 5.0  # [s] per (penetration / margin)^2, mean over substeps, summed over cycles
     w_consistency: float = 1.0  # [s] per unit of the standardised consistency error
     w_eikonal: float = 0.1  # [s] per unit of the NTFields loss
+    w_heads: float = 1.0  # weight of the consequence heads' loss on every candidate, in the consistency group
     eikonal_points: int = 512
 
     def __post_init__(self):
-        for name in ("collision_margin", "w_collision", "w_consistency", "w_eikonal"):
+        for name in ("collision_margin", "w_collision", "w_consistency", "w_eikonal", "w_heads"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ArgumentError(f"SoftPlanConfig.{name} must be finite and >= 0, got {v!r}")
@@ -162,6 +184,7 @@ class CycleRecord:
     contact: torch.Tensor  # [E, S]
     running: np.ndarray  # [E] at the start of the cycle
     entropy: float  # mean entropy of the soft weights [nats]
+    heads: torch.Tensor | None = None  # the consequence heads' loss on every candidate (see candidate_heads_loss)
 
 
 @dataclass
@@ -247,8 +270,8 @@ class SoftPlanner:
                                torch.as_tensor(bad | end_blocked), self.config.cost)
 
     def command(self, s: Sensed, latent, speed: torch.Tensor, prev: torch.Tensor, temperature: float):
-        """The executed command ``[E, 2]`` after the soft selection and the masked projection, and the soft
-        weights' mean entropy."""
+        """The executed command ``[E, 2]`` after the soft selection and the masked projection, the soft weights'
+        mean entropy, and the candidates' :class:`Prediction` (differentiable)."""
         pred = self.predict(s, latent)
         w = soft_weights(self.costs(s, pred, speed, prev), temperature)
         first = (w[..., None] * self.as_t(s.candidates)[:, :, 0]).sum(1)  # nothing feasible: a stop
@@ -256,7 +279,7 @@ class SoftPlanner:
         _, _, factor = project_decisions(first.detach().double().numpy(), prev.detach().double().numpy(), s.pose,
                                          self.unsafe_exec, self.grid, self.limits, self.config.projection)
         executed = self.limits.clip_step(first, prev) * self.as_t(factor)
-        return executed, float(ent.detach())
+        return executed, float(ent.detach()), pred
 
 
 def soft_weights(cost: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -275,6 +298,36 @@ def soft_weights(cost: torch.Tensor, temperature: float) -> torch.Tensor:
     return torch.softmax(torch.where(any_ok, logits, torch.zeros_like(logits)), 1) * any_ok
 
 
+def candidate_heads_loss(planner: SoftPlanner, step, s: Sensed, pred: Prediction, past: torch.Tensor,
+                         state: torch.Tensor) -> torch.Tensor | None:
+    """The consequence heads' loss over every candidate of the running robots: ``pred`` (ELWM's heads) against
+    what the simulator under each robot's true regime does with that candidate from the true ``state [E, 10]``
+    and command history ``past [E, D, 2]`` (forward only, as data). The planner ranks all candidates by these
+    heads, so they are taught on all of them, not only on the executed one (on that one alone, 4 samples per
+    step from the near-cheapest candidates, the delay head drifted: dT MAE on ``val`` 0.056 -> 0.090 s).
+    ``None`` when no robot runs or the candidates' horizon is not the heads' own."""
+    cands = torch.as_tensor(np.asarray(s.candidates))
+    e, n, h = cands.shape[:3]
+    run = np.flatnonzero(s.running)
+    if len(run) == 0 or h != planner.model.cfg.horizon:
+        return None
+    rows = np.repeat(run, n)
+    sub, energy, contact = step.rollouts(rows, cands[run].reshape(-1, h, 2), past.detach()[rows],
+                                         state.detach()[rows])
+    substeps = (sub.shape[1] - 1) // h
+    truth = execution_consequences(cands[run].reshape(-1, h, 2).to(sub.dtype), sub, energy, contact, substeps,
+                                   planner.dt)
+    idx = torch.as_tensor(run)
+    pick = lambda a: a[idx].reshape(-1)  # noqa: E731
+    as_p = lambda k: truth[k].to(planner.dtype)  # noqa: E731
+    huber = torch.nn.functional.huber_loss
+    p_contact = pick(pred.contact).clamp(1e-6, 1 - 1e-6)
+    parts = [huber(pick(pred.dT), as_p("dT"), delta=0.1), huber(pick(pred.tracking), as_p("tracking"), delta=0.1),
+             huber(pick(pred.slip), as_p("slip"), delta=0.1),
+             torch.nn.functional.binary_cross_entropy(p_contact, as_p("contact"))]
+    return sum(parts) / len(parts)
+
+
 def drive_segment(planner: SoftPlanner, step, sensing, state: torch.Tensor, past: torch.Tensor, cycles: int,
                   temperature: float) -> Segment:
     """``cycles`` differentiable cycles from the simulator ``state [E, 10]`` and command history ``past [E, D, 2]``
@@ -290,7 +343,8 @@ def drive_segment(planner: SoftPlanner, step, sensing, state: torch.Tensor, past
             start, speed = latent, planner.speed_grid(latent)
         run = torch.as_tensor(s.running)
         prev = past[:, -1].to(planner.dtype)
-        cmd, ent = planner.command(s, latent, speed, prev, temperature)
+        cmd, ent, pred = planner.command(s, latent, speed, prev, temperature)
+        heads = candidate_heads_loss(planner, step, s, pred, past, state) if planner.config.w_heads > 0 else None
         cmd = torch.where(run[:, None], cmd, torch.zeros_like(cmd))
         sub, energy, contact = step(cmd, past, state)
         sub = sub.to(planner.dtype)
@@ -298,7 +352,7 @@ def drive_segment(planner: SoftPlanner, step, sensing, state: torch.Tensor, past
         sub = torch.where(hold, state.to(planner.dtype)[:, None].expand_as(sub), sub)
         energy = torch.where(hold, torch.zeros_like(energy), energy).to(planner.dtype)
         contact = torch.where(hold[..., 0], torch.zeros_like(contact), contact)
-        records.append(CycleRecord(cmd, sub, energy, contact, s.running.copy(), ent))
+        records.append(CycleRecord(cmd, sub, energy, contact, s.running.copy(), ent, heads))
         state = sub[:, -1]
         past = torch.cat([past[:, 1:].to(planner.dtype), cmd[:, None]], 1)
         sensing.advance(cmd.detach().float().numpy())
@@ -323,7 +377,9 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
       regime), the speed decoder's own training loss, a Huber loss of the decoded ``s_eff`` on the free cells, so
       that the decoder stays an estimate of the physics (without it, fine-tuning inflated ``s_eff``, which lowers
       the speed-limit penalty of fast candidates: measured, bias +0.10 m/s on ``val``). Part of the consistency
-      group in :func:`~.train.balanced_step`.
+      group (:func:`consistency_group`);
+    - ``heads``: the mean over the cycles of :func:`candidate_heads_loss` (every candidate's consequence heads
+      against its simulated execution), also in the consistency group.
     """
     from torch.func import functional_call
 
@@ -336,7 +392,8 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
     out = {}
     zero = torch.zeros((), dtype=planner.dtype)
     if not bool(run0.any()):
-        return {"total": zero, "time": zero, "collision": zero, "consistency": zero, "eikonal": zero, "speed": zero}
+        return {"total": zero, "time": zero, "collision": zero, "consistency": zero, "eikonal": zero, "speed": zero,
+                "heads": zero}
     elapsed = dt * torch.as_tensor(np.stack([c.running for c in seg.cycles]).sum(0), dtype=planner.dtype)
     t_go = functional_call(planner.field, critic_params, (seg.state[:, :2], planner.goals_t))
     out["time"] = (t_go + elapsed)[run0].mean()
@@ -369,9 +426,18 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
         out["speed"] = torch.nn.functional.huber_loss(seg.speed[run0][:, free], target, delta=delta) / delta
     else:
         out["speed"] = zero
-    out["total"] = (out["time"] + cfg.w_collision * out["collision"]
-                    + cfg.w_consistency * (out["consistency"] + out["speed"]) + cfg.w_eikonal * out["eikonal"])
+    heads = [c.heads for c in seg.cycles if c.heads is not None]
+    out["heads"] = sum(heads) / len(heads) if heads else zero
+    out["total"] = (out["time"] + cfg.w_collision * out["collision"] + cfg.w_eikonal * out["eikonal"]
+                    + cfg.w_consistency * consistency_group(out, cfg))
     return out
+
+
+def consistency_group(losses: dict, config: SoftPlanConfig) -> torch.Tensor:
+    """The losses that keep the models true to the simulation, summed (weighted by ``w_consistency`` in the total
+    and clipped together by :func:`~.train.balanced_step`): ``consistency + speed + w_heads * heads``."""
+    zero = torch.zeros(())
+    return losses["consistency"] + losses.get("speed", zero) + config.w_heads * losses.get("heads", zero)
 
 
 def consistency_loss(planner: SoftPlanner, latent, commands, substates, energy, contact, params, substeps: int):

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ..errors import ArgumentError
-from .closed_loop import SoftPlanConfig
+from .closed_loop import SoftPlanConfig, consistency_group
 
 #: Where ``pcntf train finetune`` writes and ``pcntf eval nav`` looks for ``pcntf-ft`` by default.
 DEFAULT_FINETUNE = "runs/finetune"
@@ -181,7 +181,7 @@ def balanced_step(opt, params: list, losses: dict, config: FinetuneConfig) -> di
     soft = config.soft
     task = losses["time"] + soft.w_collision * losses["collision"] + soft.w_eikonal * losses["eikonal"]
     parts = {"grad_norm_task": task}
-    cons = losses["consistency"] + losses.get("speed", torch.zeros(()))
+    cons = consistency_group(losses, soft)
     if cons.requires_grad and soft.w_consistency > 0:
         parts["grad_norm_consistency"] = cons
     total: list = [None] * len(params)
@@ -283,7 +283,7 @@ def plot_losses(history: list[dict], dest: Path) -> None:
 
     fig, axes = new_figure(1, 2, figsize=(11, 3.8))
     steps = [h["step"] for h in history]
-    for key in ("time", "collision", "consistency", "speed", "eikonal"):
+    for key in ("time", "collision", "consistency", "speed", "heads", "eikonal"):
         axes[0].plot(steps, [h[key] for h in history], label=key)
     axes[0].set_yscale("symlog", linthresh=1e-2)
     axes[0].set_xlabel("step")
