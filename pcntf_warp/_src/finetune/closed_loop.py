@@ -20,7 +20,9 @@ Every cycle, in the planner's order (:mod:`..planning.planner`):
    forward speed; turn-only zeroes it and its gradient, an emergency stop both components). Not straight-through:
    a gradient never claims that a command the projection replaced was executed;
 6. one control step of the simulator: :class:`WarpStep` (the Warp kernels and their adjoints, float32) or
-   :class:`ReferenceStep` (``rollout_reference`` on float64 torch, for the finite-difference check).
+   :class:`ReferenceStep` (``rollout_reference`` on float64 torch, for the finite-difference check); and, as
+   data for :func:`candidate_heads_loss`, every candidate rolled out forward by the same simulator under the true
+   regime (the oracle's prediction), which the consequence heads are taught on.
 
 **What is differentiated**: parameters -> costs -> soft commands -> simulated states -> losses, and through the
 simulator's command history (actuation delay) from one cycle's command to later states. **What is held**: what the
