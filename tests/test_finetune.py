@@ -382,3 +382,20 @@ def test_candidate_heads_are_taught_on_every_candidate_against_the_oracle(flat_s
     heads = [p for n, p in planner.decoders.named_parameters() if n.startswith("consequence_net")]
     grads = torch.autograd.grad(loss, heads, allow_unused=True)
     assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
+
+
+@pytest.mark.parametrize("through", [False, True])
+def test_ranking_gradient_reaches_the_heads_only_when_asked(flat_scene, through):
+    """``rank_through_heads=False`` holds the consequence heads' outputs in the costs: the closed-loop losses pass no
+    gradient to ``consequence_net`` (the heads stay predictors, taught by the consistency group), while ELWM still
+    gets its; ``True`` (the default) lets the ranking gradient tune them too."""
+    planner, step, frames, pts, params, s0, p0, _ = _setup(flat_scene, torch.float64, "reference",
+                                                           w_consistency=0.0, rank_through_heads=through)
+    loss = _loss(planner, step, frames, pts, params, s0, p0)
+    heads = list(planner.decoders.consequence_net.parameters())
+    world_model = list(planner.model.parameters())
+    g_heads, g_wm = (torch.autograd.grad(loss["total"], ps, allow_unused=True, retain_graph=True)
+                     for ps in (heads, world_model))
+    reach = sum(float(g.abs().sum()) for g in g_heads if g is not None)
+    assert (reach > 0.0) == through
+    assert sum(float(g.abs().sum()) for g in g_wm if g is not None) > 0.0

@@ -35,7 +35,7 @@ collision term is a differentiable clearance penalty on the signed distance alon
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -167,6 +167,10 @@ class SoftPlanConfig:
     w_consistency: float = 1.0  # [s] per unit of the standardised consistency error
     w_eikonal: float = 0.1  # [s] per unit of the NTFields loss
     w_heads: float = 1.0  # weight of the consequence heads' loss on every candidate, in the consistency group
+    # whether the ranking (closed-loop) gradient reaches the consequence heads through the costs. False keeps them
+    # calibrated predictors, taught by the consistency group only (measured: dT MAE on val 0.059 s against 0.095),
+    # but plans worse (nav time-SPL terrain -2.7% against +7.3%, heldout +32% against +42%): README
+    rank_through_heads: bool = True
     eikonal_points: int = 512
 
     def __post_init__(self):
@@ -275,7 +279,10 @@ class SoftPlanner:
         """The executed command ``[E, 2]`` after the soft selection and the masked projection, the soft weights'
         mean entropy, and the candidates' :class:`Prediction` (differentiable)."""
         pred = self.predict(s, latent)
-        w = soft_weights(self.costs(s, pred, speed, prev), temperature)
+        ranked = pred if self.config.rank_through_heads else replace(
+            pred, dT=pred.dT.detach(), tracking=pred.tracking.detach(), slip=pred.slip.detach(),
+            contact=pred.contact.detach())
+        w = soft_weights(self.costs(s, ranked, speed, prev), temperature)
         first = (w[..., None] * self.as_t(s.candidates)[:, :, 0]).sum(1)  # nothing feasible: a stop
         ent = -(w * torch.log(w.clamp_min(1e-12))).sum(1).mean()
         _, _, factor = project_decisions(first.detach().double().numpy(), prev.detach().double().numpy(), s.pose,
