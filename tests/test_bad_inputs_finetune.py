@@ -69,6 +69,7 @@ def test_finetune_config_refuses_what_it_cannot_run():
         with pytest.raises(ArgumentError, match=names):
             FinetuneConfig(**kw)
     for kw, names in ((dict(collision_margin=0.0), "collision_margin"), (dict(w_collision=-1.0), "w_collision"),
-                      (dict(eikonal_points=0), "eikonal_points")):
+                      (dict(eikonal_points=0), "eikonal_points"), (dict(w_heads=-1.0), "w_heads"),
+                      (dict(w_heads=float("nan")), "w_heads")):
         with pytest.raises(ArgumentError, match=names):
             SoftPlanConfig(**kw)

@@ -50,6 +50,7 @@ def run(args) -> int:
     import torch
 
     from ..errors import ArgumentError
+    from ..finetune.closed_loop import LOSS_KEYS
     from ..finetune.train import FinetuneConfig, finetune, save_finetuned, scene_fields
     from ..io import atomic_folder, claim_folder
     from ..planning.evaluate import load_world_models
@@ -86,8 +87,8 @@ def run(args) -> int:
     out = Path(args.out)
     first, last = result.history[0], result.history[-1]
     brief = {"out": str(out), "steps": summary["steps"], "seconds": summary["seconds"],
-             "first": {k: first[k] for k in ("time", "collision", "consistency", "eikonal", "total")},
-             "last": {k: last[k] for k in ("time", "collision", "consistency", "eikonal", "total")},
+             "first": {k: first[k] for k in (*LOSS_KEYS, "total")},
+             "last": {k: last[k] for k in (*LOSS_KEYS, "total")},
              "sources": sources, "figure": str(out / "losses.png")}
     emit(brief, args.json, lambda r: [f"fine-tuned {r['steps']} steps in {r['seconds']:.0f} s -> {r['out']}",
                                       f"first step losses: {r['first']}", f"last step losses: {r['last']}",

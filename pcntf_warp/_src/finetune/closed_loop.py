@@ -148,6 +148,10 @@ def _np32(t) -> np.ndarray:
     return t.detach().float().numpy()
 
 
+#: The terms :func:`segment_losses` returns besides ``total`` (logged per step, plotted, summarised).
+LOSS_KEYS = ("time", "collision", "consistency", "speed", "heads", "eikonal")
+
+
 def bilinear(grid_stack: torch.Tensor, grid, xy: torch.Tensor) -> torch.Tensor:
     """``[P, C]`` values of ``C`` maps ``grid_stack [ny, nx, C]`` on ``grid`` at world points ``xy [P, 2]`` [m]:
     the interpolation the planner's ``SceneGrid.sample`` and the simulator's ground lookup use."""
@@ -329,12 +333,18 @@ def candidate_heads_loss(planner: SoftPlanner, step, s: Sensed, pred: Prediction
     idx = torch.as_tensor(run)
     pick = lambda a: a[idx].reshape(-1)  # noqa: E731
     as_p = lambda k: truth[k].to(planner.dtype)  # noqa: E731
-    huber = torch.nn.functional.huber_loss
-    p_contact = pick(pred.contact).clamp(1e-6, 1 - 1e-6)
-    parts = [huber(pick(pred.dT), as_p("dT"), delta=0.1), huber(pick(pred.tracking), as_p("tracking"), delta=0.1),
-             huber(pick(pred.slip), as_p("slip"), delta=0.1),
-             torch.nn.functional.binary_cross_entropy(p_contact, as_p("contact"))]
+    truth = {k: as_p(k) for k in ("dT", "tracking", "slip", "contact")}
+    parts = heads_errors(pick(pred.dT), pick(pred.tracking), pick(pred.slip), truth)
+    parts.append(torch.nn.functional.binary_cross_entropy(pick(pred.contact).clamp(1e-6, 1 - 1e-6), truth["contact"]))
     return sum(parts) / len(parts)
+
+
+def heads_errors(d_t, tracking, slip, truth: dict) -> list:
+    """The consequence heads' Huber errors (delta 0.1) against :func:`execution_consequences` ``truth``: ``dT``
+    [s], tracking [m/s], slip [-] (the contact term is the caller's: logits or probabilities)."""
+    huber = torch.nn.functional.huber_loss
+    return [huber(d_t, truth["dT"], delta=0.1), huber(tracking, truth["tracking"], delta=0.1),
+            huber(slip, truth["slip"], delta=0.1)]
 
 
 def drive_segment(planner: SoftPlanner, step, sensing, state: torch.Tensor, past: torch.Tensor, cycles: int,
@@ -401,8 +411,7 @@ def segment_losses(planner: SoftPlanner, seg: Segment, params: torch.Tensor, cri
     out = {}
     zero = torch.zeros((), dtype=planner.dtype)
     if not bool(run0.any()):
-        return {"total": zero, "time": zero, "collision": zero, "consistency": zero, "eikonal": zero, "speed": zero,
-                "heads": zero}
+        return {k: zero for k in ("total", *LOSS_KEYS)}
     elapsed = dt * torch.as_tensor(np.stack([c.running for c in seg.cycles]).sum(0), dtype=planner.dtype)
     t_go = functional_call(planner.field, critic_params, (seg.state[:, :2], planner.goals_t))
     out["time"] = (t_go + elapsed)[run0].mean()
@@ -480,9 +489,7 @@ def consistency_loss(planner: SoftPlanner, latent, commands, substates, energy, 
     if commands.shape[1] == model.cfg.horizon:  # the heads describe rollouts of the model's horizon only
         truth = execution_consequences(commands, substates, energy, contact, substeps, planner.dt)
         heads = planner.decoders.consequences(latent.ctx, latent.z, roll.z[:, -1], commands)
-        huber = torch.nn.functional.huber_loss
-        parts += [huber(heads["dT"], truth["dT"], delta=0.1), huber(heads["tracking"], truth["tracking"], delta=0.1),
-                  huber(heads["slip"], truth["slip"], delta=0.1),
+        parts += [*heads_errors(heads["dT"], heads["tracking"], heads["slip"], truth),
                   torch.nn.functional.binary_cross_entropy_with_logits(heads["contact_logit"], truth["contact"])]
     return sum(parts) / len(parts)
 

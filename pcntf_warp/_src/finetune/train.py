@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ..errors import ArgumentError
-from .closed_loop import SoftPlanConfig, consistency_group
+from .closed_loop import LOSS_KEYS, SoftPlanConfig, consistency_group
 
 #: Where ``pcntf train finetune`` writes and ``pcntf eval nav`` looks for ``pcntf-ft`` by default.
 DEFAULT_FINETUNE = "runs/finetune"
@@ -278,12 +278,12 @@ def _config_dict(config: FinetuneConfig) -> dict:
 
 
 def plot_losses(history: list[dict], dest: Path) -> None:
-    """The per-step losses (time-to-go, collision, consistency, Eikonal) and the temperature."""
+    """The per-step losses (:data:`~.closed_loop.LOSS_KEYS`) and the temperature."""
     from ..io import new_figure, save_figure
 
     fig, axes = new_figure(1, 2, figsize=(11, 3.8))
     steps = [h["step"] for h in history]
-    for key in ("time", "collision", "consistency", "speed", "heads", "eikonal"):
+    for key in LOSS_KEYS:
         axes[0].plot(steps, [h[key] for h in history], label=key)
     axes[0].set_yscale("symlog", linthresh=1e-2)
     axes[0].set_xlabel("step")
