@@ -338,3 +338,62 @@ def test_fill_unreached_keeps_reached_cells_and_fills_the_rest_from_them():
 def test_bad_landmark_arguments_are_named(make, message):
     with pytest.raises(ArgumentError, match=message):
         make()
+
+
+def test_landmark_sources_are_the_cells_the_landmarks_were_solved_from(scene, speed):
+    """A checkpoint stores landmark times, not points: the cell of each time field's minimum holds its source."""
+    from pcntf_warp._src.fields.train import farthest_point_order, sample_free
+
+    m = _model(scene, encoding="landmarks")
+    mask = reachable_mask(scene.grid, speed)
+    cand = sample_free(scene.grid, mask, max(4096, 8 * m.config.landmarks), np.random.default_rng(0))
+    points = cand[farthest_point_order(cand, m.config.landmarks)]
+    h = scene.grid.resolution
+    centres = scene.grid.origin + (np.floor((points - scene.grid.origin) / h) + 0.5) * h
+    np.testing.assert_allclose(m.landmark_sources(scene.grid.free), centres, atol=1e-5)
+
+
+def test_conditioning_re_solves_the_landmarks_under_the_new_speed(scene, speed):
+    """Halving the speed everywhere doubles every arrival time (the Eikonal equation is linear in 1 / S): the
+    conditioned copy's landmark times double exactly, and so does the landmark bound (an untrained landmark field:
+    ``T`` is the bound), which keeps its residual against the new speed where it was against the old; the scene's
+    network and the other robots' fields are untouched."""
+    from pcntf_warp._src.eikonal.speed import footprint_blocked
+    from pcntf_warp._src.fields.train import solve_landmarks
+    from pcntf_warp._src.planning.timefield import NeuralTimeToGo
+
+    g = scene.grid
+    blocked = footprint_blocked(g, scene.robot.footprint_radius)
+    s = speed.grid(g).astype(np.float32)
+    base = _model(scene, encoding="landmarks")
+    before = base.landmark_times.clone()
+    field = NeuralTimeToGo(base, g, blocked, sample_free_goals(g, speed, 2), s, resolve_landmarks=True)
+    pts = np.stack([sample_free_goals(g, speed, 400, seed=3)] * 2)
+    t0, grad0 = field.query(pts)
+    field.condition(0, s, steps=0)  # the training speed: the same landmarks, the same field
+    np.testing.assert_allclose(field.models[0].landmark_times.numpy(), before.numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(field.query(pts)[0][0], t0[0], rtol=1e-5)
+    rec = field.condition(0, 0.5 * s, steps=0)
+    assert rec == {"steps": 0, "landmarks": base.config.landmarks}
+    assert field.models[0] is not base and field.models[1] is base
+    assert torch.equal(base.landmark_times, before)
+    tuned = field.models[0].landmark_times.numpy() * float(field.models[0].landmark_scale)
+    np.testing.assert_allclose(tuned, 2.0 * solve_landmarks(g, s, field.sources), rtol=1e-5, atol=1e-5)
+    t1, grad1 = field.query(pts)
+    np.testing.assert_allclose(t1[1], t0[1], rtol=1e-6)  # robot 1 still plans on the scene's field (other batch)
+    ok = np.isfinite(t0[0]) & (t0[0] > 0.5)
+    np.testing.assert_allclose(t1[0][ok], 2.0 * t0[0][ok], rtol=0.02)
+
+    def residual(gr, sp):
+        v = g.sample(sp, pts[0])
+        keep = ok & (v > 1e-3)
+        return float(np.abs(v[keep] * np.linalg.norm(gr[keep], axis=1) - 1.0).mean())
+
+    assert residual(grad0[0], 0.5 * s) > 0.4  # the unconditioned field against the new speed
+    assert abs(residual(grad1[0], 0.5 * s) - residual(grad0[0], s)) < 0.02
+
+
+def sample_free_goals(grid, speed, n, seed=0):
+    from pcntf_warp._src.fields.train import sample_free
+
+    return sample_free(grid, reachable_mask(grid, speed), n, np.random.default_rng(seed))

@@ -11,6 +11,7 @@ import pytest
 
 from pcntf_warp._src.scenes.grid import UNKNOWN
 from pcntf_warp.env import EnvConfig, NavVectorEnv, Regime
+from pcntf_warp.errors import ArgumentError
 from pcntf_warp.planning import (
     ADMITTED,
     EMERGENCY_STOP,
@@ -19,6 +20,7 @@ from pcntf_warp.planning import (
     History,
     KinematicPredictor,
     Planner,
+    PlannerConfig,
     Prediction,
     ProjectionConfig,
     SimulatorPredictor,
@@ -209,3 +211,22 @@ def test_eval_nav_quick_runs_paired_episodes(tmp_path, capsys, flat_scene_path, 
     full = json.loads((tmp_path / "nav" / "nav.json").read_text())
     assert [r["episode"] for r in full["per_episode"]["oracle"]] == [r["episode"] for r in
                                                                       full["per_episode"]["antf-grid"]]
+
+
+def test_a_field_conditioned_without_gradient_steps_is_refused(flat_scene):
+    """Without a landmark re-solve, a neural field is conditioned by fine-tuning alone: with no gradient steps it
+    would silently plan on the clearance speed; a Fourier field has no landmarks to re-solve."""
+    from pcntf_warp._src.planning.timefield import NeuralTimeToGo
+    from pcntf_warp.eikonal import footprint_blocked
+    from pcntf_warp.fields import FieldConfig, GeoSpeed, TimeField, scene_box
+
+    g = flat_scene.grid
+    s = GeoSpeed.for_robot(flat_scene.robot).grid(g).astype(np.float32)
+    model = TimeField(FieldConfig.quick("fourier"), *scene_box(g))
+    field = NeuralTimeToGo(model, g, footprint_blocked(g, flat_scene.robot.footprint_radius), np.array([[5.5, 0.8]]), s)
+    with pytest.raises(ArgumentError, match="condition_steps must be >= 1, got 0"):
+        Planner("pcntf", g, flat_scene.robot, field, KinematicPredictor(), [s], condition=True,
+                config=PlannerConfig(condition_steps=0))
+    Planner("pcntf", g, flat_scene.robot, field, KinematicPredictor(), [s], condition=True)
+    with pytest.raises(ArgumentError, match="resolve_landmarks needs a landmark field, got the 'fourier'"):
+        NeuralTimeToGo(model, g, field.blocked, np.array([[5.5, 0.8]]), s, resolve_landmarks=True)

@@ -325,9 +325,13 @@ class TimeField(nn.Module):
                 nn.init.zeros_(self.head[-1].weight)
                 nn.init.zeros_(self.head[-1].bias)
 
-    def set_landmarks(self, times: np.ndarray, origin, resolution: float) -> None:
+    def set_landmarks(self, times: np.ndarray, origin, resolution: float, scale: float | None = None) -> None:
         """Store landmark arrival times ``[K, ny, nx]`` [s] (finite everywhere: see
-        :func:`~.train.landmark_times`) on the grid with lower-left corner ``origin`` [m] and ``resolution`` [m]."""
+        :func:`~.train.landmark_times`) on the grid with lower-left corner ``origin`` [m] and ``resolution`` [m].
+
+        ``scale`` [s] is the time unit the network reads them in: by default their 95th percentile; a trained field
+        whose landmarks are re-solved under another speed keeps its own (``float(field.landmark_scale)``), so that
+        its embedding reads slower ground as longer times, not as the same times in a new unit."""
         times = np.asarray(times, dtype=np.float64)
         if not self.uses_landmarks:
             raise ArgumentError(f"a field with the {self.config.encoding!r} encoding has no landmark times (shape "
@@ -337,12 +341,35 @@ class TimeField(nn.Module):
                                 f"{times.shape}")
         if not np.isfinite(times).all() or (times < 0).any():
             raise ArgumentError("landmark times must be finite and >= 0 [s] everywhere (fill unreached cells first)")
-        scale = max(float(np.percentile(times, 95)), 1e-6)
+        if scale is None:
+            scale = max(float(np.percentile(times, 95)), 1e-6)
+        elif not (math.isfinite(scale) and scale > 0):
+            raise ArgumentError(f"landmark time scale must be a finite number > 0 [s], got {scale!r}")
         with torch.no_grad():
             self.landmark_times.copy_(torch.as_tensor(times / scale, dtype=torch.float32))
             self.landmark_origin.copy_(torch.as_tensor(np.asarray(origin, np.float64).reshape(2), dtype=torch.float32))
             self.landmark_resolution.fill_(float(resolution))
             self.landmark_scale.fill_(scale)
+
+    def landmark_sources(self, passable: np.ndarray) -> np.ndarray:
+        """``[K, 2]`` world points [m]: the centre of the ``passable [ny, nx]`` cell (the grid's free cells) where each
+        landmark's stored arrival time is least: its source, as :func:`~.train.landmark_times` puts landmarks at cell
+        centres (a checkpoint stores the times, not the points; the filled obstacle cells beside a source can tie
+        with it, hence the mask). Fields trained before that rounding get the nearest cell centre, to which a
+        re-solve under a new speed moves their landmarks (``U`` stays a true bound: the triangle inequality holds
+        for any source)."""
+        if not self.uses_landmarks:
+            raise ArgumentError(f"a field with the {self.config.encoding!r} encoding has no landmarks")
+        g = self.landmark_times.detach().cpu().numpy()
+        passable = np.asarray(passable, bool)
+        if passable.shape != g.shape[1:] or not passable.any():
+            raise ArgumentError(f"landmark_sources needs a passable mask of shape {g.shape[1:]} with a passable "
+                                f"cell, got shape {passable.shape}")
+        flat = np.where(passable, g, np.inf).reshape(len(g), -1).argmin(axis=1)
+        iy, ix = np.unravel_index(flat, g.shape[1:])
+        h = float(self.landmark_resolution)
+        o = self.landmark_origin.detach().cpu().numpy().astype(np.float64)
+        return np.stack([o[0] + (ix + 0.5) * h, o[1] + (iy + 0.5) * h], axis=1)
 
     def landmark_features(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised landmark times ``[N, K]`` at world points ``x [N, 2]`` [m] (bilinear between cell centres,

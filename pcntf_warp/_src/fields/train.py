@@ -149,15 +149,22 @@ def farthest_point_order(points: np.ndarray, count: int, first: int = 0) -> list
 
 def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> np.ndarray:
     """``[count, ny, nx]`` grid-solver arrival times [s] (order 2, ``speed``'s cell-constant form) from ``count``
-    landmarks spread over ``mask`` (:func:`farthest_point_order` over seeded free points), unreached cells filled
+    landmarks spread over ``mask`` (:func:`farthest_point_order` over seeded free points, each moved to its cell's
+    centre so that the stored times locate it exactly: see ``TimeField.landmark_sources``), unreached cells filled
     (:func:`fill_unreached`)."""
+    cand = sample_free(grid, mask, max(4096, 8 * count), np.random.default_rng(seed))
+    h, o = grid.resolution, np.asarray(grid.origin, np.float64)
+    centres = o + (np.floor((cand[farthest_point_order(cand, count)] - o) / h) + 0.5) * h
+    return solve_landmarks(grid, speed.grid(grid), centres)
+
+
+def solve_landmarks(grid, speed_grid: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``[K, ny, nx]`` grid-solver arrival times [s] (order 2) under ``speed_grid [ny, nx]`` [m/s] from each of
+    ``points [K, 2]`` [m], unreached cells filled (:func:`fill_unreached`)."""
     from ..eikonal.solver import EikonalConfig, solve_eikonal
 
-    cand = sample_free(grid, mask, max(4096, 8 * count), np.random.default_rng(seed))
-    S = speed.grid(grid)
     cfg = EikonalConfig(order=2)
-    return np.stack([fill_unreached(solve_eikonal(grid, tuple(cand[i]), S, config=cfg).T)
-                     for i in farthest_point_order(cand, count)])
+    return np.stack([fill_unreached(solve_eikonal(grid, tuple(p), speed_grid, config=cfg).T) for p in points])
 
 
 def grid_targets(grid, speed: GeoSpeed, goals: np.ndarray, points_per_goal: int, mask, rng, exclude: float,

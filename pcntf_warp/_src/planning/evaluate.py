@@ -20,7 +20,8 @@ the drawn values for every episode. All methods run the same episodes with the s
 - ``eikonal_residual``: mean ``|S |grad T| - 1|`` of the field the method planned with, at the end of the episode,
   against the speed it planned with (``s_geo``, the decoded ``s_eff`` or the true ``s*``), over 2,000 free points;
 - ``latency_ms_median`` / ``latency_ms_p95``: the replanning cycle of one robot (a dedicated single-robot run of
-  ``latency_cycles`` cycles of the first episode), with the per-stage medians;
+  ``latency_cycles`` cycles of the first episode), with the per-stage medians and means (``stages_ms_median``,
+  ``stages_ms_mean``);
 - ``success_ci``: the Wilson 95% interval of the success rate.
 """
 
@@ -286,7 +287,8 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
     else:
         si = eps[0].scene
         tuned = models.finetuned_fields.get(si) if spec.predictor == "elwm-ft" else None
-        field_ = NeuralTimeToGo(tuned if tuned is not None else models.fields[si], g, blocked, goals, s_geo)
+        field_ = NeuralTimeToGo(tuned if tuned is not None else models.fields[si], g, blocked, goals, s_geo,
+                                resolve_landmarks=spec.resolve_landmarks and spec.speed == "eff")
     if spec.predictor == "kinematic":
         pred = KinematicPredictor()
     elif spec.predictor == "simulator":

@@ -13,11 +13,14 @@ method                    predictor                       field          field s
 ``pcntf-shuffledM``       ELWM, ``M`` shuffled            neural         ``s_eff`` (decoded)  rank
 ``pcntf-generic``         generic WM + its decoders       neural         ``s_eff`` (decoded)  rank
 ``pcntf-ft``              fine-tuned ELWM + decoders      neural (ft)    ``s_eff`` (decoded)  rank
+``pcntf-noresolve``       ELWM + physics decoders         neural (**)    ``s_eff`` (decoded)  rank
 ========================  ==============================  =============  ===================  ========
 
 ``pcntf-ft`` is PC-NTF with the models of ``pcntf train finetune`` (default folder ``runs/finetune``); its field is
 the scene's fine-tuned one when fine-tuning covered the scene, else the scene's standard field (benchmark scenes
-are never fine-tuning scenes).
+are never fine-tuning scenes). The methods on ``s_eff`` and a neural field re-solve the landmark field's landmarks
+under every new ``s_eff`` before its fine-tuning (``NeuralTimeToGo(resolve_landmarks=True)``); (**)
+``pcntf-noresolve`` only fine-tunes (the landmarks stay those of ``s_geo``), an ablation beyond the paper.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ class MethodSpec:
     speed: str  # "geo" | "eff" | "true"
     search: str = "rank"  # "rank" | "cem"
     shuffle_M: bool = False
+    resolve_landmarks: bool = True  # a neural field on s_eff: re-solve its landmarks under each new s_eff
 
     @property
     def world_model(self) -> str | None:
@@ -50,6 +54,7 @@ METHODS = {m.name: m for m in (
     MethodSpec("pcntf-shuffledM", "elwm", "neural", "eff", shuffle_M=True),
     MethodSpec("pcntf-generic", "generic", "neural", "eff"),
     MethodSpec("pcntf-ft", "elwm-ft", "neural", "eff"),
+    MethodSpec("pcntf-noresolve", "elwm", "neural", "eff", resolve_landmarks=False),
 )}
 
 #: What ``pcntf eval nav`` runs without ``--methods``.

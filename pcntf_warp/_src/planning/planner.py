@@ -10,8 +10,9 @@ In the paper's order, every cycle (:meth:`Planner.act`):
 
 The time field changes only with the decoded physics condition: every ``condition_every`` cycles the method's
 speed (``s_eff`` decoded from the world model's current context) replaces the field's (a grid re-solve, or a
-bounded fine-tuning of the neural field); that time is its own latency stage, ``field_update``. The sampling-MPC
-baseline (``planner="cem"``) replaces steps 2-4 by cross-entropy search with the same model-evaluation budget.
+landmark re-solve and a bounded fine-tuning of the neural field); that time is its own
+latency stage, ``field_update``. The sampling-MPC baseline (``planner="cem"``) replaces steps 2-4 by cross-entropy
+search with the same model-evaluation budget.
 """
 
 from __future__ import annotations
@@ -50,7 +51,9 @@ class PlannerConfig:
     cost: CostConfig = field(default_factory=CostConfig)
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     condition_every: int = 10  # cycles between physics-condition updates of the field
-    condition_steps: int = 8  # gradient steps of a neural field's update
+    # gradient steps of a neural field's update (after the landmark re-solve of NeuralTimeToGo's resolve_landmarks,
+    # which may run alone with 0 steps; without it a field needs >= 1)
+    condition_steps: int = 8
     cem_iterations: int = 2
     cem_elites: int = 4
     seed: int = 0
@@ -114,6 +117,10 @@ class Planner:
         self.limits = CommandLimits.for_robot(robot, dt)
         self.speed_grids = speed_grids  # [E] list of [ny, nx] speed of the field, for the speed-limit penalty
         self.condition = condition
+        if condition and field.kind == "neural" and field.sources is None and config.condition_steps < 1:
+            raise ArgumentError(f"method {name!r}: its neural field is conditioned on the decoded speed by fine-tuning "
+                                f"alone (no landmark re-solve): PlannerConfig.condition_steps must be >= 1, got "
+                                f"{config.condition_steps}")
         self.unsafe_plan = unsafe_mask(grid, robot.footprint_radius, config.cost.margin)
         self.unsafe_exec = unsafe_mask(grid, robot.footprint_radius, config.projection.margin)
         self.cycles = 0
@@ -254,12 +261,15 @@ class _SubHistory:
 
 
 def latency_summary(timings: list[dict]) -> dict:
-    """Median and p95 [ms] of the total cycle time and of every stage."""
+    """Median and p95 [ms] of the total cycle time, and the median and mean of every stage (the mean shows the
+    amortised cost of a stage that runs on some cycles only, the field update)."""
     if not timings:
         return {"cycles": 0}
     tot = np.array([sum(t.values()) for t in timings]) * 1e3
     out = {"cycles": len(timings), "latency_ms_median": float(np.median(tot)),
-           "latency_ms_p95": float(np.percentile(tot, 95)), "stages_ms_median": {}}
+           "latency_ms_p95": float(np.percentile(tot, 95)), "stages_ms_median": {}, "stages_ms_mean": {}}
     for s in STAGES:
-        out["stages_ms_median"][s] = float(np.median([t[s] for t in timings]) * 1e3)
+        v = np.array([t[s] for t in timings]) * 1e3
+        out["stages_ms_median"][s] = float(np.median(v))
+        out["stages_ms_mean"][s] = float(v.mean())
     return out

@@ -4,10 +4,13 @@
   ``s_geo``, the decoded ``s_eff``, or the simulator's true envelope ``s*`` for the oracle), re-solved when the speed
   changes; queried bilinearly (``sample_time``).
 - :class:`NeuralTimeToGo`: a :class:`~pcntf_warp._src.fields.model.TimeField` (one network per scene, any goal)
-  queried in one batched call; :meth:`NeuralTimeToGo.condition` fine-tunes a per-robot copy towards a new speed
-  (the decoded physics condition) within a step budget: the NTFields Eikonal loss under that speed plus the
-  grid solver's ``log T`` for the robot's goal, as :class:`~pcntf_warp._src.fields.active.ActiveField` does for new
-  geometry.
+  queried in one batched call; :meth:`NeuralTimeToGo.condition` moves a per-robot copy to a new speed (the decoded
+  physics condition) within a step budget: the NTFields Eikonal loss under that speed plus the grid solver's
+  ``log T`` for the robot's goal, as :class:`~pcntf_warp._src.fields.active.ActiveField` does for new geometry.
+  With ``resolve_landmarks`` (the planner's default) a landmark field's landmark arrival times are first re-solved
+  under that speed, so that its bound ``U`` and its inputs describe the new speed. The fine-tuning stays needed:
+  the re-solve alone leaves the bound's local minima at the landmarks, which the network learned to correct under
+  the clearance speed only, and robots stalled there (README, "Navigation").
 
 Both return ``T [E, M]`` [s] (``inf`` where unreachable) and ``grad T [E, M, 2]`` [s/m] at points ``[E, M, 2]``.
 """
@@ -69,10 +72,18 @@ class NeuralTimeToGo:
 
     kind = "neural"
 
-    def __init__(self, model, grid, blocked: np.ndarray, goals: np.ndarray, speed=None):
+    def __init__(self, model, grid, blocked: np.ndarray, goals: np.ndarray, speed=None,
+                 resolve_landmarks: bool = False):
+        from ..errors import ArgumentError
+
+        if resolve_landmarks and not model.uses_landmarks:
+            raise ArgumentError(f"resolve_landmarks needs a landmark field, got the {model.config.encoding!r} "
+                                "encoding")
         self.base, self.grid, self.blocked = model.eval(), grid, blocked
         self.goals = np.asarray(goals, np.float64)
         self.models = [self.base] * len(self.goals)
+        # the landmarks re-solved under each new speed (None: the network's own, solved under the training speed)
+        self.sources = model.landmark_sources(grid.free) if resolve_landmarks else None
         self.speeds = [None if speed is None else np.asarray(speed, np.float32)] * len(self.goals)
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,20 +120,27 @@ class NeuralTimeToGo:
 
     def condition(self, i: int, speed: np.ndarray, steps: int, batch: int = 512, lr: float = 5e-4,
                   seed: int = 0) -> dict:
-        """Fine-tune robot ``i``'s field towards ``speed [ny, nx]`` for ``steps`` gradient steps (see the module
-        docstring); returns ``{"steps", "eikonal", "data"}``."""
+        """Move robot ``i``'s field to ``speed [ny, nx]`` [m/s]: with ``resolve_landmarks``, re-solve its landmarks
+        under it; then ``steps`` gradient steps (see the module docstring); returns ``{"steps", "landmarks",
+        "eikonal", "data"}`` (``landmarks``: how many were re-solved)."""
         from ..eikonal.query import sample_time
         from ..eikonal.solver import EikonalConfig, solve_eikonal
-        from ..fields.train import ntf_speed_loss
+        from ..fields.train import ntf_speed_loss, solve_landmarks
 
         speed = np.asarray(speed, np.float32)
         self.speeds[i] = speed
-        rec = {"steps": 0}
-        if steps <= 0:
+        rec = {"steps": 0, "landmarks": 0}
+        if steps <= 0 and self.sources is None:
             return rec
         if self.models[i] is self.base:
             self.models[i] = copy.deepcopy(self.base)
         model = self.models[i]
+        if self.sources is not None:
+            times = solve_landmarks(self.grid, speed, self.sources)
+            model.set_landmarks(times, self.grid.origin, self.grid.resolution, scale=float(model.landmark_scale))
+            rec["landmarks"] = len(self.sources)
+        if steps <= 0:
+            return rec
         rng = np.random.default_rng([seed, i])
         free = np.argwhere(self.grid.free & ~self.blocked)
         h, o = self.grid.resolution, self.grid.origin
