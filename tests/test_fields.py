@@ -331,6 +331,14 @@ def test_fill_unreached_keeps_reached_cells_and_fills_the_rest_from_them():
         np.ones((8, 5, 4)), (0.0, 0.0), 0.1), "shape"),
     (lambda: TimeField(FieldConfig.quick("fourier"), (0.0, 0.0), 1.0).set_landmarks(np.ones((8, 4, 4)), (0, 0), 0.1),
      "has no landmark times"),
+    (lambda: TimeField(FieldConfig.quick("landmarks"), (0.0, 0.0), 1.0, landmark_grid=(4, 4)).set_landmarks(
+        np.ones((8, 4, 4)), (0.0, 0.0), 0.1, scale=0.0), "landmark time scale must be a finite number > 0"),
+    (lambda: TimeField(FieldConfig.quick("landmarks"), (0.0, 0.0), 1.0, landmark_grid=(4, 4)).landmark_sources(
+        np.ones((5, 4), bool)), r"passable mask of shape \(4, 4\)"),
+    (lambda: TimeField(FieldConfig.quick("landmarks"), (0.0, 0.0), 1.0, landmark_grid=(4, 4)).landmark_sources(
+        np.zeros((4, 4), bool)), "with a passable cell"),
+    (lambda: TimeField(FieldConfig.quick("fourier"), (0.0, 0.0), 1.0).landmark_sources(np.ones((4, 4), bool)),
+     "has no landmarks"),
     (lambda: FieldConfig(landmarks=0), "landmarks"),
     (lambda: FieldConfig(landmark_sharpness=float("nan")), "landmark_sharpness"),
     (lambda: FieldConfig(encoding="wavelets"), "encoding"),
@@ -349,7 +357,7 @@ def test_landmark_sources_are_the_cells_the_landmarks_were_solved_from(scene, sp
     cand = sample_free(scene.grid, mask, max(4096, 8 * m.config.landmarks), np.random.default_rng(0))
     points = cand[farthest_point_order(cand, m.config.landmarks)]
     h = scene.grid.resolution
-    centres = scene.grid.origin + (np.floor((points - scene.grid.origin) / h) + 0.5) * h
+    centres = np.asarray(scene.grid.origin) + (scene.grid.cell_of(points) + 0.5) * h
     np.testing.assert_allclose(m.landmark_sources(scene.grid.free), centres, atol=1e-5)
 
 
@@ -367,8 +375,8 @@ def test_conditioning_re_solves_the_landmarks_under_the_new_speed(scene, speed):
     s = speed.grid(g).astype(np.float32)
     base = _model(scene, encoding="landmarks")
     before = base.landmark_times.clone()
-    field = NeuralTimeToGo(base, g, blocked, sample_free_goals(g, speed, 2), s, resolve_landmarks=True)
-    pts = np.stack([sample_free_goals(g, speed, 400, seed=3)] * 2)
+    field = NeuralTimeToGo(base, g, blocked, _free_points(g, speed, 2), s, resolve_landmarks=True)
+    pts = np.stack([_free_points(g, speed, 400, seed=3)] * 2)
     t0, grad0 = field.query(pts)
     field.condition(0, s, steps=0)  # the training speed: the same landmarks, the same field
     np.testing.assert_allclose(field.models[0].landmark_times.numpy(), before.numpy(), rtol=1e-5, atol=1e-6)
@@ -393,7 +401,8 @@ def test_conditioning_re_solves_the_landmarks_under_the_new_speed(scene, speed):
     assert abs(residual(grad1[0], 0.5 * s) - residual(grad0[0], s)) < 0.02
 
 
-def sample_free_goals(grid, speed, n, seed=0):
+def _free_points(grid, speed, n, seed=0):
+    """``n`` seeded points over the reachable free cells."""
     from pcntf_warp._src.fields.train import sample_free
 
     return sample_free(grid, reachable_mask(grid, speed), n, np.random.default_rng(seed))

@@ -35,8 +35,8 @@ def main(argv=None) -> int:
         torch.set_num_threads(2)
         speeds = SceneSpeeds(args.data, load_manifest(args.data))
         windows = {s: load_split(args.data, s, history=8, horizon=8, stride=8) for s in args.splits.split(",")}
-        latents = {name: {s: window_latents(load_checkpoint(elwm, expect="elwm", label=f"--pair {name}"), w)
-                          for s, w in windows.items()} for name, elwm, _ in args.pair}
+        models = {name: load_checkpoint(elwm, expect="elwm", label=f"--pair {name}") for name, elwm, _ in args.pair}
+        latents = {name: {s: window_latents(m, w) for s, w in windows.items()} for name, m in models.items()}
         decoders = {name: load_physics_decoders(path) for name, _, path in args.pair}
         for dec_name, dec in decoders.items():
             for lat_name, lat in latents.items():

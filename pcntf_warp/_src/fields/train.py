@@ -153,8 +153,7 @@ def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> np.n
     centre so that the stored times locate it exactly: see ``TimeField.landmark_sources``), unreached cells filled
     (:func:`fill_unreached`)."""
     cand = sample_free(grid, mask, max(4096, 8 * count), np.random.default_rng(seed))
-    h, o = grid.resolution, np.asarray(grid.origin, np.float64)
-    centres = o + (np.floor((cand[farthest_point_order(cand, count)] - o) / h) + 0.5) * h
+    centres = np.asarray(grid.origin) + (grid.cell_of(cand[farthest_point_order(cand, count)]) + 0.5) * grid.resolution
     return solve_landmarks(grid, speed.grid(grid), centres)
 
 

@@ -328,12 +328,10 @@ def candidate_heads_loss(planner: SoftPlanner, step, s: Sensed, pred: Prediction
     sub, energy, contact = step.rollouts(rows, cands[run].reshape(-1, h, 2), past.detach()[rows],
                                          state.detach()[rows])
     substeps = (sub.shape[1] - 1) // h
-    truth = execution_consequences(cands[run].reshape(-1, h, 2).to(sub.dtype), sub, energy, contact, substeps,
-                                   planner.dt)
+    truth = {k: v.to(planner.dtype) for k, v in execution_consequences(
+        cands[run].reshape(-1, h, 2).to(sub.dtype), sub, energy, contact, substeps, planner.dt).items()}
     idx = torch.as_tensor(run)
     pick = lambda a: a[idx].reshape(-1)  # noqa: E731
-    as_p = lambda k: truth[k].to(planner.dtype)  # noqa: E731
-    truth = {k: as_p(k) for k in ("dT", "tracking", "slip", "contact")}
     parts = heads_errors(pick(pred.dT), pick(pred.tracking), pick(pred.slip), truth)
     parts.append(torch.nn.functional.binary_cross_entropy(pick(pred.contact).clamp(1e-6, 1 - 1e-6), truth["contact"]))
     return sum(parts) / len(parts)

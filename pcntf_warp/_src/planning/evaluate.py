@@ -288,7 +288,7 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
         si = eps[0].scene
         tuned = models.finetuned_fields.get(si) if spec.predictor == "elwm-ft" else None
         field_ = NeuralTimeToGo(tuned if tuned is not None else models.fields[si], g, blocked, goals, s_geo,
-                                resolve_landmarks=spec.resolve_landmarks and spec.speed == "eff")
+                                resolve_landmarks=spec.resolves_landmarks)
     if spec.predictor == "kinematic":
         pred = KinematicPredictor()
     elif spec.predictor == "simulator":

@@ -39,6 +39,11 @@ class MethodSpec:
     resolve_landmarks: bool = True  # a neural field on s_eff: re-solve its landmarks under each new s_eff
 
     @property
+    def resolves_landmarks(self) -> bool:
+        """Whether the method's field re-solves its landmarks: a neural field conditioned on ``s_eff``."""
+        return self.resolve_landmarks and self.field == "neural" and self.speed == "eff"
+
+    @property
     def world_model(self) -> str | None:
         return self.predictor if self.predictor in ("elwm", "generic", "elwm-ft") else None
 

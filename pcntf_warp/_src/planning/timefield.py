@@ -22,6 +22,8 @@ import copy
 import numpy as np
 import torch
 
+from ..errors import ArgumentError
+
 
 class GridTimeToGo:
     """Grid-solver fields for the goals of a batch (``grid``: the map planned on; ``blocked``: the cells the
@@ -74,8 +76,6 @@ class NeuralTimeToGo:
 
     def __init__(self, model, grid, blocked: np.ndarray, goals: np.ndarray, speed=None,
                  resolve_landmarks: bool = False):
-        from ..errors import ArgumentError
-
         if resolve_landmarks and not model.uses_landmarks:
             raise ArgumentError(f"resolve_landmarks needs a landmark field, got the {model.config.encoding!r} "
                                 "encoding")
