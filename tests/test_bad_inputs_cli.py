@@ -103,6 +103,16 @@ CASES = [
     Case("demo_seed_neg", ("demo", "--out", "{tmp}/demo", "--seed", "-1"), ("--seed",), untouched=("{tmp}/demo",)),
     Case("demo_scene_broken", ("demo", "--scene", "{fixtures}/empty.usda", "--out", "{tmp}/demo", "--steps", "5"),
          ("empty.usda",), setup=_broken_scene),
+    # bench planner
+    Case("bplan_cands0", ("bench", "planner", "--candidates", "0", "--out", "{tmp}/b.json"), ("--candidates", ">= 1"),
+         untouched=("{tmp}/b.json",)),
+    Case("bplan_robots0", ("bench", "planner", "--robots", "0"), ("--robots", ">= 1")),
+    Case("bplan_repeats0", ("bench", "planner", "--repeats", "0"), ("--repeats", ">= 1")),
+    Case("bplan_threads0", ("bench", "planner", "--threads", "0"), ("--threads", ">= 1")),
+    Case("bplan_elwm_missing", ("bench", "planner", "--elwm", "{tmp}/none.pt", "--out", "{tmp}/b.json"),
+         ("--elwm", "none.pt"), untouched=("{tmp}/b.json",)),
+    Case("bplan_elwm_broken", ("bench", "planner", "--elwm", "{fixtures}/empty.usda"), ("--elwm", "empty.usda"),
+         setup=_broken_scene),
 ]
 
 

@@ -129,7 +129,7 @@ def _plot_fields(scene, ep, planners: dict, dest: Path) -> None:
               g.origin[1] + g.shape[0] * g.resolution)
     for j, name in enumerate(names):
         p = planners[name]
-        t, _ = p.field.query_subset([0], pts[None])
+        t, _ = p.field.query_subset([0], pts[None], grad=False)
         t = t.reshape(g.shape)
         t[~np.isfinite(t)] = np.nan
         im = axes[0, j].imshow(t, origin="lower", extent=extent, cmap="viridis")

@@ -182,7 +182,7 @@ class Planner:
             times[k] += v
         t0 = time.perf_counter()
         e, n, h1 = pred.poses.shape[:3]
-        t_end, _ = self.field.query_subset(idx, pred.poses[:, :, -1, :2])
+        t_end, _ = self.field.query_subset(idx, pred.poses[:, :, -1, :2], grad=False)
         xy = pred.poses[..., :2].reshape(-1, 2)
         speed_at = np.stack([self.grid.sample(self.speed_grids[i], pred.poses[j, ..., :2].reshape(-1, 2))
                              for j, i in enumerate(idx)]).reshape(e, n, h1)

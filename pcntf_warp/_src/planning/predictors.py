@@ -134,7 +134,7 @@ class WorldModelPredictor:
         t1 = time.perf_counter()
         s = state.repeat_interleave(n)
         cmd = torch.as_tensor(commands.reshape(e * n, h, 2))
-        roll = self.model.rollout(s, cmd)
+        roll = self.model.planning_rollout(s, cmd)
         t2 = time.perf_counter()
         motion = self.model.decode(s, roll)
         cons = self.decoders.consequences(s.ctx, s.z, roll.z[:, -1], cmd)

@@ -52,8 +52,9 @@ class GridTimeToGo:
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.query_subset(np.arange(len(self.goals)), points)
 
-    def query_subset(self, idx, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``T, grad T`` of robots ``idx`` at their points ``[len(idx), M, 2]``."""
+    def query_subset(self, idx, points: np.ndarray, grad: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """``T, grad T`` of robots ``idx`` at their points ``[len(idx), M, 2]`` (the bilinear sample gives both;
+        ``grad`` is accepted for the interface of :meth:`NeuralTimeToGo.query_subset`)."""
         from ..eikonal.query import sample_time
 
         e, m = points.shape[:2]
@@ -89,12 +90,12 @@ class NeuralTimeToGo:
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.query_subset(np.arange(len(self.goals)), points)
 
-    def query_subset(self, idx, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def query_subset(self, idx, points: np.ndarray, grad: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """``T, grad T`` of robots ``idx`` at their points ``[len(idx), M, 2]`` (one network call per distinct
-        network)."""
+        network); ``grad=False``: ``T`` alone, without autograd (the candidates' terminal costs), and ``None``."""
         e, m = points.shape[:2]
         t = np.empty((e, m))
-        g = np.empty((e, m, 2))
+        g = np.empty((e, m, 2)) if grad else None
         groups: dict[int, list[int]] = {}
         for j, i in enumerate(idx):
             groups.setdefault(id(self.models[i]), []).append(j)
@@ -102,10 +103,16 @@ class NeuralTimeToGo:
             rows = np.asarray(rows)
             model = self.models[idx[rows[0]]]
             xs = torch.as_tensor(points[rows].reshape(-1, 2), dtype=torch.float32)
-            xg = torch.as_tensor(np.repeat(self.goals[np.asarray(idx)[rows]], m, 0), dtype=torch.float32)
-            tt, gs, _ = model.time_and_grad(xs, xg, goal_grad=False)
+            goals = self.goals[np.asarray(idx)[rows]]
+            # one robot: its goal [1, 2] broadcasts and is embedded once, not once per point
+            xg = torch.as_tensor(goals if len(rows) == 1 else np.repeat(goals, m, 0), dtype=torch.float32)
+            if grad:
+                tt, gs, _ = model.time_and_grad(xs, xg, goal_grad=False)
+                g[rows] = gs.detach().numpy().reshape(len(rows), m, 2)
+            else:
+                with torch.no_grad():
+                    tt = model(xs, xg)
             t[rows] = tt.detach().numpy().reshape(len(rows), m)
-            g[rows] = gs.detach().numpy().reshape(len(rows), m, 2)
         # the network has no notion of walls: points the robot's centre cannot occupy are unreachable
         c = self.grid.cell_of(points)
         ny, nx = self.grid.shape

@@ -232,8 +232,14 @@ class WorldModel(nn.Module):
         return z_seq[..., self.cfg.n :]
 
     def predict_motion(self, state: LatentState, actions: torch.Tensor) -> Motion:
-        """Planner entry point: the decoded motion of ``actions [N, K', 2]`` from ``state``."""
+        """The decoded motion of ``actions [N, K', 2]`` from ``state`` (differentiable)."""
         return self.decode(state, self.rollout(state, actions))
+
+    @torch.no_grad()
+    def planning_rollout(self, state: LatentState, actions: torch.Tensor) -> LatentRollout:
+        """:meth:`rollout` for a planner: no gradients, and the model may take a faster path to the same latents
+        (ELWM: :mod:`.fast_integrator`). The energy bookkeeping may be absent."""
+        return self.rollout(state, actions)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
@@ -278,6 +284,33 @@ class ELWM(WorldModel):
         c = ctx.unsqueeze(1).expand(-1, T, -1).reshape(N * T, -1)
         G = self.ph.inertia(z[:, :n], c)
         return torch.linalg.solve(G, z[:, n:]).view(N, T, n)
+
+    @torch.no_grad()
+    def planning_rollout(self, state: LatentState, actions: torch.Tensor) -> LatentRollout:
+        """The latents of :meth:`rollout` by the planner-time integrator (:class:`.fast_integrator.FastTransition`:
+        the same fixed point to ~``fp_rtol``, several times faster, no energy bookkeeping); the reference integrator
+        where that one does not apply (another structure) or a sample did not converge."""
+        u = self.control_input(state, actions)
+        fast = self._fast_transition()
+        z = None if fast is None else fast.rollout(state.z, u, state.ctx)[0]
+        if z is None:
+            z, energy = self.transition(state, u)
+            return LatentRollout(z=z, u=u, energy=energy)
+        return LatentRollout(z=z, u=u)
+
+    def _fast_transition(self):
+        """The cached :class:`.fast_integrator.FastTransition` of the current weights (rebuilt when a parameter
+        of the structure changed in place, as an optimiser step does), ``None`` if the structure is unsupported."""
+        from .fast_integrator import FastTransition
+
+        if not FastTransition.supports(self.cfg):
+            return None
+        version = tuple(p._version for p in self.ph.parameters())
+        cached = getattr(self, "_fast_cache", None)
+        if cached is None or cached[0] != version:
+            cached = (version, FastTransition(self.ph, self.cfg))
+            self._fast_cache = cached  # a plain attribute: not in the state_dict
+        return cached[1]
 
     def energy(self, z: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         """``H(z) [B]`` for ``z [B, d_z]``, ``ctx [B, c]``."""

@@ -1,0 +1,213 @@
+"""Planner-time latent rollout of ELWM: the same AVF discrete-gradient steps as :mod:`.integrator`, without
+gradients or energy bookkeeping, in a fraction of the time.
+
+The planner rolls 32 candidates x 8 steps out every cycle. On 2 CPU cores :func:`.integrator.integrate_control_step`
+spends that time in ~500 small eager torch ops per fixed-point iteration, not in arithmetic (a 128 x 128 x 128
+product takes ~30 us, an op's dispatch ~3-5 us). This module solves the same equations (same quadrature, same
+fixed-point map ``z1 -> z0 + h [(J - R_mid) gbar + B_mid u]``, same preconditioner) in ~50 ops per iteration:
+
+- the context ``ctx = [M, mu_r]`` is constant over a rollout, so the context columns of every network's first
+  layer are applied once per rollout (a per-sample bias), and the centring ``rho(Q)`` is folded into the
+  remaining columns (centring is a linear projector);
+- the inertia and potential networks share their input, so they run as one network with block-diagonal hidden
+  and output layers; so do the dissipation and port networks;
+- ``grad H`` in closed form (as :meth:`.structure.PortHamiltonian.energy_and_grad`), the lower triangle of ``L``
+  scattered and gathered by fixed 0/1 matrices folded into the output layer, the softplus offset of its diagonal
+  folded into that layer's bias;
+- the quasi-Newton preconditioner ``I - h/2 (J - R) diag(0, G^-1)`` is factorised once per step, at the midpoint
+  of the first guess, not once per iteration (a preconditioner changes how fast the iteration converges, not its
+  fixed point), through ``(I + h/2 R G^-1)^-1 = G (G + h/2 R)^-1``, an SPD solve;
+- the solve starts from the previous step's increment (``z1 = z0 + (z0 - z_prev)``: latent trajectories are
+  smooth), and stops when the estimated remaining error of the linearly converging iteration,
+  ``|dz_k|^2 / |dz_{k-1}|`` (the ratio of successive updates is the contraction factor), is within the reference's
+  tolerance ``rtol (1 + |z|_inf)``, or when the update itself is.
+
+The result is the fixed point of the same map to the same tolerance: it agrees with
+:meth:`~.models.ELWM.rollout` to ~1e-6 (tests/test_fast_integrator.py checks latents and decoded poses). A rollout
+in which any sample does not converge within ``fp_max_iters`` is handed whole to the reference integrator, which
+refines the step of those samples (:data:`.integrator.MAX_REFINEMENTS`). Training and the end-to-end fine-tuning
+keep the differentiable reference: this path runs under ``no_grad`` on a frozen model.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.nn import functional as F
+
+from ..errors import ArgumentError
+from .integrator import gauss_legendre
+from .structure import _SOFTPLUS_ONE, PortHamiltonian
+
+
+def _centering(points: int, dtype, device) -> torch.Tensor:
+    """The ``[2 points, 2 points]`` projector of :func:`.structure.centered` (symmetric)."""
+    eye = torch.eye(2 * points, dtype=dtype, device=device)
+    mean = torch.kron(torch.full((points, points), 1.0 / points, dtype=dtype, device=device),
+                      torch.eye(2, dtype=dtype, device=device))
+    return eye - mean
+
+
+def _block_diag(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.block_diag(a, b)
+
+
+class FastTransition:
+    """The learned structure of a :class:`~.structure.PortHamiltonian` repacked for planner-time rollouts.
+
+    Build it once per frozen model (``FastTransition(model.ph, model.cfg)``); a model whose weights change needs
+    a new one. Only the default structure is supported (``inertia_depends_on_q`` and ``fp_precondition``):
+    :meth:`supports` says whether a configuration is, and the caller uses the reference integrator otherwise.
+    """
+
+    @staticmethod
+    def supports(cfg) -> bool:
+        return bool(cfg.inertia_depends_on_q) and bool(cfg.fp_precondition)
+
+    def __init__(self, ph: PortHamiltonian, cfg):
+        if not self.supports(cfg):
+            raise ArgumentError("FastTransition needs inertia_depends_on_q=True and fp_precondition=True")
+        n, self.n, self.rank, self.m, self.eps = ph.n, ph.n, ph.rank, ph.control_dim, float(ph.eps)
+        self.dt, self.substeps = float(cfg.dt), int(cfg.substeps)
+        self.nodes, self.max_iters, self.rtol = int(cfg.quad_nodes), max(1, int(cfg.fp_max_iters)), float(cfg.fp_rtol)
+        lin = lambda mlp: [(layer.weight.detach(), layer.bias.detach()) for layer in mlp.linears]  # noqa: E731
+        (wi1, bi1), (wi2, bi2), (wi3, bi3) = lin(ph.inertia_net)
+        (wu1, bu1), (wu2, bu2), (wu3, bu3) = lin(ph.potential_net)
+        (wd1, bd1), (wd2, bd2), (wd3, bd3) = lin(ph.dissipation_net)
+        (wp1, bp1), (wp2, bp2), (wp3, bp3) = lin(ph.port_net)
+        dtype, dev = wi1.dtype, wi1.device
+        C = _centering(ph.points, dtype, dev)
+        hi = wi1.shape[0]
+        self.hid_i = hi
+        # -- energy network: inertia (hidden [:hi]) and potential (hidden [hi:]) side by side -----------------
+        self.e_in = torch.cat([wi1[:, :n] @ C, wu1[:, :n] @ C], 0)  # [hidden, n] on Q (centring folded in)
+        self.e_ctx_w, self.e_ctx_b = torch.cat([wi1[:, n:], wu1[:, n:]], 0), torch.cat([bi1, bu1], 0)
+        self.e_w2, self.e_b2 = _block_diag(wi2, wu2), torch.cat([bi2, bu2], 0)
+        # output columns: the n diagonal raw entries of L (softplus offset folded into the bias), U, the rest of L
+        ti, tj = torch.tril_indices(n, n)
+        diag_rows = torch.nonzero(ti == tj).squeeze(-1)
+        off_rows = torch.nonzero(ti != tj).squeeze(-1)
+        zeros_u = torch.zeros(1, wi3.shape[1], dtype=dtype, device=dev)
+        zeros_i = torch.zeros(wi3.shape[0], wu3.shape[1], dtype=dtype, device=dev)
+        w3 = torch.cat([torch.cat([wi3, zeros_i], 1), torch.cat([zeros_u, wu3], 1)], 0)  # [n(n+1)/2 + 1, hidden]
+        order = torch.cat([diag_rows, torch.tensor([len(ti)], device=dev), off_rows])
+        b3 = torch.cat([bi3, bu3])
+        b3 = b3 + torch.cat([(ti == tj).to(dtype) * _SOFTPLUS_ONE, torch.zeros(1, dtype=dtype, device=dev)])
+        self.e_w3, self.e_b3 = w3[order], b3[order]
+        # L (flattened [n n]) = softplus(out[:, :n]) @ S_diag + out[:, n+1:] @ S_off
+        self.s_diag = torch.zeros(n, n * n, dtype=dtype, device=dev)
+        self.s_diag[torch.arange(n), (ti * n + tj)[diag_rows]] = 1.0
+        self.s_off = torch.zeros(len(off_rows), n * n, dtype=dtype, device=dev)
+        self.s_off[torch.arange(len(off_rows)), (ti * n + tj)[off_rows]] = 1.0
+        # gradient wrt the hidden layer 2 from dK/dL (flattened) and the sigmoids of the first n + 1 outputs:
+        # g2 = dL @ (S_off^T W3_off) + [dL @ S_diag^T, 1] * sigmoid(out[:, :n+1]) @ W3[:n+1]
+        w3o = self.e_w3
+        self.g_off = self.s_off.T @ w3o[n + 1 :]  # [n n, hidden]
+        self.g_diag = torch.cat([self.s_diag.T, torch.zeros(n * n, 1, dtype=dtype, device=dev)], 1)  # [n n, n+1]
+        self.g_one = torch.cat([torch.zeros(n, dtype=dtype, device=dev), torch.ones(1, dtype=dtype, device=dev)])
+        self.g_w3 = w3o[: n + 1]  # [n+1, hidden]
+        # -- flow network: dissipation A and port B_P, input [rho(Q), P] (+ context bias) ---------------------
+        r, m = self.rank, self.m
+        self.f_in = torch.cat([torch.cat([wd1[:, :n] @ C, wd1[:, n : 2 * n]], 1),
+                               torch.cat([wp1[:, :n] @ C, wp1[:, n : 2 * n]], 1)], 0)
+        self.f_ctx_w = torch.cat([wd1[:, 2 * n :], wp1[:, 2 * n :]], 0)
+        self.f_ctx_b = torch.cat([bd1, bp1], 0)
+        self.f_w2, self.f_b2 = _block_diag(wd2, wp2), torch.cat([bd2, bp2], 0)
+        # output rows interleaved so that out.view(n, r + m) = [A | B_P] row by row
+        w3f = _block_diag(wd3, wp3)
+        b3f = torch.cat([bd3, bp3])
+        idx = torch.cat([torch.arange(r).repeat(n, 1) + r * torch.arange(n)[:, None],
+                         n * r + torch.arange(m).repeat(n, 1) + m * torch.arange(n)[:, None]], 1).flatten()
+        self.f_w3, self.f_b3 = w3f[idx.to(dev)], b3f[idx.to(dev)]
+        self.eye_eps = self.eps * torch.eye(n, dtype=dtype, device=dev)
+        self.s, self.w = gauss_legendre(self.nodes, dtype, dev)
+
+    # -- the networks ------------------------------------------------------------------------------------------
+    def _energy_grad(self, zs, bias):
+        """``[dH/dQ, dH/dP]`` ``[K, 2n]`` and ``G [K, n, n]`` at the states ``zs [K, 2n]`` (``bias``: the context
+        bias ``[K, hidden]``)."""
+        n = self.n
+        q, p = zs[:, :n], zs[:, n:].unsqueeze(-1)
+        h1 = torch.tanh(torch.addmm(bias, q, self.e_in.T))
+        h2 = torch.tanh(torch.addmm(self.e_b2, h1, self.e_w2.T))
+        head = torch.addmm(self.e_b3[: n + 1], h2, self.e_w3[: n + 1].T)  # diag of L (raw), U: contiguous
+        rest = torch.addmm(self.e_b3[n + 1 :], h2, self.e_w3[n + 1 :].T)
+        L = torch.addmm(torch.mm(F.softplus(head[:, :n]), self.s_diag), rest, self.s_off).view(-1, n, n)
+        G = torch.baddbmm(self.eye_eps, L, L.mT)
+        v = torch.cholesky_solve(p, torch.linalg.cholesky_ex(G).L)  # G^-1 P [K, n, 1]
+        # dK/dL = -v (L^T v)^T (lower triangle gathered by the folded matrices); the minus sign is applied below
+        d_l = (v * (L * v).sum(-2, keepdim=True)).flatten(1)
+        d9 = torch.addmm(self.g_one, d_l, self.g_diag, alpha=-1.0).mul_(torch.sigmoid(head))
+        g2 = torch.addmm(torch.mm(d_l, self.g_off), d9, self.g_w3, beta=-1.0)
+        g2 = torch.addcmul(g2, g2 * h2, h2, value=-1.0)
+        g1 = torch.mm(g2, self.e_w2)
+        g1 = torch.addcmul(g1, g1 * h1, h1, value=-1.0)
+        return torch.cat([torch.mm(g1, self.e_in), v.squeeze(-1)], -1), G
+
+    def _flow(self, zm, bias):
+        """``[A | B_P]`` ``[B, n, r + m]`` at the states ``zm [B, 2n]``."""
+        h = torch.tanh(torch.addmm(bias, zm, self.f_in.T))
+        h = torch.tanh(torch.addmm(self.f_b2, h, self.f_w2.T))
+        return torch.addmm(self.f_b3, h, self.f_w3.T).view(-1, self.n, self.rank + self.m)
+
+    # -- rollout -----------------------------------------------------------------------------------------------
+    def _solve_step(self, z, z1, neg_u, e_bias, f_bias, h: float):
+        """One AVF step of size ``h`` from ``z [B, 2n]`` with ``-u [B, m, 1]`` held, from the first guess ``z1``:
+        ``(z1, iterations, [A | B_P] at the last midpoint, converged)``."""
+        n, r, b, nodes = self.n, self.rank, z.shape[0], self.nodes
+        s, w = self.s.view(-1, 1, 1), self.w.view(1, -1)
+        s_inv = G = last = None
+        for it in range(1, self.max_iters + 1):
+            zs = torch.addcmul(z.unsqueeze(0), s, (z1 - z).unsqueeze(0)).view(nodes * b, 2 * n)
+            grad, g_nodes = self._energy_grad(zs, e_bias)
+            gbar = torch.mm(w, grad.view(nodes, -1)).view(b, 2 * n)
+            ab = self._flow(0.5 * (z + z1), f_bias)
+            if s_inv is None:
+                # the step's preconditioner, from its first iterate: G averaged over the quadrature nodes (an SPD
+                # stand-in for G at the midpoint); y = (G + h/2 A A^T)^-1 r_P, d_P = G y, d_Q = r_Q + h/2 y
+                G = torch.mm(w, g_nodes.view(nodes, -1)).view(b, n, n)
+                A = ab[..., :r]
+                s_inv = torch.cholesky_inverse(torch.linalg.cholesky_ex(torch.baddbmm(G, A, A.mT, alpha=0.5 * h)).L)
+            at_g = torch.bmm(ab[..., :r].mT, gbar[:, n:].unsqueeze(-1))
+            force = torch.bmm(ab, torch.cat([at_g, neg_u], 1)).squeeze(-1)  # R gbar_P - B u
+            res = torch.cat([gbar[:, n:], -gbar[:, :n] - force], -1).mul_(h).add_(z).sub_(z1)
+            y = torch.bmm(s_inv, res[:, n:].unsqueeze(-1))
+            step = torch.cat([torch.add(res[:, :n], y.squeeze(-1), alpha=0.5 * h), torch.bmm(G, y).squeeze(-1)], -1)
+            z1 = z1 + step
+            size = step.abs().amax(-1)
+            if last is not None:  # from the second update on (testing the first would at most save an iteration)
+                est = torch.minimum(size, size * size / last.clamp_min(1e-30))
+                if bool((est <= self.rtol * (1.0 + z1.abs().amax(-1))).all()):
+                    return z1, it, ab, bool(torch.isfinite(z1).all())
+            last = size
+        return z1, self.max_iters, ab, False
+
+    @torch.no_grad()
+    def rollout(self, z0: torch.Tensor, u: torch.Tensor, ctx: torch.Tensor):
+        """Latents ``[B, K, d_z]`` after each of the ``K`` control steps of ``u [B, K, m]`` from ``z0 [B, d_z]``
+        under the context ``ctx [B, c]``, and the fixed-point iterations of each control step (a list). The
+        latents are ``None`` if some sample did not converge (the caller then uses the reference integrator)."""
+        n, r = self.n, self.rank
+        e_bias = F.linear(ctx, self.e_ctx_w, self.e_ctx_b).repeat(self.nodes, 1)
+        f_bias = F.linear(ctx, self.f_ctx_w, self.f_ctx_b)
+        h = self.dt / self.substeps
+        z, dz, ab = z0, None, None
+        out, iterations = [], []
+        for k in range(u.shape[1]):
+            neg_u = -u[:, k].unsqueeze(-1)
+            kick = None
+            if k > 0:  # the port force changes with the command: h B_P (u_k - u_{k-1}) on the predicted momentum
+                du = (u[:, k] - u[:, k - 1]).unsqueeze(-1)
+                kick = torch.cat([torch.zeros_like(z[:, :n]), h * torch.bmm(ab[..., r:], du).squeeze(-1)], -1)
+            iters = 0
+            for sub in range(self.substeps):
+                guess = z if dz is None else z + dz  # latent trajectories are smooth
+                if kick is not None and sub == 0:
+                    guess = guess + kick
+                z1, it, ab, done = self._solve_step(z, guess, neg_u, e_bias, f_bias, h)
+                if not done:
+                    return None, iterations
+                iters += it
+                dz, z = z1 - z, z1
+            out.append(z)
+            iterations.append(iters)
+        return torch.stack(out, 1), iterations

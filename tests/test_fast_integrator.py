@@ -1,0 +1,142 @@
+"""The planner-time ELWM rollout (:mod:`pcntf_warp._src.wm.fast_integrator`) against the reference integrator:
+same latents and decoded poses to ~fp_rtol, on random and on the shipped trained structure, with substeps and a
+low-rank dissipation; the fallbacks (unsupported structure, no convergence) and the weight-change rebuild."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from test_wm_structure import random_structure
+
+from pcntf_warp._src.errors import ArgumentError
+from pcntf_warp._src.wm.checkpoint import load_checkpoint
+from pcntf_warp._src.wm.config import ELWMConfig
+from pcntf_warp._src.wm.fast_integrator import FastTransition
+from pcntf_warp._src.wm.integrator import integrate_control_step
+from pcntf_warp._src.wm.models import ELWM, LatentRollout, LatentState
+
+SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "elwm.pt"
+
+
+def reference_rollout(ph, cfg, z0, u, ctx):
+    zs, z, H = [], z0, None
+    with torch.no_grad():
+        for k in range(u.shape[1]):
+            z, st = integrate_control_step(ph, z, u[:, k], ctx, cfg.dt, cfg, H0=H)
+            H = st.H1
+            zs.append(z)
+    return torch.stack(zs, 1)
+
+
+def smooth_inputs(cfg, batch, steps, seed):
+    """Latents of a trained model's scale and a smoothly varying latent input (as candidate commands give)."""
+    g = torch.Generator().manual_seed(seed)
+    z0 = 0.5 * torch.randn(batch, cfg.d_z, generator=g)
+    ctx = 0.5 * torch.randn(batch, cfg.slow_dim + cfg.meta_dim, generator=g)
+    u0, u1 = torch.randn(2, batch, 1, cfg.control_dim, generator=g)
+    ramp = torch.linspace(0.0, 1.0, steps).view(1, -1, 1)
+    return z0, (1 - ramp) * u0 + ramp * u1, ctx
+
+
+@pytest.mark.parametrize("seed,scale,kw", [(0, 1.0, {}), (1, 1.25, {}), (2, 1.0, {"substeps": 2}),
+                                           (3, 1.0, {"dissipation_rank": 3}), (4, 1.0, {"control_dim": 5})])
+def test_fast_rollout_reaches_the_reference_fixed_point(seed, scale, kw):
+    cfg, ph = random_structure(seed, scale, **kw)
+    z0, u, ctx = smooth_inputs(cfg, 48, 8, seed + 100)
+    ref = reference_rollout(ph, cfg, z0, u, ctx)
+    fast, iters = FastTransition(ph, cfg).rollout(z0, u, ctx)
+    assert fast is not None and len(iters) == 8
+    assert (ref[:, -1] - z0).abs().max() > 0.1  # the rollout moves
+    tol = 10 * cfg.fp_rtol * (1.0 + ref.abs().max())
+    assert (fast - ref).abs().max() <= tol
+
+
+@pytest.mark.skipif(not SHIPPED.exists(), reason="shipped checkpoint absent")
+def test_fast_rollout_matches_the_shipped_model_latents_and_poses():
+    model = load_checkpoint(SHIPPED).eval()
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        state = model.encode(torch.rand(2, cfg.history, 4, *cfg.image_hw, generator=g),
+                             0.3 * torch.randn(2, cfg.history, 7, generator=g), torch.zeros(2, 8))
+        state = state.repeat_interleave(16)
+        cmd = torch.rand(32, cfg.horizon, 2, generator=g) * torch.tensor([0.8, 1.0])
+        ref = model.rollout(state, cmd)
+        fast = model.planning_rollout(state, cmd)
+        assert fast.energy is None  # the planner-time path ran (the reference logs energy)
+        pose_ref = model.decode(state, ref).pose
+        pose_fast = model.decode(state, fast).pose
+    assert (fast.z - ref.z).abs().max() <= 10 * cfg.fp_rtol * (1.0 + ref.z.abs().max())
+    assert (pose_fast - pose_ref).abs().max() <= 1e-5  # [m], [rad]
+    assert pose_ref[..., :2].abs().max() > 0.1
+
+
+def _tiny_model(**kw) -> ELWM:
+    torch.manual_seed(0)
+    return ELWM(ELWMConfig(**kw)).eval()
+
+
+def _state(model, batch=8, seed=0):
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    z = 0.5 * torch.randn(batch, cfg.d_z, generator=g)
+    return LatentState(M=0.5 * torch.randn(batch, cfg.slow_dim, generator=g), z=z,
+                       meta_n=torch.zeros(batch, cfg.meta_dim), obs_n=torch.zeros(batch, cfg.proprio_dim),
+                       past_actions=torch.zeros(batch, cfg.command_history, 2))
+
+
+def test_unsupported_structure_falls_back_to_the_reference():
+    model = _tiny_model(inertia_depends_on_q=False)
+    with pytest.raises(ArgumentError, match="inertia_depends_on_q"):
+        FastTransition(model.ph, model.cfg)
+    state, cmd = _state(model), 0.5 * torch.ones(8, 4, 2)
+    roll = model.planning_rollout(state, cmd)
+    assert roll.energy is not None
+    assert torch.equal(roll.z, model.rollout(state, cmd).z)
+
+
+def test_a_rollout_that_does_not_converge_is_integrated_by_the_reference():
+    model = _tiny_model()
+    model.cfg = replace(model.cfg, fp_max_iters=1)  # one iteration cannot reach the tolerance
+    fast, _ = model._fast_transition().rollout(_state(model).z, torch.ones(8, 4, model.cfg.control_dim),
+                                                _state(model).ctx)
+    assert fast is None
+    state, cmd = _state(model), 0.5 * torch.ones(8, 4, 2)
+    roll = model.planning_rollout(state, cmd)
+    assert roll.energy is not None and torch.equal(roll.z, model.rollout(state, cmd).z)
+
+
+def test_the_fast_path_follows_weight_changes():
+    model = _tiny_model()
+    state, cmd = _state(model), 0.5 * torch.ones(8, 6, 2)
+    before = model.planning_rollout(state, cmd).z
+    with torch.no_grad():
+        for p in model.ph.potential_net.parameters():
+            p.mul_(1.5)  # in place, as an optimiser step
+    after = model.planning_rollout(state, cmd)
+    ref = model.rollout(state, cmd).z
+    assert after.energy is None and (after.z - before).abs().max() > 1e-3
+    assert (after.z - ref).abs().max() <= 10 * model.cfg.fp_rtol * (1.0 + ref.abs().max())
+
+
+def test_generic_model_planning_rollout_is_its_rollout():
+    from pcntf_warp._src.wm.models import GenericWM
+
+    torch.manual_seed(0)
+    model = GenericWM(ELWMConfig()).eval()
+    state, cmd = _state(model), 0.5 * torch.ones(8, 4, 2)
+    assert torch.equal(model.planning_rollout(state, cmd).z, model.rollout(state, cmd).z)
+    assert isinstance(model.planning_rollout(state, cmd), LatentRollout)
+
+
+def test_bench_planner_reports_the_ratio_and_the_agreement(capsys):
+    import json
+
+    from pcntf_warp.cli import main
+
+    assert main(["bench", "planner", "--repeats", "1", "--candidates", "8", "--threads", "1", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["planner_path"] == "fast" and report["candidates"] == 8
+    assert report["speedup"] > 0 and report["max_pose_diff"] <= 1e-5
+    assert len(report["fast_iterations_per_step"]) == report["horizon_steps"]
