@@ -406,3 +406,31 @@ def _free_points(grid, speed, n, seed=0):
     from pcntf_warp._src.fields.train import sample_free
 
     return sample_free(grid, reachable_mask(grid, speed), n, np.random.default_rng(seed))
+
+
+def test_fill_unreached_matches_whole_grid_averaging_bit_for_bit():
+    """The fill visits only the unfilled cells; it gives what averaging over the whole grid round by round gives
+    (the definition), to the last bit, on a grid with a thick obstacle, an unreachable pocket and the border."""
+    from pcntf_warp._src.fields.train import fill_unreached
+
+    def by_whole_grid(T):
+        T = np.array(T, dtype=np.float64)
+        bad = ~np.isfinite(T)
+        while bad.any():
+            val = np.pad(np.where(bad, 0.0, T), 1)
+            known = np.pad(~bad, 1).astype(np.float64)
+            acc = val[:-2, 1:-1] + val[2:, 1:-1] + val[1:-1, :-2] + val[1:-1, 2:]
+            cnt = known[:-2, 1:-1] + known[2:, 1:-1] + known[1:-1, :-2] + known[1:-1, 2:]
+            grow = bad & (cnt > 0)
+            T[grow] = acc[grow] / cnt[grow]
+            bad &= ~grow
+        return T
+
+    rng = np.random.default_rng(4)
+    T = rng.uniform(0.0, 20.0, (37, 53))
+    T[5:20, 10:30] = np.inf  # thick obstacle
+    T[30:, 40:] = np.inf  # a corner region at the border
+    T[rng.random(T.shape) < 0.1] = np.nan  # scattered unreached cells
+    assert np.array_equal(fill_unreached(T), by_whole_grid(T))
+    with pytest.raises(ArgumentError, match=r"\[ny, nx\]"):
+        fill_unreached(np.zeros((2, 3, 3)))

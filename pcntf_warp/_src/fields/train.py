@@ -119,21 +119,38 @@ def sample_free(grid, mask: np.ndarray, n: int, rng: np.random.Generator) -> np.
 
 def fill_unreached(T: np.ndarray) -> np.ndarray:
     """``T [ny, nx]`` with its non-finite cells (obstacles, unreachable space) filled by repeatedly averaging
-    their finite 4-neighbours, so that bilinear reads next to walls stay finite and continuous."""
+    their finite 4-neighbours, so that bilinear reads next to walls stay finite and continuous.
+
+    Each round fills the unfilled cells that have a known 4-neighbour with the mean of those neighbours (summed
+    up, down, left, right); a round visits the unfilled cells only, not the whole grid."""
     T = np.array(T, dtype=np.float64)
+    if T.ndim != 2:
+        raise ArgumentError(f"fill_unreached needs one [ny, nx] grid, got shape {T.shape}")
     bad = ~np.isfinite(T)
     if bad.all():
         raise ArgumentError("an arrival-time grid without any reached cell cannot be filled")
-    while bad.any():
-        val = np.pad(np.where(bad, 0.0, T), 1)
-        known = np.pad(~bad, 1).astype(np.float64)
-        # sum and count of the known 4-neighbours of every cell (up, down, left, right)
-        acc = val[:-2, 1:-1] + val[2:, 1:-1] + val[1:-1, :-2] + val[1:-1, 2:]
-        cnt = known[:-2, 1:-1] + known[2:, 1:-1] + known[1:-1, :-2] + known[1:-1, 2:]
-        grow = bad & (cnt > 0)
-        T[grow] = acc[grow] / cnt[grow]
-        bad &= ~grow
-    return T
+    ny, nx = T.shape
+    # padded flat layout [ny + 2, nx + 2]: the border is never known, so neighbours need no bounds checks
+    val = np.zeros((ny + 2, nx + 2))
+    known = np.zeros(val.shape, bool)
+    val[1:-1, 1:-1] = np.where(bad, 0.0, T)
+    known[1:-1, 1:-1] = ~bad
+    val, known = val.reshape(-1), known.reshape(-1)
+    iy, ix = np.nonzero(bad)
+    cells = (iy + 1) * (nx + 2) + ix + 1
+    steps = np.array([-(nx + 2), nx + 2, -1, 1])  # up, down, left, right: the order the sums are taken in
+    while cells.size:
+        nbr = cells[:, None] + steps
+        have = known[nbr].astype(np.float64)
+        cnt = ((have[:, 0] + have[:, 1]) + have[:, 2]) + have[:, 3]
+        v = val[nbr]  # unknown neighbours hold 0
+        acc = ((v[:, 0] + v[:, 1]) + v[:, 2]) + v[:, 3]
+        grow = cnt > 0
+        new = cells[grow]
+        val[new] = acc[grow] / cnt[grow]
+        known[new] = True
+        cells = cells[~grow]
+    return np.ascontiguousarray(val.reshape(ny + 2, nx + 2)[1:-1, 1:-1])
 
 
 def farthest_point_order(points: np.ndarray, count: int, first: int = 0) -> list[int]:
@@ -159,10 +176,12 @@ def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> np.n
 
 def solve_landmarks(grid, speed_grid: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``[K, ny, nx]`` grid-solver arrival times [s] (order 2) under ``speed_grid [ny, nx]`` [m/s] from each of
-    ``points [K, 2]`` [m], unreached cells filled (:func:`fill_unreached`)."""
+    ``points [K, 2]`` [m], unreached cells filled (:func:`fill_unreached`). Each solve runs on one thread: on scene
+    grids (~10^4-10^5 cells) a round has too few tiles to pay for the thread hand-off (the times do not depend on
+    the thread count)."""
     from ..eikonal.solver import EikonalConfig, solve_eikonal
 
-    cfg = EikonalConfig(order=2)
+    cfg = EikonalConfig(order=2, threads=1)
     return np.stack([fill_unreached(solve_eikonal(grid, tuple(p), speed_grid, config=cfg).T) for p in points])
 
 
