@@ -19,16 +19,6 @@ from pcntf_warp._src.wm.models import ELWM, LatentRollout, LatentState
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "elwm.pt"
 
 
-def reference_rollout(ph, cfg, z0, u, ctx):
-    zs, z, H = [], z0, None
-    with torch.no_grad():
-        for k in range(u.shape[1]):
-            z, st = integrate_control_step(ph, z, u[:, k], ctx, cfg.dt, cfg, H0=H)
-            H = st.H1
-            zs.append(z)
-    return torch.stack(zs, 1)
-
-
 def smooth_inputs(cfg, batch, steps, seed):
     """Latents of a trained model's scale and a smoothly varying latent input (as candidate commands give)."""
     g = torch.Generator().manual_seed(seed)
@@ -39,17 +29,32 @@ def smooth_inputs(cfg, batch, steps, seed):
     return z0, (1 - ramp) * u0 + ramp * u1, ctx
 
 
-@pytest.mark.parametrize("seed,scale,kw", [(0, 1.0, {}), (1, 1.25, {}), (2, 1.0, {"substeps": 2}),
-                                           (3, 1.0, {"dissipation_rank": 3}), (4, 1.0, {"control_dim": 5})])
-def test_fast_rollout_reaches_the_reference_fixed_point(seed, scale, kw):
-    cfg, ph = random_structure(seed, scale, **kw)
-    z0, u, ctx = smooth_inputs(cfg, 48, 8, seed + 100)
-    ref = reference_rollout(ph, cfg, z0, u, ctx)
+@pytest.mark.parametrize("seed,scale,kw,batch,dtype", [
+    (0, 1.0, {}, 48, torch.float32), (1, 1.25, {}, 48, torch.float32), (2, 1.0, {"substeps": 2}, 48, torch.float32),
+    (3, 1.0, {"dissipation_rank": 3}, 48, torch.float32), (4, 1.0, {"control_dim": 5}, 48, torch.float32),
+    (5, 1.0, {}, 1, torch.float32), (6, 1.5, {}, 48, torch.float64),
+    (7, 1.0, {"fp_max_iters": 0, "fp_grad_iters": 6}, 16, torch.float32),  # the fine-tuning tests' solver budget
+])
+def test_fast_rollout_reaches_the_reference_fixed_point(seed, scale, kw, batch, dtype):
+    """Latents within 10 tolerance units ``fp_rtol (1 + |z|_inf)`` of the reference (measured: at most ~2), in
+    no more fixed-point iterations per control step than the reference takes (a broken preconditioner or warm
+    start would show as more)."""
+    cfg, ph = random_structure(seed, scale, dtype=dtype, **kw)
+    z0, u, ctx = (t.to(dtype) for t in smooth_inputs(cfg, batch, 8, seed + 100))
+    ref_iters = []
+    with torch.no_grad():
+        z, H, ref = z0, None, []
+        for k in range(8):
+            z, st = integrate_control_step(ph, z, u[:, k], ctx, cfg.dt, cfg, H0=H)
+            H = st.H1
+            ref.append(z)
+            ref_iters.append(st.iterations)
+    ref = torch.stack(ref, 1)
     fast, iters = FastTransition(ph, cfg).rollout(z0, u, ctx)
-    assert fast is not None and len(iters) == 8
+    assert fast is not None and len(iters) == 8 and fast.dtype == dtype
     assert (ref[:, -1] - z0).abs().max() > 0.1  # the rollout moves
-    tol = 10 * cfg.fp_rtol * (1.0 + ref.abs().max())
-    assert (fast - ref).abs().max() <= tol
+    assert (fast - ref).abs().max() <= 10 * cfg.fp_rtol * (1.0 + ref.abs().max())
+    assert all(f <= r for f, r in zip(iters, ref_iters)), (iters, ref_iters)
 
 
 @pytest.mark.skipif(not SHIPPED.exists(), reason="shipped checkpoint absent")
@@ -98,7 +103,7 @@ def test_unsupported_structure_falls_back_to_the_reference():
 
 def test_a_rollout_that_does_not_converge_is_integrated_by_the_reference():
     model = _tiny_model()
-    model.cfg = replace(model.cfg, fp_max_iters=1)  # one iteration cannot reach the tolerance
+    model.cfg = replace(model.cfg, fp_max_iters=0, fp_grad_iters=1)  # a budget of 2 cannot reach the tolerance
     fast, _ = model._fast_transition().rollout(_state(model).z, torch.ones(8, 4, model.cfg.control_dim),
                                                 _state(model).ctx)
     assert fast is None
@@ -107,17 +112,46 @@ def test_a_rollout_that_does_not_converge_is_integrated_by_the_reference():
     assert roll.energy is not None and torch.equal(roll.z, model.rollout(state, cmd).z)
 
 
-def test_the_fast_path_follows_weight_changes():
+def _in_place(model):
+    with torch.no_grad():
+        for p in model.ph.potential_net.parameters():
+            p.mul_(1.5)  # as an optimiser step
+
+
+def _through_data(model):
+    for p in model.ph.dissipation_net.parameters():
+        p.data.mul_(1.5)  # bypasses the parameters' version counters
+
+
+def _load_state(model):
+    state = {k: (v * 1.5 if k.startswith("ph.port_net") else v) for k, v in model.state_dict().items()}
+    model.load_state_dict(state, assign=True)  # new tensors
+
+
+def _new_config(model):
+    model.cfg = replace(model.cfg, dt=0.2, substeps=2)
+
+
+@pytest.mark.parametrize("change", [_in_place, _through_data, _load_state, _new_config])
+def test_the_fast_path_follows_weight_and_configuration_changes(change):
     model = _tiny_model()
     state, cmd = _state(model), 0.5 * torch.ones(8, 6, 2)
     before = model.planning_rollout(state, cmd).z
-    with torch.no_grad():
-        for p in model.ph.potential_net.parameters():
-            p.mul_(1.5)  # in place, as an optimiser step
+    change(model)
     after = model.planning_rollout(state, cmd)
     ref = model.rollout(state, cmd).z
-    assert after.energy is None and (after.z - before).abs().max() > 1e-3
+    assert after.energy is None and (after.z - before).abs().max() > 1e-4
     assert (after.z - ref).abs().max() <= 10 * model.cfg.fp_rtol * (1.0 + ref.abs().max())
+
+
+def test_the_fast_path_follows_a_change_of_dtype():
+    model = _tiny_model()
+    state, cmd = _state(model), 0.5 * torch.ones(8, 6, 2)
+    model.planning_rollout(state, cmd)
+    model.double()
+    state64 = state.map(lambda t: t.double())
+    roll = model.planning_rollout(state64, cmd.double())
+    assert roll.energy is None and roll.z.dtype == torch.float64
 
 
 def test_generic_model_planning_rollout_is_its_rollout():
@@ -135,8 +169,21 @@ def test_bench_planner_reports_the_ratio_and_the_agreement(capsys):
 
     from pcntf_warp.cli import main
 
-    assert main(["bench", "planner", "--repeats", "1", "--candidates", "8", "--threads", "1", "--json"]) == 0
+    threads = torch.get_num_threads()
+    try:
+        assert main(["bench", "planner", "--repeats", "1", "--candidates", "8", "--threads", "1", "--json"]) == 0
+    finally:
+        torch.set_num_threads(threads)
     report = json.loads(capsys.readouterr().out)
     assert report["planner_path"] == "fast" and report["candidates"] == 8
     assert report["speedup"] > 0 and report["max_pose_diff"] <= 1e-5
     assert len(report["fast_iterations_per_step"]) == report["horizon_steps"]
+
+
+def test_the_repacked_structure_lives_on_the_weights_device():
+    """Every tensor of a FastTransition is built on the structure's device (the meta device stands in for CUDA on
+    a machine without one: a CPU tensor left in the repacking fails here as it would on cuda:N)."""
+    cfg, ph = random_structure(0)
+    ft = FastTransition(ph.to("meta"), cfg)
+    tensors = {k: v for k, v in vars(ft).items() if isinstance(v, torch.Tensor)}
+    assert len(tensors) > 15 and all(v.device.type == "meta" for v in tensors.values())

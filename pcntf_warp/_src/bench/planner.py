@@ -5,7 +5,7 @@ Both paths roll the same encoded histories (the synthetic windows of :mod:`..wm.
 candidate set of :func:`~..planning.candidates.candidate_commands`. Reported: the median time of the reference
 (:meth:`~..wm.models.ELWM.rollout` under ``no_grad``) and of the planner-time path
 (:meth:`~..wm.models.ELWM.planning_rollout`, :mod:`..wm.fast_integrator`), their ratio, the fixed-point iterations
-per control step of each, the largest difference of the latents and of the decoded poses, and the encoder's and the
+per control step of each (the reference's count includes the final iteration it runs after its test passed), the largest difference of the latents and of the decoded poses, and the encoder's and the
 decoders' times (the other world-model stages of a cycle). The ratio is the figure to compare across machines.
 """
 
@@ -93,7 +93,8 @@ def run_benchmark(args) -> dict:
     fast_iters = model._fast_transition().rollout(state.z, fast.u, state.ctx)[1] if fast.energy is None else None
     return {
         "model": source, "robots": e, "candidates": int(cmds.shape[1]), "horizon_steps": cfg.horizon,
-        "torch_threads": torch.get_num_threads(), "dtype": "float32", "fp_rtol": cfg.fp_rtol,
+        "torch_threads": torch.get_num_threads(),
+        "dtype": str(next(model.parameters()).dtype).removeprefix("torch."), "fp_rtol": cfg.fp_rtol,
         "planner_path": "fast" if fast.energy is None else "reference (unsupported structure or no convergence)",
         "reference_rollout_ms": 1e3 * t_ref["median_s"], "fast_rollout_ms": 1e3 * t_fast["median_s"],
         "speedup": t_ref["median_s"] / t_fast["median_s"],

@@ -176,12 +176,10 @@ def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> np.n
 
 def solve_landmarks(grid, speed_grid: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``[K, ny, nx]`` grid-solver arrival times [s] (order 2) under ``speed_grid [ny, nx]`` [m/s] from each of
-    ``points [K, 2]`` [m], unreached cells filled (:func:`fill_unreached`). Each solve runs on one thread: on scene
-    grids (~10^4-10^5 cells) a round has too few tiles to pay for the thread hand-off (the times do not depend on
-    the thread count)."""
+    ``points [K, 2]`` [m], unreached cells filled (:func:`fill_unreached`)."""
     from ..eikonal.solver import EikonalConfig, solve_eikonal
 
-    cfg = EikonalConfig(order=2, threads=1)
+    cfg = EikonalConfig(order=2)
     return np.stack([fill_unreached(solve_eikonal(grid, tuple(p), speed_grid, config=cfg).T) for p in points])
 
 

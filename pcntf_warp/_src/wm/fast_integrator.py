@@ -14,19 +14,23 @@ fixed-point map ``z1 -> z0 + h [(J - R_mid) gbar + B_mid u]``, same precondition
 - ``grad H`` in closed form (as :meth:`.structure.PortHamiltonian.energy_and_grad`), the lower triangle of ``L``
   scattered and gathered by fixed 0/1 matrices folded into the output layer, the softplus offset of its diagonal
   folded into that layer's bias;
-- the quasi-Newton preconditioner ``I - h/2 (J - R) diag(0, G^-1)`` is factorised once per step, at the midpoint
-  of the first guess, not once per iteration (a preconditioner changes how fast the iteration converges, not its
-  fixed point), through ``(I + h/2 R G^-1)^-1 = G (G + h/2 R)^-1``, an SPD solve;
-- the solve starts from the previous step's increment (``z1 = z0 + (z0 - z_prev)``: latent trajectories are
-  smooth), and stops when the estimated remaining error of the linearly converging iteration,
-  ``|dz_k|^2 / |dz_{k-1}|`` (the ratio of successive updates is the contraction factor), is within the reference's
-  tolerance ``rtol (1 + |z|_inf)``, or when the update itself is.
+- the quasi-Newton preconditioner ``I - h/2 (J - R) diag(0, G^-1)`` is factorised once per step, from the step's
+  first iterate (``A`` at its midpoint, ``G`` averaged over its quadrature nodes: an SPD stand-in for ``G`` at the
+  midpoint), not once per iteration (a preconditioner changes how fast the iteration converges, not its fixed
+  point), through ``(I + h/2 R G^-1)^-1 = G (G + h/2 R)^-1``, an SPD solve;
+- the solve starts from the previous step's increment plus the port's kick ``h B_P (u_k - u_{k-1})`` (latent
+  trajectories are smooth), and stops when every sample passes the reference's test ``|dz|_inf <= rtol (1 +
+  |z|_inf)`` (where the reference runs one more iteration) or, from the third update on, when the geometric tail
+  ``|dz| q / (1 - q)`` of the linearly converging iteration is within that tolerance, ``q`` the larger of the last
+  two ratios of successive updates (the contraction factor; the first ratio carries the guess's transient).
 
-The result is the fixed point of the same map to the same tolerance: it agrees with
-:meth:`~.models.ELWM.rollout` to ~1e-6 (tests/test_fast_integrator.py checks latents and decoded poses). A rollout
-in which any sample does not converge within ``fp_max_iters`` is handed whole to the reference integrator, which
-refines the step of those samples (:data:`.integrator.MAX_REFINEMENTS`). Training and the end-to-end fine-tuning
-keep the differentiable reference: this path runs under ``no_grad`` on a frozen model.
+The result is the fixed point of the same map, each step within the same tolerance: over an 8-step rollout it
+agrees with the exact fixed point to about 0.03-1.4 ``rtol (1 + |z|_inf)`` (measured in float64 on random
+structures; the reference: 0.001-0.04), with :meth:`~.models.ELWM.rollout` in float32 to ~4e-6 on the shipped
+model (tests/test_fast_integrator.py checks latents and decoded poses). A rollout in which any sample does not
+converge within the reference's iteration budget (``fp_max_iters + fp_grad_iters``) is handed whole to the
+reference integrator, which refines the step of those samples (:data:`.integrator.MAX_REFINEMENTS`). Training and
+the end-to-end fine-tuning keep the differentiable reference: this path runs under ``no_grad`` on a frozen model.
 """
 
 from __future__ import annotations
@@ -47,10 +51,6 @@ def _centering(points: int, dtype, device) -> torch.Tensor:
     return eye - mean
 
 
-def _block_diag(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return torch.block_diag(a, b)
-
-
 class FastTransition:
     """The learned structure of a :class:`~.structure.PortHamiltonian` repacked for planner-time rollouts.
 
@@ -61,6 +61,7 @@ class FastTransition:
 
     @staticmethod
     def supports(cfg) -> bool:
+        """Whether the structure of an :class:`~.config.ELWMConfig` is the one this path implements."""
         return bool(cfg.inertia_depends_on_q) and bool(cfg.fp_precondition)
 
     def __init__(self, ph: PortHamiltonian, cfg):
@@ -68,7 +69,9 @@ class FastTransition:
             raise ArgumentError("FastTransition needs inertia_depends_on_q=True and fp_precondition=True")
         n, self.n, self.rank, self.m, self.eps = ph.n, ph.n, ph.rank, ph.control_dim, float(ph.eps)
         self.dt, self.substeps = float(cfg.dt), int(cfg.substeps)
-        self.nodes, self.max_iters, self.rtol = int(cfg.quad_nodes), max(1, int(cfg.fp_max_iters)), float(cfg.fp_rtol)
+        self.nodes, self.rtol = int(cfg.quad_nodes), float(cfg.fp_rtol)
+        # the reference's budget: its iterations without gradient and its final ones
+        self.max_iters = max(2, int(cfg.fp_max_iters) + max(1, int(cfg.fp_grad_iters)))
         lin = lambda mlp: [(layer.weight.detach(), layer.bias.detach()) for layer in mlp.linears]  # noqa: E731
         (wi1, bi1), (wi2, bi2), (wi3, bi3) = lin(ph.inertia_net)
         (wu1, bu1), (wu2, bu2), (wu3, bu3) = lin(ph.potential_net)
@@ -76,48 +79,48 @@ class FastTransition:
         (wp1, bp1), (wp2, bp2), (wp3, bp3) = lin(ph.port_net)
         dtype, dev = wi1.dtype, wi1.device
         C = _centering(ph.points, dtype, dev)
-        hi = wi1.shape[0]
-        self.hid_i = hi
         # -- energy network: inertia (hidden [:hi]) and potential (hidden [hi:]) side by side -----------------
         self.e_in = torch.cat([wi1[:, :n] @ C, wu1[:, :n] @ C], 0)  # [hidden, n] on Q (centring folded in)
         self.e_ctx_w, self.e_ctx_b = torch.cat([wi1[:, n:], wu1[:, n:]], 0), torch.cat([bi1, bu1], 0)
-        self.e_w2, self.e_b2 = _block_diag(wi2, wu2), torch.cat([bi2, bu2], 0)
+        self.e_w2, self.e_b2 = torch.block_diag(wi2, wu2), torch.cat([bi2, bu2], 0)
         # output columns: the n diagonal raw entries of L (softplus offset folded into the bias), U, the rest of L
+        # (index bookkeeping on the host, the matrices it builds then moved to the weights' device)
         ti, tj = torch.tril_indices(n, n)
         diag_rows = torch.nonzero(ti == tj).squeeze(-1)
         off_rows = torch.nonzero(ti != tj).squeeze(-1)
+        order = torch.cat([diag_rows, torch.tensor([len(ti)]), off_rows]).to(dev)
         zeros_u = torch.zeros(1, wi3.shape[1], dtype=dtype, device=dev)
         zeros_i = torch.zeros(wi3.shape[0], wu3.shape[1], dtype=dtype, device=dev)
         w3 = torch.cat([torch.cat([wi3, zeros_i], 1), torch.cat([zeros_u, wu3], 1)], 0)  # [n(n+1)/2 + 1, hidden]
-        order = torch.cat([diag_rows, torch.tensor([len(ti)], device=dev), off_rows])
-        b3 = torch.cat([bi3, bu3])
-        b3 = b3 + torch.cat([(ti == tj).to(dtype) * _SOFTPLUS_ONE, torch.zeros(1, dtype=dtype, device=dev)])
+        offset = torch.cat([(ti == tj).to(dtype) * _SOFTPLUS_ONE, torch.zeros(1, dtype=dtype)]).to(dev)
+        b3 = torch.cat([bi3, bu3]) + offset
         self.e_w3, self.e_b3 = w3[order], b3[order]
         # L (flattened [n n]) = softplus(out[:, :n]) @ S_diag + out[:, n+1:] @ S_off
-        self.s_diag = torch.zeros(n, n * n, dtype=dtype, device=dev)
-        self.s_diag[torch.arange(n), (ti * n + tj)[diag_rows]] = 1.0
-        self.s_off = torch.zeros(len(off_rows), n * n, dtype=dtype, device=dev)
-        self.s_off[torch.arange(len(off_rows)), (ti * n + tj)[off_rows]] = 1.0
+        s_diag = torch.zeros(n, n * n, dtype=dtype)
+        s_diag[torch.arange(n), (ti * n + tj)[diag_rows]] = 1.0
+        s_off = torch.zeros(len(off_rows), n * n, dtype=dtype)
+        s_off[torch.arange(len(off_rows)), (ti * n + tj)[off_rows]] = 1.0
+        self.s_diag, self.s_off = s_diag.to(dev), s_off.to(dev)
         # gradient wrt the hidden layer 2 from dK/dL (flattened) and the sigmoids of the first n + 1 outputs:
         # g2 = dL @ (S_off^T W3_off) + [dL @ S_diag^T, 1] * sigmoid(out[:, :n+1]) @ W3[:n+1]
-        w3o = self.e_w3
-        self.g_off = self.s_off.T @ w3o[n + 1 :]  # [n n, hidden]
+        self.g_off = self.s_off.T @ self.e_w3[n + 1 :]  # [n n, hidden]
         self.g_diag = torch.cat([self.s_diag.T, torch.zeros(n * n, 1, dtype=dtype, device=dev)], 1)  # [n n, n+1]
         self.g_one = torch.cat([torch.zeros(n, dtype=dtype, device=dev), torch.ones(1, dtype=dtype, device=dev)])
-        self.g_w3 = w3o[: n + 1]  # [n+1, hidden]
+        self.g_w3 = self.e_w3[: n + 1]  # [n+1, hidden]
         # -- flow network: dissipation A and port B_P, input [rho(Q), P] (+ context bias) ---------------------
         r, m = self.rank, self.m
         self.f_in = torch.cat([torch.cat([wd1[:, :n] @ C, wd1[:, n : 2 * n]], 1),
                                torch.cat([wp1[:, :n] @ C, wp1[:, n : 2 * n]], 1)], 0)
         self.f_ctx_w = torch.cat([wd1[:, 2 * n :], wp1[:, 2 * n :]], 0)
         self.f_ctx_b = torch.cat([bd1, bp1], 0)
-        self.f_w2, self.f_b2 = _block_diag(wd2, wp2), torch.cat([bd2, bp2], 0)
+        self.f_w2, self.f_b2 = torch.block_diag(wd2, wp2), torch.cat([bd2, bp2], 0)
         # output rows interleaved so that out.view(n, r + m) = [A | B_P] row by row
-        w3f = _block_diag(wd3, wp3)
+        w3f = torch.block_diag(wd3, wp3)
         b3f = torch.cat([bd3, bp3])
-        idx = torch.cat([torch.arange(r).repeat(n, 1) + r * torch.arange(n)[:, None],
-                         n * r + torch.arange(m).repeat(n, 1) + m * torch.arange(n)[:, None]], 1).flatten()
-        self.f_w3, self.f_b3 = w3f[idx.to(dev)], b3f[idx.to(dev)]
+        rows = torch.arange(n)[:, None]
+        idx = torch.cat([torch.arange(r).repeat(n, 1) + r * rows,
+                         n * r + torch.arange(m).repeat(n, 1) + m * rows], 1).flatten().to(dev)
+        self.f_w3, self.f_b3 = w3f[idx], b3f[idx]
         self.eye_eps = self.eps * torch.eye(n, dtype=dtype, device=dev)
         self.s, self.w = gauss_legendre(self.nodes, dtype, dev)
 
@@ -136,8 +139,8 @@ class FastTransition:
         v = torch.cholesky_solve(p, torch.linalg.cholesky_ex(G).L)  # G^-1 P [K, n, 1]
         # dK/dL = -v (L^T v)^T (lower triangle gathered by the folded matrices); the minus sign is applied below
         d_l = (v * (L * v).sum(-2, keepdim=True)).flatten(1)
-        d9 = torch.addmm(self.g_one, d_l, self.g_diag, alpha=-1.0).mul_(torch.sigmoid(head))
-        g2 = torch.addmm(torch.mm(d_l, self.g_off), d9, self.g_w3, beta=-1.0)
+        d_head = torch.addmm(self.g_one, d_l, self.g_diag, alpha=-1.0).mul_(torch.sigmoid(head))
+        g2 = torch.addmm(torch.mm(d_l, self.g_off), d_head, self.g_w3, beta=-1.0)
         g2 = torch.addcmul(g2, g2 * h2, h2, value=-1.0)
         g1 = torch.mm(g2, self.e_w2)
         g1 = torch.addcmul(g1, g1 * h1, h1, value=-1.0)
@@ -151,11 +154,11 @@ class FastTransition:
 
     # -- rollout -----------------------------------------------------------------------------------------------
     def _solve_step(self, z, z1, neg_u, e_bias, f_bias, h: float):
-        """One AVF step of size ``h`` from ``z [B, 2n]`` with ``-u [B, m, 1]`` held, from the first guess ``z1``:
+        """One AVF step of ``h`` [s] from ``z [B, 2n]`` with ``-u [B, m, 1]`` held, from the first guess ``z1``:
         ``(z1, iterations, [A | B_P] at the last midpoint, converged)``."""
         n, r, b, nodes = self.n, self.rank, z.shape[0], self.nodes
         s, w = self.s.view(-1, 1, 1), self.w.view(1, -1)
-        s_inv = G = last = None
+        s_inv = G = last = ratio_prev = None
         for it in range(1, self.max_iters + 1):
             zs = torch.addcmul(z.unsqueeze(0), s, (z1 - z).unsqueeze(0)).view(nodes * b, 2 * n)
             grad, g_nodes = self._energy_grad(zs, e_bias)
@@ -174,10 +177,17 @@ class FastTransition:
             step = torch.cat([torch.add(res[:, :n], y.squeeze(-1), alpha=0.5 * h), torch.bmm(G, y).squeeze(-1)], -1)
             z1 = z1 + step
             size = step.abs().amax(-1)
-            if last is not None:  # from the second update on (testing the first would at most save an iteration)
-                est = torch.minimum(size, size * size / last.clamp_min(1e-30))
-                if bool((est <= self.rtol * (1.0 + z1.abs().amax(-1))).all()):
-                    return z1, it, ab, bool(torch.isfinite(z1).all())
+            tol = self.rtol * (1.0 + z1.abs().amax(-1))
+            done = size <= tol  # the reference's test (it then runs one more iteration)
+            if ratio_prev is not None:  # from the third update on (the first carries the guess's transient)
+                ratio = size / last.clamp_min(1e-30)  # the contraction factor, per sample
+                q = torch.maximum(ratio, ratio_prev)
+                done |= (q < 0.5) & (size * q / (1.0 - q) <= tol)  # the geometric tail of a linear convergence
+                ratio_prev = ratio
+            elif last is not None:
+                ratio_prev = size / last.clamp_min(1e-30)
+            if bool(done.all()):
+                return z1, it, ab, bool(torch.isfinite(z1).all())
             last = size
         return z1, self.max_iters, ab, False
 

@@ -299,18 +299,21 @@ class ELWM(WorldModel):
         return LatentRollout(z=z, u=u)
 
     def _fast_transition(self):
-        """The cached :class:`.fast_integrator.FastTransition` of the current weights (rebuilt when a parameter
-        of the structure changed in place, as an optimiser step does), ``None`` if the structure is unsupported."""
+        """The cached :class:`.fast_integrator.FastTransition` of the current configuration and weights, ``None`` if
+        the structure is unsupported. The cache compares the weights by value (about 60 us), so any change reaches
+        it: an optimiser step, ``load_state_dict``, writes through ``.data``, ``.to`` / ``.double()``."""
         from .fast_integrator import FastTransition
 
         if not FastTransition.supports(self.cfg):
             return None
-        version = tuple(p._version for p in self.ph.parameters())
+        params = [p.detach() for p in self.ph.parameters()]
         cached = getattr(self, "_fast_cache", None)
-        if cached is None or cached[0] != version:
-            cached = (version, FastTransition(self.ph, self.cfg))
+        if (cached is None or cached[0] != self.cfg or len(cached[1]) != len(params)
+                or not all(a.dtype == b.dtype and a.device == b.device and torch.equal(a, b)
+                           for a, b in zip(cached[1], params))):
+            cached = (self.cfg, [p.clone() for p in params], FastTransition(self.ph, self.cfg))
             self._fast_cache = cached  # a plain attribute: not in the state_dict
-        return cached[1]
+        return cached[2]
 
     def energy(self, z: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         """``H(z) [B]`` for ``z [B, d_z]``, ``ctx [B, c]``."""
