@@ -5,8 +5,9 @@ Both paths roll the same encoded histories (the synthetic windows of :mod:`..wm.
 candidate set of :func:`~..planning.candidates.candidate_commands`. Reported: the median time of the reference
 (:meth:`~..wm.models.ELWM.rollout` under ``no_grad``) and of the planner-time path
 (:meth:`~..wm.models.ELWM.planning_rollout`, :mod:`..wm.fast_integrator`), their ratio, the fixed-point iterations
-per control step of each (the reference's count includes the final iteration it runs after its test passed), the largest difference of the latents and of the decoded poses, and the encoder's and the
-decoders' times (the other world-model stages of a cycle). The ratio is the figure to compare across machines.
+per control step of each (the reference's count includes the final iteration it runs after its test passed), the
+largest difference of the latents and of the decoded poses, and the encoder's and the decoders' times (the other
+world-model stages of a cycle). The ratio is the figure to compare across machines.
 """
 
 from __future__ import annotations
