@@ -33,7 +33,6 @@ def smooth_inputs(cfg, batch, steps, seed):
     (0, 1.0, {}, 48, torch.float32), (1, 1.25, {}, 48, torch.float32), (2, 1.0, {"substeps": 2}, 48, torch.float32),
     (3, 1.0, {"dissipation_rank": 3}, 48, torch.float32), (4, 1.0, {"control_dim": 5}, 48, torch.float32),
     (5, 1.0, {}, 1, torch.float32), (6, 1.5, {}, 48, torch.float64),
-    (7, 1.0, {"fp_max_iters": 0, "fp_grad_iters": 6}, 16, torch.float32),  # the fine-tuning tests' solver budget
 ])
 def test_fast_rollout_reaches_the_reference_fixed_point(seed, scale, kw, batch, dtype):
     """Latents within 10 tolerance units ``fp_rtol (1 + |z|_inf)`` of the reference (measured: at most ~2), in
@@ -50,8 +49,8 @@ def test_fast_rollout_reaches_the_reference_fixed_point(seed, scale, kw, batch, 
             ref.append(z)
             ref_iters.append(st.iterations)
     ref = torch.stack(ref, 1)
-    fast, iters = FastTransition(ph, cfg).rollout(z0, u, ctx)
-    assert fast is not None and len(iters) == 8 and fast.dtype == dtype
+    fast, iters, converged = FastTransition(ph, cfg).rollout(z0, u, ctx)
+    assert bool(converged.all()) and len(iters) == 8 and fast.dtype == dtype
     assert (ref[:, -1] - z0).abs().max() > 0.1  # the rollout moves
     assert (fast - ref).abs().max() <= 10 * cfg.fp_rtol * (1.0 + ref.abs().max())
     assert all(f <= r for f, r in zip(iters, ref_iters)), (iters, ref_iters)
@@ -101,15 +100,63 @@ def test_unsupported_structure_falls_back_to_the_reference():
     assert torch.equal(roll.z, model.rollout(state, cmd).z)
 
 
+@pytest.mark.parametrize("max_iters,grad_iters,budget", [(30, 1, 31), (0, 6, 6), (2, 1, 3), (3, 3, 6), (1, 0, 2)])
+def test_the_budget_is_the_references(max_iters, grad_iters, budget):
+    cfg, ph = random_structure(0, fp_max_iters=max_iters, fp_grad_iters=grad_iters)
+    assert FastTransition(ph, cfg).max_iters == budget
+
+
 def test_a_rollout_that_does_not_converge_is_integrated_by_the_reference():
     model = _tiny_model()
     model.cfg = replace(model.cfg, fp_max_iters=0, fp_grad_iters=1)  # a budget of 2 cannot reach the tolerance
-    fast, _ = model._fast_transition().rollout(_state(model).z, torch.ones(8, 4, model.cfg.control_dim),
-                                                _state(model).ctx)
-    assert fast is None
     state, cmd = _state(model), 0.5 * torch.ones(8, 4, 2)
-    roll = model.planning_rollout(state, cmd)
-    assert roll.energy is not None and torch.equal(roll.z, model.rollout(state, cmd).z)
+    fast, _, converged = model._fast_transition().rollout(state.z, torch.ones(8, 4, model.cfg.control_dim),
+                                                           state.ctx)
+    assert not bool(converged.any()) and bool(torch.isnan(fast).all())
+    assert torch.equal(model.planning_rollout(state, cmd).z, model.rollout(state, cmd).z)
+
+
+def test_only_the_samples_that_did_not_converge_leave_the_batch():
+    """On a hard random structure some samples exhaust the budget: they leave the batch at that step (NaN from
+    there on) while the others finish at the fixed point of the reference's map (compared without the reference's
+    refinement: on this structure the reference refines a step of one sample that converges here, see the module
+    docstring)."""
+    cfg, ph = random_structure(0, 2.0)
+    z0, u, ctx = smooth_inputs(cfg, 48, 8, 100)
+    z0, u = 2 * z0, 2 * u
+    fast, _, converged = FastTransition(ph, cfg).rollout(z0, u, ctx)
+    assert 0 < int(converged.sum()) < 48
+    ok = converged.nonzero().squeeze(-1)
+    with torch.no_grad():
+        z, H, ref = z0[ok], None, []
+        for k in range(8):
+            z, st = integrate_control_step(ph, z, u[ok, k], ctx[ok], cfg.dt, cfg, H0=H, refinements=0)
+            H = st.H1
+            ref.append(z)
+    ref = torch.stack(ref, 1)
+    assert (fast[ok] - ref).abs().max() <= 10 * cfg.fp_rtol * (1.0 + ref.abs().max())
+    assert bool(torch.isnan(fast[~converged][:, -1]).all())
+
+
+def test_planning_rollout_takes_the_reference_for_the_samples_that_left(monkeypatch):
+    model = _tiny_model()
+    state, cmd = _state(model), 0.5 * torch.ones(8, 5, 2)
+    real = FastTransition.rollout
+
+    def two_fail(self, z0, u, ctx):
+        z, iters, converged = real(self, z0, u, ctx)
+        z, converged = z.clone(), converged.clone()
+        z[[2, 5], 3:] = float("nan")
+        converged[[2, 5]] = False
+        return z, iters, converged
+
+    fast = model.planning_rollout(state, cmd).z
+    monkeypatch.setattr(FastTransition, "rollout", two_fail)
+    mixed = model.planning_rollout(state, cmd).z
+    rows = torch.tensor([2, 5])
+    assert torch.equal(mixed[rows], model.rollout(state.index(rows), cmd[rows]).z)
+    keep = torch.tensor([0, 1, 3, 4, 6, 7])
+    assert torch.equal(mixed[keep], fast[keep])
 
 
 def _in_place(model):

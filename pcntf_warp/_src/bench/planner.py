@@ -91,12 +91,14 @@ def run_benchmark(args) -> dict:
         t_enc = time_call(encode, args.repeats, warmup=1)
         t_dec = time_call(lambda: model.decode(state, fast), args.repeats, warmup=1)
         pose_ref, pose_fast = model.decode(state, ref).pose, model.decode(state, fast).pose
-    fast_iters = model._fast_transition().rollout(state.z, fast.u, state.ctx)[1] if fast.energy is None else None
+    ft = model._fast_transition()
+    fast_iters, converged = ft.rollout(state.z, fast.u, state.ctx)[1:] if ft is not None else (None, None)
     return {
         "model": source, "robots": e, "candidates": int(cmds.shape[1]), "horizon_steps": cfg.horizon,
         "torch_threads": torch.get_num_threads(),
         "dtype": str(next(model.parameters()).dtype).removeprefix("torch."), "fp_rtol": cfg.fp_rtol,
-        "planner_path": "fast" if fast.energy is None else "reference (unsupported structure or no convergence)",
+        "planner_path": "fast" if ft is not None else "reference (unsupported structure)",
+        "samples_to_reference": None if converged is None else int((~converged).sum()),
         "reference_rollout_ms": 1e3 * t_ref["median_s"], "fast_rollout_ms": 1e3 * t_fast["median_s"],
         "speedup": t_ref["median_s"] / t_fast["median_s"],
         "reference_iterations_per_step": ref.energy.iterations, "fast_iterations_per_step": fast_iters,

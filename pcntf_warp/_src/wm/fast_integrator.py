@@ -28,8 +28,12 @@ The result is the fixed point of the same map, each step within the same toleran
 agrees with the exact fixed point to about 0.03-1.4 ``rtol (1 + |z|_inf)`` (measured in float64 on random
 structures; the reference: 0.001-0.04), with :meth:`~.models.ELWM.rollout` in float32 to ~4e-6 on the shipped
 model (tests/test_fast_integrator.py checks latents and decoded poses). A rollout in which any sample does not
-converge within the reference's iteration budget (``fp_max_iters + fp_grad_iters``) is handed whole to the
-reference integrator, which refines the step of those samples (:data:`.integrator.MAX_REFINEMENTS`). Training and
+converge within the reference's iteration budget (``fp_max_iters + fp_grad_iters``) leaves the batch and is
+integrated by the reference integrator, which refines its steps (:data:`.integrator.MAX_REFINEMENTS`). The converse
+is not mirrored: a sample whose reference iteration misses its test within the budget (it then integrates that step
+in two or more substeps) can converge here, and then the two differ by the refinement's discretisation difference.
+On 1,920 samples of captured planner rollouts neither happened; in a 6-robot benchmark batch 18 of 501 rollouts had
+samples that went to the reference. Training and
 the end-to-end fine-tuning keep the differentiable reference: this path runs under ``no_grad`` on a frozen model.
 """
 
@@ -155,7 +159,7 @@ class FastTransition:
     # -- rollout -----------------------------------------------------------------------------------------------
     def _solve_step(self, z, z1, neg_u, e_bias, f_bias, h: float):
         """One AVF step of ``h`` [s] from ``z [B, 2n]`` with ``-u [B, m, 1]`` held, from the first guess ``z1``:
-        ``(z1, iterations, [A | B_P] at the last midpoint, converged)``."""
+        ``(z1, iterations, [A | B_P] at the last midpoint, converged [B])``."""
         n, r, b, nodes = self.n, self.rank, z.shape[0], self.nodes
         s, w = self.s.view(-1, 1, 1), self.w.view(1, -1)
         s_inv = G = last = ratio_prev = None
@@ -187,26 +191,31 @@ class FastTransition:
             elif last is not None:
                 ratio_prev = size / last.clamp_min(1e-30)
             if bool(done.all()):
-                return z1, it, ab, bool(torch.isfinite(z1).all())
+                break
             last = size
-        return z1, self.max_iters, ab, False
+        return z1, it, ab, done & torch.isfinite(z1).all(-1)
 
     @torch.no_grad()
     def rollout(self, z0: torch.Tensor, u: torch.Tensor, ctx: torch.Tensor):
-        """Latents ``[B, K, d_z]`` after each of the ``K`` control steps of ``u [B, K, m]`` from ``z0 [B, d_z]``
-        under the context ``ctx [B, c]``, and the fixed-point iterations of each control step (a list). The
-        latents are ``None`` if some sample did not converge (the caller then uses the reference integrator)."""
-        n, r = self.n, self.rank
-        e_bias = F.linear(ctx, self.e_ctx_w, self.e_ctx_b).repeat(self.nodes, 1)
+        """``(z [B, K, d_z], iterations, converged [B])``: the latents after each of the ``K`` control steps of
+        ``u [B, K, m]`` from ``z0 [B, d_z]`` under the context ``ctx [B, c]``, the fixed-point iterations of each
+        control step (a list), and which samples converged at every step. A sample that does not converge within the
+        budget leaves the batch (its latents from that step on are NaN) and the others go on: the caller integrates
+        it with the reference integrator."""
+        n, r, b, nodes = self.n, self.rank, z0.shape[0], self.nodes
+        e_rows = F.linear(ctx, self.e_ctx_w, self.e_ctx_b)
         f_bias = F.linear(ctx, self.f_ctx_w, self.f_ctx_b)
+        e_bias = e_rows.repeat(nodes, 1)
         h = self.dt / self.substeps
+        out = z0.new_full((b, u.shape[1], z0.shape[1]), float("nan"))
+        rows = torch.arange(b, device=z0.device)  # the samples still in the batch
         z, dz, ab = z0, None, None
-        out, iterations = [], []
+        iterations = []
         for k in range(u.shape[1]):
-            neg_u = -u[:, k].unsqueeze(-1)
+            neg_u = -u[rows, k].unsqueeze(-1)
             kick = None
             if k > 0:  # the port force changes with the command: h B_P (u_k - u_{k-1}) on the predicted momentum
-                du = (u[:, k] - u[:, k - 1]).unsqueeze(-1)
+                du = (u[rows, k] - u[rows, k - 1]).unsqueeze(-1)
                 kick = torch.cat([torch.zeros_like(z[:, :n]), h * torch.bmm(ab[..., r:], du).squeeze(-1)], -1)
             iters = 0
             for sub in range(self.substeps):
@@ -214,10 +223,20 @@ class FastTransition:
                 if kick is not None and sub == 0:
                     guess = guess + kick
                 z1, it, ab, done = self._solve_step(z, guess, neg_u, e_bias, f_bias, h)
-                if not done:
-                    return None, iterations
                 iters += it
+                if not bool(done.all()):  # drop the samples that did not converge
+                    rows, z, z1, ab, neg_u = rows[done], z[done], z1[done], ab[done], neg_u[done]
+                    dz = None if dz is None else dz[done]
+                    e_rows, f_bias = e_rows[done], f_bias[done]
+                    e_bias = e_rows.repeat(nodes, 1)
+                    if kick is not None:
+                        kick = kick[done]
+                    if rows.numel() == 0:
+                        iterations.append(iters)
+                        return out, iterations, torch.zeros(b, dtype=torch.bool, device=z0.device)
                 dz, z = z1 - z, z1
-            out.append(z)
+            out[rows, k] = z
             iterations.append(iters)
-        return torch.stack(out, 1), iterations
+        converged = torch.zeros(b, dtype=torch.bool, device=z0.device)
+        converged[rows] = True
+        return out, iterations, converged

@@ -289,13 +289,17 @@ class ELWM(WorldModel):
     def planning_rollout(self, state: LatentState, actions: torch.Tensor) -> LatentRollout:
         """The latents of :meth:`rollout` by the planner-time integrator (:class:`.fast_integrator.FastTransition`:
         the same fixed point to ~``fp_rtol``, several times faster, no energy bookkeeping); the reference integrator
-        where that one does not apply (another structure) or a sample did not converge."""
+        for the samples that did not converge in it, and for all where it does not apply (another structure: then
+        with the energy log)."""
         u = self.control_input(state, actions)
         fast = self._fast_transition()
-        z = None if fast is None else fast.rollout(state.z, u, state.ctx)[0]
-        if z is None:
+        if fast is None:
             z, energy = self.transition(state, u)
             return LatentRollout(z=z, u=u, energy=energy)
+        z, _, converged = fast.rollout(state.z, u, state.ctx)
+        if not bool(converged.all()):
+            bad = torch.nonzero(~converged).squeeze(-1)
+            z = z.index_put((bad,), self.transition(state.index(bad), u[bad])[0])
         return LatentRollout(z=z, u=u)
 
     def _fast_transition(self):
