@@ -4,7 +4,8 @@ gradients or energy bookkeeping, in a fraction of the time.
 The planner rolls 32 candidates x 8 steps out every cycle. On 2 CPU cores :func:`.integrator.integrate_control_step`
 spends that time in ~500 small eager torch ops per fixed-point iteration, not in arithmetic (a 128 x 128 x 128
 product takes ~30 us, an op's dispatch ~3-5 us). This module solves the same equations (same quadrature, same
-fixed-point map ``z1 -> z0 + h [(J - R_mid) gbar + B_mid u]``, same preconditioner) in ~50 ops per iteration:
+fixed-point map ``z1 -> z0 + h [(J - R_mid) gbar + B_mid u]``, the same form of preconditioner) in ~50 ops per
+iteration:
 
 - the context ``ctx = [M, mu_r]`` is constant over a rollout, so the context columns of every network's first
   layer are applied once per rollout (a per-sample bias), and the centring ``rho(Q)`` is folded into the
@@ -27,14 +28,14 @@ fixed-point map ``z1 -> z0 + h [(J - R_mid) gbar + B_mid u]``, same precondition
 The result is the fixed point of the same map, each step within the same tolerance: over an 8-step rollout it
 agrees with the exact fixed point to about 0.03-1.4 ``rtol (1 + |z|_inf)`` (measured in float64 on random
 structures; the reference: 0.001-0.04), with :meth:`~.models.ELWM.rollout` in float32 to ~4e-6 on the shipped
-model (tests/test_fast_integrator.py checks latents and decoded poses). A rollout in which any sample does not
-converge within the reference's iteration budget (``fp_max_iters + fp_grad_iters``) leaves the batch and is
-integrated by the reference integrator, which refines its steps (:data:`.integrator.MAX_REFINEMENTS`). The converse
+model (tests/test_fast_integrator.py checks latents and decoded poses). A sample that does not converge within the
+reference's iteration budget (``fp_max_iters + fp_grad_iters``) leaves the batch and is integrated by the reference
+integrator, which refines its steps (:data:`.integrator.MAX_REFINEMENTS`). The converse
 is not mirrored: a sample whose reference iteration misses its test within the budget (it then integrates that step
 in two or more substeps) can converge here, and then the two differ by the refinement's discretisation difference.
 On 1,920 samples of captured planner rollouts neither happened; in a 6-robot benchmark batch 18 of 501 rollouts had
-samples that went to the reference. Training and
-the end-to-end fine-tuning keep the differentiable reference: this path runs under ``no_grad`` on a frozen model.
+samples that went to the reference. Training and the end-to-end fine-tuning keep the differentiable reference: this
+path runs under ``no_grad`` on a frozen model.
 """
 
 from __future__ import annotations
