@@ -19,6 +19,19 @@ from pcntf_warp._src.wm.models import ELWM, LatentRollout, LatentState
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "elwm.pt"
 
 
+@torch.no_grad()
+def reference_rollout(ph, cfg, z0, u, ctx, **kw):
+    """The reference integrator's latents ``[B, K, d_z]`` and iterations per control step (``kw``: of
+    ``integrate_control_step``, e.g. ``refinements``)."""
+    z, H, zs, iters = z0, None, [], []
+    for k in range(u.shape[1]):
+        z, st = integrate_control_step(ph, z, u[:, k], ctx, cfg.dt, cfg, H0=H, **kw)
+        H = st.H1
+        zs.append(z)
+        iters.append(st.iterations)
+    return torch.stack(zs, 1), iters
+
+
 def smooth_inputs(cfg, batch, steps, seed):
     """Latents of a trained model's scale and a smoothly varying latent input (as candidate commands give)."""
     g = torch.Generator().manual_seed(seed)
@@ -40,15 +53,7 @@ def test_fast_rollout_reaches_the_reference_fixed_point(seed, scale, kw, batch, 
     start would show as more)."""
     cfg, ph = random_structure(seed, scale, dtype=dtype, **kw)
     z0, u, ctx = (t.to(dtype) for t in smooth_inputs(cfg, batch, 8, seed + 100))
-    ref_iters = []
-    with torch.no_grad():
-        z, H, ref = z0, None, []
-        for k in range(8):
-            z, st = integrate_control_step(ph, z, u[:, k], ctx, cfg.dt, cfg, H0=H)
-            H = st.H1
-            ref.append(z)
-            ref_iters.append(st.iterations)
-    ref = torch.stack(ref, 1)
+    ref, ref_iters = reference_rollout(ph, cfg, z0, u, ctx)
     fast, iters, converged = FastTransition(ph, cfg).rollout(z0, u, ctx)
     assert bool(converged.all()) and len(iters) == 8 and fast.dtype == dtype
     assert (ref[:, -1] - z0).abs().max() > 0.1  # the rollout moves
@@ -127,13 +132,7 @@ def test_only_the_samples_that_did_not_converge_leave_the_batch():
     fast, _, converged = FastTransition(ph, cfg).rollout(z0, u, ctx)
     assert 0 < int(converged.sum()) < 48
     ok = converged.nonzero().squeeze(-1)
-    with torch.no_grad():
-        z, H, ref = z0[ok], None, []
-        for k in range(8):
-            z, st = integrate_control_step(ph, z, u[ok, k], ctx[ok], cfg.dt, cfg, H0=H, refinements=0)
-            H = st.H1
-            ref.append(z)
-    ref = torch.stack(ref, 1)
+    ref, _ = reference_rollout(ph, cfg, z0[ok], u[ok], ctx[ok], refinements=0)
     assert (fast[ok] - ref).abs().max() <= 10 * cfg.fp_rtol * (1.0 + ref.abs().max())
     assert bool(torch.isnan(fast[~converged][:, -1]).all())
 

@@ -12,13 +12,12 @@ world-model stages of a cycle). The ratio is the figure to compare across machin
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from ..nav_demo import CHECKPOINTS
 from .common import time_call
 
-SHIPPED = Path(__file__).resolve().parents[3] / "checkpoints" / "elwm.pt"
+SHIPPED = CHECKPOINTS / "elwm.pt"
 
 
 def add_arguments(parser) -> None:
@@ -43,17 +42,7 @@ def _model(path):
     if path is None:
         torch.manual_seed(0)
         return ELWM(ELWMConfig()).eval(), "untrained default"
-    from ..errors import CheckpointError, PcntfError
-
-    p = Path(path)
-    if not p.exists():
-        raise CheckpointError(f"--elwm: no ELWM checkpoint or training folder at {p}")
-    try:
-        return load_checkpoint(p, expect="elwm", label="--elwm").eval(), str(p)
-    except PcntfError as exc:
-        if str(exc).startswith("--elwm"):
-            raise
-        raise CheckpointError(f"--elwm: {exc}") from None
+    return load_checkpoint(path, expect="elwm", label="--elwm").eval(), str(path)
 
 
 def run_benchmark(args) -> dict:

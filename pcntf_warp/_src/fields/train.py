@@ -170,8 +170,9 @@ def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> np.n
     centre so that the stored times locate it exactly: see ``TimeField.landmark_sources``), unreached cells filled
     (:func:`fill_unreached`)."""
     cand = sample_free(grid, mask, max(4096, 8 * count), np.random.default_rng(seed))
-    centres = np.asarray(grid.origin) + (grid.cell_of(cand[farthest_point_order(cand, count)]) + 0.5) * grid.resolution
-    return solve_landmarks(grid, speed.grid(grid), centres)
+    cells = grid.cell_of(cand[farthest_point_order(cand, count)])
+    xs, ys = grid.cell_centers()
+    return solve_landmarks(grid, speed.grid(grid), np.stack([xs[cells[:, 0]], ys[cells[:, 1]]], 1))
 
 
 def solve_landmarks(grid, speed_grid: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -98,20 +98,22 @@ def save_checkpoint(path, model, train_cfg: TrainConfig | None = None, step: int
         torch.save(payload, tmp)
 
 
-def resolve_checkpoint(path) -> Path:
-    """``path`` itself if it is a file, else ``path/checkpoint.pt`` (a training output folder)."""
+def resolve_checkpoint(path, label: str | None = None) -> Path:
+    """``path`` itself if it is a file, else ``path/checkpoint.pt`` (a training output folder); ``label`` (e.g.
+    ``"--elwm"``) says in the message which argument named it."""
     p = Path(path)
     if p.is_dir():
         p = p / CHECKPOINT_NAME
     if not p.is_file():
-        raise ArgumentError(f"no world-model checkpoint at {os.fspath(p)!r}")
+        raise ArgumentError(f"{label + ': ' if label else ''}no world-model checkpoint at {os.fspath(p)!r}")
     return p
 
 
-def read_checkpoint(path) -> dict:
-    """The raw checkpoint dict (file or training folder), its structure and content hash checked."""
-    p = resolve_checkpoint(path)
-    where = f"checkpoint {os.fspath(p)!r}"
+def read_checkpoint(path, label: str | None = None) -> dict:
+    """The raw checkpoint dict (file or training folder), its structure and content hash checked; ``label`` as
+    in :func:`resolve_checkpoint`."""
+    p = resolve_checkpoint(path, label)
+    where = f"{label + ' ' if label else ''}checkpoint {os.fspath(p)!r}"
     try:
         with warnings.catch_warnings():  # torch warns about foreign pickle protocols before failing on them
             warnings.simplefilter("ignore")
@@ -120,7 +122,7 @@ def read_checkpoint(path) -> dict:
         raise CheckpointError(f"{where} is not a readable torch checkpoint (truncated or corrupted?): "
                               f"{_why(exc, sentence=True)}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("model") not in KINDS:
-        raise CheckpointError(f"{os.fspath(p)!r} is not a pcntf world-model checkpoint (format {FORMAT})")
+        raise CheckpointError(f"{where} is not a pcntf world-model checkpoint (format {FORMAT})")
     for key, types in (("config", dict), ("state_dict", dict), ("step", int)):
         if not isinstance(data.get(key), types):
             raise CheckpointError(f"{where}: key {key!r} must be a {types.__name__}, got "
@@ -144,7 +146,7 @@ def load_checkpoint(path, device="cpu", expect: str | None = None, label: str | 
 
     ``expect`` (``"elwm"`` or ``"generic"``) rejects a checkpoint of the other kind; ``label`` (e.g. ``"--elwm"``)
     says in messages which argument named the checkpoint."""
-    data = read_checkpoint(path)
+    data = read_checkpoint(path, label)
     p = resolve_checkpoint(path)
     where = f"{label + ' ' if label else ''}checkpoint {os.fspath(p)!r}"
     if expect is not None and data["model"] != expect:

@@ -45,15 +45,7 @@ from torch.nn import functional as F
 
 from ..errors import ArgumentError
 from .integrator import gauss_legendre
-from .structure import _SOFTPLUS_ONE, PortHamiltonian
-
-
-def _centering(points: int, dtype, device) -> torch.Tensor:
-    """The ``[2 points, 2 points]`` projector of :func:`.structure.centered` (symmetric)."""
-    eye = torch.eye(2 * points, dtype=dtype, device=device)
-    mean = torch.kron(torch.full((points, points), 1.0 / points, dtype=dtype, device=device),
-                      torch.eye(2, dtype=dtype, device=device))
-    return eye - mean
+from .structure import _SOFTPLUS_ONE, PortHamiltonian, centered
 
 
 class FastTransition:
@@ -83,7 +75,7 @@ class FastTransition:
         (wd1, bd1), (wd2, bd2), (wd3, bd3) = lin(ph.dissipation_net)
         (wp1, bp1), (wp2, bp2), (wp3, bp3) = lin(ph.port_net)
         dtype, dev = wi1.dtype, wi1.device
-        C = _centering(ph.points, dtype, dev)
+        C = centered(torch.eye(2 * ph.points, dtype=dtype, device=dev), ph.points)  # rho(Q) = C Q (C symmetric)
         # -- energy network: inertia (hidden [:hi]) and potential (hidden [hi:]) side by side -----------------
         self.e_in = torch.cat([wi1[:, :n] @ C, wu1[:, :n] @ C], 0)  # [hidden, n] on Q (centring folded in)
         self.e_ctx_w, self.e_ctx_b = torch.cat([wi1[:, n:], wu1[:, n:]], 0), torch.cat([bi1, bu1], 0)
