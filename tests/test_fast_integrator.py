@@ -222,7 +222,7 @@ def test_bench_planner_reports_the_ratio_and_the_agreement(capsys):
         torch.set_num_threads(threads)
     report = json.loads(capsys.readouterr().out)
     assert report["planner_path"] == "fast" and report["candidates"] == 8
-    assert report["speedup"] > 0 and report["max_pose_diff"] <= 1e-5
+    assert report["speedup"] > 0 and report["max_pose_diff"] <= 1e-5 and report["generic_rollout_ms"] > 0
     assert len(report["fast_iterations_per_step"]) == report["horizon_steps"]
 
 

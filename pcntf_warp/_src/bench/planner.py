@@ -3,11 +3,13 @@ size (one robot, N = 32 candidates x H = 8 steps of 0.1 s).
 
 Both paths roll the same encoded histories (the synthetic windows of :mod:`..wm.synthetic`) out under the
 candidate set of :func:`~..planning.candidates.candidate_commands`. Reported: the median time of the reference
-(:meth:`~..wm.models.ELWM.rollout` under ``no_grad``) and of the planner-time path
-(:meth:`~..wm.models.ELWM.planning_rollout`, :mod:`..wm.fast_integrator`), their ratio, the fixed-point iterations
-per control step of each (the reference's count includes the final iteration it runs after its test passed), the
-largest difference of the latents and of the decoded poses, and the encoder's and the decoders' times (the other
-world-model stages of a cycle). The ratio is the figure to compare across machines.
+(:meth:`~..wm.models.ELWM.rollout` under ``no_grad``, the floor) and of the planner-time path
+(:meth:`~..wm.models.ELWM.planning_rollout`, :mod:`..wm.fast_integrator`), their ratio, the generic world model's
+rollout of the same size (the ceiling: the capacity-matched explicit transition, no solve; untrained weights cost
+the same), the fixed-point iterations per control step of each (the reference's count includes the final iteration
+it runs after its test passed), the largest difference of the latents and of the decoded poses, and the encoder's
+and the decoders' times (the other world-model stages of a cycle). The ratio is the figure to compare across
+machines.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ def run_benchmark(args) -> dict:
     from ..errors import ArgumentError
     from ..planning.candidates import CandidateConfig, CommandLimits, candidate_commands
     from ..scenes.suites import generate
+    from ..wm.models import GenericWM
     from ..wm.synthetic import synthetic_windows
 
     for name in ("candidates", "robots", "repeats", "threads"):
@@ -77,6 +80,9 @@ def run_benchmark(args) -> dict:
         ref, fast = model.rollout(state, cmd), model.planning_rollout(state, cmd)
         t_ref = time_call(lambda: model.rollout(state, cmd), args.repeats, warmup=1)
         t_fast = time_call(lambda: model.planning_rollout(state, cmd), args.repeats, warmup=1)
+        # the ceiling: the capacity-matched generic transition (an explicit residual MLP, no solve) of the same size
+        generic = GenericWM(cfg).eval()
+        t_generic = time_call(lambda: generic.planning_rollout(state, cmd), args.repeats, warmup=1)
         t_enc = time_call(encode, args.repeats, warmup=1)
         t_dec = time_call(lambda: model.decode(state, fast), args.repeats, warmup=1)
         pose_ref, pose_fast = model.decode(state, ref).pose, model.decode(state, fast).pose
@@ -89,7 +95,7 @@ def run_benchmark(args) -> dict:
         "planner_path": "fast" if ft is not None else "reference (unsupported structure)",
         "samples_to_reference": None if converged is None else int((~converged).sum()),
         "reference_rollout_ms": 1e3 * t_ref["median_s"], "fast_rollout_ms": 1e3 * t_fast["median_s"],
-        "speedup": t_ref["median_s"] / t_fast["median_s"],
+        "speedup": t_ref["median_s"] / t_fast["median_s"], "generic_rollout_ms": 1e3 * t_generic["median_s"],
         "reference_iterations_per_step": ref.energy.iterations, "fast_iterations_per_step": fast_iters,
         "max_latent_diff": float((fast.z - ref.z).abs().max()), "max_latent": float(ref.z.abs().max()),
         "max_pose_diff": float((pose_fast - pose_ref).abs().max()),
