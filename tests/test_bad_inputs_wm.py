@@ -154,6 +154,8 @@ def ws(tmp_path_factory):
     (rs / "trunc" / "last.pt").write_bytes(last[: len(last) // 2])
     _flip_in_largest_member(root / "elwm" / "last.pt", rs / "flip" / "last.pt", member_prefix="")
     shutil.copy(root / "elwm" / "checkpoint.pt", rs / "nostate" / "last.pt")  # a checkpoint without resume state
+    # a benchmark folder whose ELWM was trained with other settings (1 step, not the quick preset's)
+    shutil.copytree(root / "elwm", root / "stale" / "elwm_seed0")
     (root / "foreign").mkdir()
     (root / "foreign" / "notes.txt").write_text("not a dataset\n")
     (root / "afile").write_text("a file\n")
@@ -292,6 +294,9 @@ CASES = [
          ("--ablations", "nope"), untouched=("{tmp}/bench",)),
     Case("bench_zero_seeds", ("bench", "wm", "--out", "{tmp}/bench", "--seeds", "0"), ("--seeds",),
          untouched=("{tmp}/bench",)),
+    Case("bench_stale_folder", ("bench", "wm", "--quick", "--data", "{ws}/q", "--out", "{ws}/stale", "--seeds", "1"),
+         ("--out", "elwm_seed0", "other settings", "steps=1", "this run: 60", "--force"),
+         untouched=("{ws}/stale",)),
 ]
 
 

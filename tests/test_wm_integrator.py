@@ -132,9 +132,27 @@ def test_momentum_balance_holds_with_forcing():
     assert st.momentum_residual.abs().max() < 1e-5 * (1 + st.momentum_change.abs().max())
 
 
-def test_gradients_through_the_step_match_finite_differences():
-    cfg, ph = random_structure(11, 1.0, dtype=torch.float64, fp_rtol=1e-13, fp_max_iters=60)
-    z0, ctx, u = random_inputs(cfg, 32, 11, torch.float64)
+@pytest.mark.parametrize("seed,scale,grad_iters,bound", [
+    (11, 1.0, 2, 1e-4),  # the default: two differentiable iterations
+    (12, 1.5, 2, 0.03),  # a harder structure
+    (12, 1.5, 4, 1e-3),  # the truncated Neumann series converges to the implicit gradient
+])
+def test_gradients_through_the_step_match_finite_differences(seed, scale, grad_iters, bound):
+    """The truncated implicit gradient of ``grad_iters`` preconditioned iterations against central differences
+    (relative error of a directional derivative); measured 1e-5, 0.020 and 2.4e-4."""
+    assert abs(_directional_gradient_error(seed, scale, grad_iters)) <= bound
+
+
+def test_one_differentiable_iteration_is_a_biased_gradient():
+    """Why the default is two: one iteration leaves out the curvature of U and the state dependence of G, R and B,
+    13% off on the harder structure (the earlier default, which measurably biased training; README, "ELWM")."""
+    assert abs(_directional_gradient_error(12, 1.5, 1)) > 0.05
+
+
+def _directional_gradient_error(seed: int, scale: float, grad_iters: int) -> float:
+    cfg, ph = random_structure(seed, scale, dtype=torch.float64, fp_rtol=1e-13, fp_max_iters=60,
+                               fp_grad_iters=grad_iters)
+    z0, ctx, u = random_inputs(cfg, 32, seed, torch.float64)
     w = torch.randn(z0.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     z1, _ = discrete_gradient_step(ph, z0, u, ctx, 0.1, cfg)
     (z1 * w).sum().backward()
@@ -151,8 +169,7 @@ def test_gradients_through_the_step_match_finite_differences():
         zm, _ = discrete_gradient_step(ph, z0, u, ctx, 0.1, cfg)
         W += eps * D
     numeric = (((zp - zm) / (2 * eps)) * w).sum()
-    # one preconditioned differentiable iteration: a truncated implicit gradient, accurate to a few percent
-    assert abs(analytic - numeric) <= 0.05 * abs(numeric)
+    return float((analytic - numeric) / numeric)
 
 
 def test_unconverged_steps_are_redone_with_more_substeps_and_the_rest_is_untouched():

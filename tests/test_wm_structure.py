@@ -147,3 +147,23 @@ def test_physical_energy_terms_vanish_when_the_latent_energy_matches_the_simulat
     M = torch.randn(16, 4)
     assert float(slow_drift(M, M.unsqueeze(1).expand(-1, K, -1))) == 0.0
     assert float(slow_drift(M, M.unsqueeze(1) + torch.randn(16, K, 4))) > 0.1
+
+
+def test_the_fitted_kinetic_nrmse_ignores_the_trained_scale_but_not_the_shape_of_dH():
+    """``kinetic_nrmse_fit``: 0 when dH is any multiple of the simulated kinetic-energy change, whatever ``c``;
+    large when dH does not follow it."""
+    from types import SimpleNamespace
+
+    from pcntf_warp._src.wm.evaluate import _physical_energy_nrmse
+    from pcntf_warp._src.wm.losses import energy_targets
+    from pcntf_warp._src.wm.synthetic import synthetic_windows
+
+    b = synthetic_windows(16, seed=1)
+    d_ke, work, losses = energy_targets(b, 8)
+    H0 = torch.rand(16, 8, dtype=torch.float64)
+    log = SimpleNamespace(H0=H0, H1=H0 + d_ke.double() / 5.0, work=work / 5.0, dissipated=losses / 5.0)
+    m = _physical_energy_nrmse(torch.tensor(1.0), log, b)
+    assert m["kinetic_nrmse_fit"] < 1e-6 and m["kinetic_nrmse"] > 0.5
+    shuffled = SimpleNamespace(H0=H0, H1=H0 + d_ke.double().flatten()[torch.randperm(128)].view(16, 8), work=work,
+                               dissipated=losses)
+    assert _physical_energy_nrmse(torch.tensor(1.0), shuffled, b)["kinetic_nrmse_fit"] > 0.5

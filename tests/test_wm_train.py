@@ -78,7 +78,8 @@ def test_evaluation_is_keyed_by_split_model_and_metric(splits, trained):
     assert set(res) == set(long)
     required = ("nrmse_0p8s", "nrmse_3p2s", "pose_error", "twist_error", "params")
     wm_only = ("action_intervention", "slow_m_intervention", "latent_mse", "energy_residual",
-               "dissipation_nonneg_fraction", "slow_m_drift", "kinetic_nrmse")
+               "dissipation_nonneg_fraction", "slow_m_drift", "kinetic_nrmse", "latent_nmse_3p2s",
+               "shape_growth_3p2s", "kinetic_nrmse_fit")
     for split, models in res.items():
         assert set(models) == set(BENCH_MODELS)
         for name, m in models.items():
@@ -86,6 +87,7 @@ def test_evaluation_is_keyed_by_split_model_and_metric(splits, trained):
             assert m["nrmse_3p2s"] > 0 and m["seeds"] == 1
             if name not in ("mlp", "oracle"):
                 assert all(k in m for k in wm_only)
+                assert m["latent_nmse_3p2s"] > 0 and m["shape_growth_3p2s"] > 0
         e, g = models["elwm"], models["generic"]
         assert e["energy_residual"] <= 1e-6 and e["dissipation_nonneg_fraction"] == 1.0
         assert models["random_init"]["dissipation_nonneg_fraction"] == 1.0

@@ -8,17 +8,42 @@
    ``discrimination`` (can the splits tell models apart), ``targets``, per-stage times and the folders.
 
 Training folders live in ``--out`` (``elwm_seed0``, ``generic_seed0``, ``mlp_seed0``, ...); a folder that already
-holds a finished model is reused (so an interrupted benchmark continues where it stopped), ``--force`` retrains
-everything. ``--quick`` uses the quick dataset and presets (a smoke test in about a minute).
+holds a finished model is reused (so an interrupted benchmark continues where it stopped) if its stored
+configuration is the one this run would train (a world model trained under other defaults or overrides is refused,
+naming the fields), ``--force`` retrains everything. ``--quick`` uses the quick dataset and presets (a smoke test
+in about a minute).
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 #: ``--out`` names the benchmark's folder (training folders and ``bench.json``), not a report file.
 OUT_FOLDER = "bench.json"
+#: TrainConfig fields that do not change the trained model: a reused folder may differ in them.
+RUN_ONLY_FIELDS = ("threads", "device", "progress", "workers", "max_minutes")
+
+
+def stale_settings(folder: Path, model_cfg, train_cfg) -> list[str]:
+    """The settings in which the world model stored in ``folder`` differs from ``model_cfg`` / ``train_cfg`` (the
+    data-dependent sizes and :data:`RUN_ONLY_FIELDS` aside; a field the checkpoint predates counts as its default)."""
+    from dataclasses import asdict
+
+    from ..wm.checkpoint import CHECKPOINT_NAME, read_checkpoint
+    from ..wm.config import ELWMConfig, TrainConfig, config_from_dict
+
+    data = read_checkpoint(folder / CHECKPOINT_NAME, label="--out")
+    stored = (config_from_dict(ELWMConfig, data["config"]),
+              config_from_dict(TrainConfig, data.get("train_config") or {}))
+    sized = ("history", "horizon", "dt", "image_hw", "proprio_dim", "meta_dim", "action_dim")
+    out = []
+    for old, new, skip in zip(stored, (model_cfg, train_cfg), (sized, RUN_ONLY_FIELDS)):
+        for key, value in asdict(new).items():
+            if key not in skip and getattr(old, key) != value:
+                out.append(f"{key}={getattr(old, key)!r} (this run: {value!r})")
+    return out
 
 
 def add_arguments(b) -> None:
@@ -33,8 +58,8 @@ def add_arguments(b) -> None:
                    help="override the reference MLPs' training steps (default 3000; quick 300)")
     b.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
     b.add_argument("--ablations", default="", help="comma-separated ELWM ablations to train and evaluate as rows "
-                   "elwm:<name> (from: paper_objective, no_command_history, sig_all, no_slow, no_phys; 'all' for "
-                   "every one); default none")
+                   "elwm:<name> (from: paper_objective, no_command_history, sig_all, no_slow, phys_tie, "
+                   "one_grad_iter; 'all' for every one); default none")
     b.add_argument("--ablation-seeds", type=positive_int, default=1,
                    help="seeds per ablation (the first N of --seeds; default 1)")
     add_force(b)
@@ -48,6 +73,7 @@ def run_benchmark(args) -> dict:
     from ..errors import ArgumentError
     from ..wm.benchmark import ABLATIONS, benchmark_targets, discrimination, evaluate_from_dirs
     from ..wm.checkpoint import CHECKPOINT_NAME
+    from ..wm.config import preset
     from ..wm.reference import REFERENCE_NAME, ReferenceConfig, save_reference, train_reference
     from ..wm.train import train_from_root
 
@@ -78,12 +104,18 @@ def run_benchmark(args) -> dict:
             for row, kind, model_overrides, train_overrides in runs:
                 folder = out / f"{row.replace(':', '_')}_seed{seed}"
                 folders[row].append(str(folder))
-                if (folder / CHECKPOINT_NAME).is_file() and not args.force:
-                    continue
-                t0 = time.monotonic()
                 overrides = {"seed": seed, "threads": args.threads, **train_overrides}
                 if args.steps:
                     overrides["steps"] = args.steps
+                if (folder / CHECKPOINT_NAME).is_file() and not args.force:
+                    mcfg, tcfg = preset(args.quick)
+                    stale = stale_settings(folder, replace(mcfg, **model_overrides), replace(tcfg, **overrides))
+                    if stale:
+                        raise ArgumentError(f"--out: {str(folder)!r} holds a {row} model trained with other "
+                                            f"settings ({'; '.join(stale)}); pass --force to retrain it, or give "
+                                            "another --out")
+                    continue
+                t0 = time.monotonic()
                 train_from_root(kind, root, folder, quick=args.quick, force=True, model_overrides=model_overrides,
                                 **overrides)
                 times[f"train_{folder.name}_s"] = time.monotonic() - t0

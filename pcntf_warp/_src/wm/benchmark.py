@@ -31,18 +31,21 @@ BENCH_MODELS = ("elwm", "generic", "mlp", "oracle", "random_init")
 WORLD_MODELS = ("elwm", "generic")
 REFERENCES = ("mlp", "oracle")
 #: ELWM ablations ``pcntf bench wm --ablations`` trains on the same seeds, each switching one change of the
-#: benchmark issue off: ``(ELWMConfig overrides, TrainConfig overrides)``. Rows are named ``elwm:<ablation>``.
+#: benchmark issue away from the defaults: ``(ELWMConfig overrides, TrainConfig overrides)``. Rows are named
+#: ``elwm:<ablation>``. ``paper_objective`` switches every change off (one-command port, SIGReg on every latent,
+#: no slow-M loss, the truncated gradient of one iteration), ``phys_tie`` turns the energy tie on.
 ABLATIONS = {
-    "paper_objective": ({"command_history": 1}, {"sig_on": "all", "lambda_slow": 0.0, "lambda_phys": 0.0}),
+    "paper_objective": ({"command_history": 1, "fp_grad_iters": 1}, {"sig_on": "all", "lambda_slow": 0.0}),
     "no_command_history": ({"command_history": 1}, {}),
     "sig_all": ({}, {"sig_on": "all"}),
     "no_slow": ({}, {"lambda_slow": 0.0}),
-    "no_phys": ({}, {"lambda_phys": 0.0}),
+    "phys_tie": ({}, {"lambda_phys": 0.1}),
+    "one_grad_iter": ({"fp_grad_iters": 1}, {}),
 }
 
 
 def model_kind(name: str) -> str:
-    """The model kind of a benchmark row name (``elwm:no_phys`` -> ``elwm``)."""
+    """The model kind of a benchmark row name (``elwm:phys_tie`` -> ``elwm``)."""
     return name.split(":", 1)[0]
 
 
@@ -236,6 +239,11 @@ def discrimination(results: dict) -> dict:
     return out
 
 
+def _at_most(value, bound: float) -> bool:
+    """``value <= bound``, False for a missing value."""
+    return value is not None and value <= bound
+
+
 def benchmark_targets(results: dict) -> dict:
     """The issue's targets for ELWM against the generic model, per split (``None`` where a figure is missing)."""
     def ratio_and_gap(split, metric):
@@ -266,7 +274,9 @@ def benchmark_targets(results: dict) -> dict:
                                             for s in results if "elwm" in results[s]),
         "probe_r2_delay_ge_0p8": (v.get("probe_r2_delay") or -math.inf) >= 0.8,
         "probe_r2_motor_tau_ge_0p8": (v.get("probe_r2_motor_tau") or -math.inf) >= 0.8,
-        "kinetic_nrmse_le_0p1": (v.get("kinetic_nrmse") or math.inf) <= 0.1,
+        "kinetic_nrmse_le_0p1": _at_most(v.get("kinetic_nrmse"), 0.1),
+        # the same with the least-squares scale: never above kinetic_nrmse, a looser reading of the target
+        "kinetic_nrmse_fit_le_0p1": _at_most(v.get("kinetic_nrmse_fit"), 0.1),
     }
     return out
 
@@ -326,12 +336,18 @@ def format_tables(results: dict) -> str:
                              f"{_fmt(m, 'action_intervention'):>14}{_fmt(m, 'slow_m_intervention'):>14}")
         lines.append("")
     lines.append("Energy structure and slow latent (ELWM)")
-    for metric in ("energy_residual_max", "dissipation_nonneg_fraction", "kinetic_nrmse", "work_nrmse",
-                   "losses_nrmse", "slow_m_drift", "params"):
+    for metric in ("energy_residual_max", "dissipation_nonneg_fraction", "kinetic_nrmse", "kinetic_nrmse_fit",
+                   "work_nrmse", "losses_nrmse", "slow_m_drift", "params"):
         vals = "".join(f"{_fmt(results[s].get('elwm'), metric, '.4f'):>22}" for s in results)
         lines.append(f"{metric:<29}{vals}")
     lines.append(f"{'params (generic)':<29}" + "".join(f"{_fmt(results[s].get('generic'), 'params', '.0f'):>22}"
                                                        for s in results))
+    lines.append("")
+    lines.append("Open-loop latent at 3.2 s against the same encoder's (per split, as above)")
+    for name in WORLD_MODELS:
+        for metric in ("latent_nmse_3p2s", "shape_growth_3p2s"):
+            vals = "".join(f"{_fmt(results[s].get(name), metric, '.3f'):>22}" for s in results)
+            lines.append(f"{name + ' ' + metric:<29}{vals}")
     val = results.get("val", {})
     if any(val.get(n, {}).get("probe_r2_delay") is not None for n in WORLD_MODELS):
         lines.append("")

@@ -5,7 +5,7 @@ encoder, control encoder and decoders and replaces only the transition), :class:
 the optimiser. Both are plain dataclasses so that checkpoints can store them with :func:`dataclasses.asdict`
 and rebuild them with :func:`config_from_dict`.
 
-Presets: ``quick`` trains in seconds (tests, smoke runs); ``default`` takes about 10 minutes on 2 CPU cores.
+Presets: ``quick`` trains in seconds (tests, smoke runs); ``default`` takes about 15 minutes on 2 CPU cores.
 Training is bounded by its step count only, so a run is reproducible on a loaded machine; a wall-clock limit is
 opt-in (``TrainConfig.max_minutes``, ``--max-minutes``) and a run it cuts is marked ``truncated_by_time_limit``.
 """
@@ -57,7 +57,10 @@ class ELWMConfig:
     substeps: int = 1  # integrator steps per control step
     fp_max_iters: int = 30  # fixed-point iterations without gradient, at most
     fp_rtol: float = 1e-6  # stop when |dz|_inf <= fp_rtol * (1 + |z|_inf)
-    fp_grad_iters: int = 1  # final iterations with gradient (truncated Neumann series of the implicit gradient)
+    # final iterations with gradient (truncated Neumann series of the implicit gradient): 1 biased training enough
+    # to cost 0.8 s / 3.2 s motion NRMSE 0.235 / 0.374 against 0.220 / 0.325 with 4 (800-step runs); without the
+    # energy tie 2 and 4 gave the same (0.214 / 0.283 and 0.284)
+    fp_grad_iters: int = 2
     fp_precondition: bool = True  # quasi-Newton step with the kinetic/dissipative part of the Jacobian
     # decoders
     decoder_hidden: int = 64
@@ -94,8 +97,8 @@ class ELWMConfig:
 class TrainConfig:
     """Objective and optimisation.
 
-    Loss = prediction + ``lambda_sig`` * SIGReg + ``lambda_dec`` * decoder loss + ``lambda_slow`` * slow-M drift
-    + ``lambda_phys`` * physical energy loss (ELWM only)
+    Loss = ``lambda_pred`` * prediction + ``lambda_sig`` * SIGReg + ``lambda_dec`` * decoder loss
+    + ``lambda_slow`` * slow-M drift + ``lambda_phys`` * physical energy loss (ELWM only)
     (+ ``lambda_energy`` * target energy residual + ``lambda_momentum`` * target momentum residual, both 0 by
     default: putting them in the loss is the paper's ablation). See :mod:`.losses` for each term.
     """
@@ -107,6 +110,7 @@ class TrainConfig:
     warmup_steps: int = 100
     grad_clip: float = 1.0
     horizon_gamma: float = 1.0  # w_k proportional to gamma^(k-1), normalised to mean 1
+    lambda_pred: float = 1.0  # weight of the future-latent prediction term
     lambda_sig: float = 0.05
     sig_slices: int = 256
     sig_on: str = "current"  # SIGReg on the "current" latents only, or on "all" (current, targets, rollout)
@@ -115,7 +119,11 @@ class TrainConfig:
     normalized_prediction: bool = False
     lambda_dec: float = 1.0
     lambda_slow: float = 0.1  # M is an episode constant: its drift over the K + 1 histories of a window
-    lambda_phys: float = 0.1  # ELWM: c dH, c y^T u h, c gbar^T R gbar h against the simulated KE change, work, losses
+    # ELWM: c dH, c y^T u h, c gbar^T R gbar h against the simulated KE change, work, losses; off by default: at 0.1
+    # it cost motion NRMSE (0.8 s / 3.2 s 0.220 / 0.325 against 0.214 / 0.284, 800-step runs with four gradient
+    # iterations) for a kinetic-energy
+    # NRMSE of 0.79 against 1.00 (target 0.1); the ``phys_tie`` ablation row of ``pcntf bench wm`` turns it on
+    lambda_phys: float = 0.0
     decoder_to_encoder: bool = True  # decoder-loss gradients reach the rollout and the encoder
     stop_grad_targets: bool = False  # LeWorldModel style: no stop-gradient on the same-encoder targets
     lambda_energy: float = 0.0
@@ -140,8 +148,9 @@ class TrainConfig:
             raise ArgumentError(f"select_on must be 'motion_nrmse' or 'loss', got {self.select_on!r}")
         if self.sig_on not in ("current", "all"):
             raise ArgumentError(f"sig_on must be 'current' or 'all', got {self.sig_on!r}")
-        if min(self.lambda_sig, self.lambda_dec, self.lambda_slow, self.lambda_phys) < 0:
-            raise ArgumentError("the loss weights lambda_sig, lambda_dec, lambda_slow and lambda_phys must be >= 0")
+        if min(self.lambda_pred, self.lambda_sig, self.lambda_dec, self.lambda_slow, self.lambda_phys) < 0:
+            raise ArgumentError("the loss weights lambda_pred, lambda_sig, lambda_dec, lambda_slow and lambda_phys "
+                                "must be >= 0")
         if self.lr <= 0 or self.eval_every < 1 or self.val_windows < 2:
             raise ArgumentError("lr > 0, eval_every >= 1 and val_windows >= 2 are required")
         if self.max_minutes is not None and not (isinstance(self.max_minutes, (int, float))
@@ -173,7 +182,7 @@ def quick_config() -> tuple[ELWMConfig, TrainConfig]:
 
 
 def default_config() -> tuple[ELWMConfig, TrainConfig]:
-    """The default configuration (about 10 minutes of training on 2 CPU cores, bounded by steps only)."""
+    """The default configuration (about 15 minutes of training on 2 CPU cores, bounded by steps only)."""
     return ELWMConfig(), TrainConfig()
 
 

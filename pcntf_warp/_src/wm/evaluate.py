@@ -22,11 +22,17 @@ Definitions (all over the windows of one split, horizon ``K = 8`` steps = 0.8 s,
   own target trajectory (what the paper logs for checkpoint selection).
 - ``nrmse_3p2s``: ``nrmse_0p8s`` over the steps up to 3.2 s (``LONG_HORIZON`` = 32) of an open-loop rollout of
   the same model (trained on 8 steps), on windows long enough (``None`` otherwise).
+- ``latent_nmse_3p2s``: ``|Zhat_{t+32} - Z+_{t+32}|^2`` of that rollout against the same encoder's latent of the
+  history ending at 3.2 s, over the targets' mean per-dimension variance; ``shape_growth_3p2s``: the mean spread
+  ``|rho(Q)|`` of the latent points after the rollout over that of the encoded latents at 3.2 s (1: the rollout
+  keeps the shape of the encoder's latents; above 1: the points drift apart).
 - ``slow_m_drift``: mean ``|M_{t+k} - M_t|^2`` over the ``K + 1`` histories of each window, over the variance of
   ``M`` across windows (0 for an episode constant).
 - ``kinetic_nrmse`` / ``work_nrmse`` / ``losses_nrmse`` (ELWM): RMSE of ``c dH``, ``c h y^T u`` and
   ``c h gbar^T R gbar`` against the simulated kinetic-energy change, actuator work and slip + rolling + contact
-  losses of each step, over the standard deviation of the simulated flow (``c``: the model's energy scale).
+  losses of each step, over the standard deviation of the simulated flow (``c``: the model's energy scale);
+  ``kinetic_nrmse_fit`` the same for ``dH`` with the least-squares scale on the split (one number fitted), so that it
+  says whether ``dH`` follows the kinetic energy at all when ``c`` was not trained (no energy tie).
 - ``params``: trainable parameters.
 """
 
@@ -39,6 +45,7 @@ import torch
 from .decoders import motion_targets
 from .losses import latent_mse, rollout_energy_stats
 from .models import LatentState, WorldModel, build_model
+from .structure import centered
 
 COMPONENTS = ("x", "y", "psi", "v", "omega")
 
@@ -94,12 +101,17 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
     m_perm = derangement(n, gen)
     chunks = [slice(s, min(n, s + batch_size)) for s in range(0, n, batch_size)]
 
-    states, targets, target_m = [], [], []
+    states, targets, target_m, far = [], [], [], []
+    L = model.cfg.history
     for sl in chunks:
-        enc = model.encode_windows(data.batch(np.arange(sl.start, sl.stop)).to(device))
+        chunk = data.batch(np.arange(sl.start, sl.stop)).to(device)
+        enc = model.encode_windows(chunk)
         states.append(enc.current)
         targets.append(enc.target_z)
         target_m.append(enc.target_M)
+        if data.horizon >= LONG_HORIZON:  # the same-encoder latent at 3.2 s, from the history ending there
+            h = slice(LONG_HORIZON, LONG_HORIZON + L)
+            far.append(model.encode(chunk.rgbd[:, h], chunk.proprio[:, h], chunk.meta).z)
     state, target_z = _cat_states(states), torch.cat(targets)
     motion_data = data.batch(np.arange(n), frames=False)  # every window's motion fields, no frames
     actions = model.future_actions(motion_data).to(device)
@@ -125,7 +137,7 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
         slow.append(observable(model.predict_motion(st_m, actions[sl])))
 
     pred = torch.cat(pred_obs)
-    long = _long_horizon_nrmse(model, state, motion_data, batch_size, device)
+    long = _long_horizon_metrics(model, state, motion_data, torch.cat(far) if far else None, batch_size, device)
     drift = slow_m_drift(state.M, torch.cat(target_m))
     std = obs_true.reshape(-1, 5).double().std(0)
     comp = nrmse(pred, obs_true, std)
@@ -150,7 +162,7 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
         "latent_nmse": torch.cat(lat).double().mean().item() / _latent_variance(target_z),
         "params": model.num_parameters(),
         "windows": n,
-        "nrmse_3p2s": long,
+        **long,
         "slow_m_drift": drift,
     }
     energy_keys = ("energy_residual", "energy_residual_max", "energy_residual_abs_max",
@@ -165,29 +177,41 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
     else:
         out.update({k: None for k in energy_keys})
         out["target_energy_residual"] = out["target_momentum_residual"] = None
-        out.update({k: None for k in PHYSICAL_ENERGY_KEYS})
+        out.update({k: None for k in PHYSICAL_ENERGY_METRICS})
     return out
 
 
 #: The benchmark's long horizon [steps]: 3.2 s, an open-loop rollout of the same model past its 8 training steps.
 LONG_HORIZON = 32
 PHYSICAL_ENERGY_KEYS = ("kinetic_nrmse", "work_nrmse", "losses_nrmse")
+#: every key :func:`_physical_energy_nrmse` returns (None for a model without energy)
+PHYSICAL_ENERGY_METRICS = (*PHYSICAL_ENERGY_KEYS, "kinetic_nrmse_fit")
 
 
-def _long_horizon_nrmse(model, state: LatentState, light, batch_size: int, device) -> float | None:
-    """``nrmse_3p2s``: the motion NRMSE over the steps up to ``LONG_HORIZON`` (None when the windows are
-    shorter), each window rolled out open loop from its encoded state under its recorded commands (``light``:
-    every window's motion fields, a frame-less batch)."""
+def _long_horizon_metrics(model, state: LatentState, light, far_z, batch_size: int, device) -> dict:
+    """``nrmse_3p2s``, ``latent_nmse_3p2s`` and ``shape_growth_3p2s`` (None when the windows are shorter than
+    ``LONG_HORIZON``): each window rolled out open loop from its encoded state under its recorded commands
+    (``light``: every window's motion fields, a frame-less batch), against the motion and against the same
+    encoder's latent ``far_z [N, d_z]`` of the history ending at 3.2 s."""
+    keys = ("nrmse_3p2s", "latent_nmse_3p2s", "shape_growth_3p2s")
     if light.horizon < LONG_HORIZON:
-        return None
+        return dict.fromkeys(keys)
     L = model.cfg.history
     actions = light.actions[:, L - 1 : L - 1 + LONG_HORIZON].to(device)
-    preds = []
+    preds, last = [], []
     for s in range(0, len(light), batch_size):
         sl = slice(s, min(len(light), s + batch_size))
-        preds.append(observable(model.predict_motion(state.index(sl), actions[sl])))
+        st = state.index(sl)
+        roll = model.rollout(st, actions[sl])
+        preds.append(observable(model.decode(st, roll)))
+        last.append(roll.z[:, -1])
     truth = observable(motion_targets(light, LONG_HORIZON)).to(device)
-    return nrmse(torch.cat(preds), truth).mean().item()
+    z_end, n, points = torch.cat(last).double(), model.cfg.n, model.cfg.q_points
+    far_z = far_z.double()
+    spread = lambda z: centered(z[:, :n], points).norm(dim=-1).mean()  # noqa: E731  # mean |rho(Q)|
+    return {"nrmse_3p2s": nrmse(torch.cat(preds), truth).mean().item(),
+            "latent_nmse_3p2s": ((z_end - far_z).square().mean() / far_z.var(0).mean().clamp_min(1e-30)).item(),
+            "shape_growth_3p2s": (spread(z_end) / spread(far_z).clamp_min(1e-30)).item()}
 
 
 def slow_m_drift(M: torch.Tensor, M_targets: torch.Tensor) -> float:
@@ -210,6 +234,11 @@ def _physical_energy_nrmse(scale: torch.Tensor, energy, batch) -> dict:
         t = t.double()
         err = (p.double().cpu() - t).square().mean().sqrt()
         out[key] = (err / t.std().clamp_min(1e-12)).item()
+    # the same for dH with the least-squares scale on this split: whether dH is proportional to the simulated
+    # kinetic-energy change at all, whatever c training gave (c has no gradient without the energy tie)
+    dh, dke = (energy.H1 - energy.H0).double().cpu().flatten(), targets[0].double().flatten()
+    best = (dh * dke).sum() / dh.square().sum().clamp_min(1e-30)
+    out["kinetic_nrmse_fit"] = ((best * dh - dke).square().mean().sqrt() / dke.std().clamp_min(1e-12)).item()
     return out
 
 

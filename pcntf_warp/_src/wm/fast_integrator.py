@@ -21,7 +21,7 @@ iteration:
   point), through ``(I + h/2 R G^-1)^-1 = G (G + h/2 R)^-1``, an SPD solve;
 - the solve starts from the previous step's increment plus the port's kick ``h B_P (u_k - u_{k-1})`` (latent
   trajectories are smooth), and stops when every sample passes the reference's test ``|dz|_inf <= rtol (1 +
-  |z|_inf)`` (where the reference runs one more iteration) or, from the third update on, when the geometric tail
+  |z|_inf)`` (where the reference runs its ``fp_grad_iters`` more) or, from the third update on, when the geometric tail
   ``|dz| q / (1 - q)`` of the linearly converging iteration is within that tolerance, ``q`` the larger of the last
   two ratios of successive updates (the contraction factor; the first ratio carries the guess's transient).
 
@@ -175,7 +175,7 @@ class FastTransition:
             z1 = z1 + step
             size = step.abs().amax(-1)
             tol = self.rtol * (1.0 + z1.abs().amax(-1))
-            done = size <= tol  # the reference's test (it then runs one more iteration)
+            done = size <= tol  # the reference's test (it then runs fp_grad_iters more)
             if ratio_prev is not None:  # from the third update on (the first carries the guess's transient)
                 ratio = size / last.clamp_min(1e-30)  # the contraction factor, per sample
                 q = torch.maximum(ratio, ratio_prev)

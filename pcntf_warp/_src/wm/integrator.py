@@ -25,9 +25,10 @@ trained models whose learned dissipation makes ``h |R G^{-1}|`` reach ~1.7, wher
 It runs without gradient until ``|dz|_inf <= rtol (1 + |z|_inf)``, then
 ``fp_grad_iters`` more iterations run with gradient. Differentiating only those last iterations is the
 truncated Neumann series of the implicit-function gradient ``(I - dF/dz1)^{-1} dF/dtheta``; with the
-preconditioner, one iteration already applies ``P^{-1} ~ (I - dF/dz1)^{-1}``. Unrolling every iteration
-would cost several times the memory and time for a gradient that differs by the (small) neglected part of
-the Jacobian.
+preconditioner, one iteration applies ``P^{-1} ~ (I - dF/dz1)^{-1}``, but the part of the Jacobian ``P`` leaves
+out (the curvature of ``U``, the state dependence of ``G``, ``R`` and ``B``) is not small on trained models: one
+iteration biased training measurably (README, "ELWM"), two are the default and four gave the same model. Unrolling
+every iteration would cost several times the memory and time.
 """
 
 from __future__ import annotations

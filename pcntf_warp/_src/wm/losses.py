@@ -1,6 +1,6 @@
 """Training objective of the world models (paper Eq. 7) plus the supervised decoder loss.
 
-    L = (1/K) sum_k w_k |Zhat_{t+k} - Z+_{t+k}|^2 / (d_z var)  +  lambda_sig * SIGReg  +  lambda_dec * L_dec
+    L = lambda_pred (1/K) sum_k w_k |Zhat_{t+k} - Z+_{t+k}|^2 / (d_z var)  +  lambda_sig * SIGReg  +  lambda_dec * L_dec
         + lambda_slow * L_slow  +  lambda_phys * L_phys (ELWM)
         [+ lambda_energy * eps_energy + lambda_momentum * eps_momentum]   (ablation, 0 by default)
 
@@ -216,7 +216,7 @@ def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,
     dec, dec_parts = decoder_loss(motion, motion_targets(batch, K), model.norm)
 
     slow = slow_drift(cur.M, enc.target_M, relative=False)  # SIGReg holds M near unit variance
-    loss = pred + tcfg.lambda_sig * sig + tcfg.lambda_dec * dec + tcfg.lambda_slow * slow
+    loss = tcfg.lambda_pred * pred + tcfg.lambda_sig * sig + tcfg.lambda_dec * dec + tcfg.lambda_slow * slow
     logs = {"pred": pred.item(), "sigreg": sig.item(), "decoder": dec.item(), "slow_drift": slow.item()}
     logs.update({f"dec_{k}": v.item() for k, v in dec_parts.items()})
     if roll.energy is not None:
