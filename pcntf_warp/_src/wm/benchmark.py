@@ -344,7 +344,8 @@ def format_tables(results: dict) -> str:
                                                        for s in results))
     lines.append("")
     lines.append("Open-loop latent at 3.2 s against the same encoder's (per split, as above)")
-    for name in WORLD_MODELS:
+    names = row_order({n for models in results.values() for n in models})
+    for name in (n for n in names if model_kind(n) in WORLD_MODELS):
         for metric in ("latent_nmse_3p2s", "shape_growth_3p2s"):
             vals = "".join(f"{_fmt(results[s].get(name), metric, '.3f'):>22}" for s in results)
             lines.append(f"{name + ' ' + metric:<29}{vals}")
