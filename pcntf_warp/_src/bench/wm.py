@@ -22,24 +22,23 @@ from pathlib import Path
 
 #: ``--out`` names the benchmark's folder (training folders and ``bench.json``), not a report file.
 OUT_FOLDER = "bench.json"
-#: TrainConfig fields that do not change the trained model: a reused folder may differ in them.
-RUN_ONLY_FIELDS = ("threads", "device", "progress", "workers", "max_minutes")
 
 
 def stale_settings(folder: Path, model_cfg, train_cfg) -> list[str]:
     """The settings in which the world model stored in ``folder`` differs from ``model_cfg`` / ``train_cfg`` (the
-    data-dependent sizes and :data:`RUN_ONLY_FIELDS` aside; a field the checkpoint predates counts as its default)."""
+    data-dependent sizes aside, and the training fields that do not alter the optimisation, those a resumed run may
+    change; a field the checkpoint predates counts as its default)."""
     from dataclasses import asdict
 
-    from ..wm.checkpoint import CHECKPOINT_NAME, read_checkpoint
+    from ..wm.checkpoint import CHECKPOINT_NAME, read_checkpoint, train_config_of
     from ..wm.config import ELWMConfig, TrainConfig, config_from_dict
+    from ..wm.train import DATA_SIZED_FIELDS, RESUME_OVERRIDES
 
     data = read_checkpoint(folder / CHECKPOINT_NAME, label="--out")
-    stored = (config_from_dict(ELWMConfig, data["config"]),
-              config_from_dict(TrainConfig, data.get("train_config") or {}))
-    sized = ("history", "horizon", "dt", "image_hw", "proprio_dim", "meta_dim", "action_dim")
+    stored = (config_from_dict(ELWMConfig, data["config"]), train_config_of(data) or TrainConfig())
+    run_only = tuple(f for f in RESUME_OVERRIDES if f != "steps")
     out = []
-    for old, new, skip in zip(stored, (model_cfg, train_cfg), (sized, RUN_ONLY_FIELDS)):
+    for old, new, skip in zip(stored, (model_cfg, train_cfg), (DATA_SIZED_FIELDS, run_only)):
         for key, value in asdict(new).items():
             if key not in skip and getattr(old, key) != value:
                 out.append(f"{key}={getattr(old, key)!r} (this run: {value!r})")

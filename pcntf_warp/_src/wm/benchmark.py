@@ -16,7 +16,6 @@ of training windows to each regime value, scored by R^2 on ``val`` (``probe_r2_d
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -240,8 +239,13 @@ def discrimination(results: dict) -> dict:
 
 
 def _at_most(value, bound: float) -> bool:
-    """``value <= bound``, False for a missing value."""
+    """``value <= bound``, False for a missing value (a 0.0 is a value, not a missing one)."""
     return value is not None and value <= bound
+
+
+def _at_least(value, bound: float) -> bool:
+    """``value >= bound``, False for a missing value."""
+    return value is not None and value >= bound
 
 
 def benchmark_targets(results: dict) -> dict:
@@ -266,14 +270,13 @@ def benchmark_targets(results: dict) -> dict:
         r, _ = ratio_and_gap(split, "nrmse_0p8s")
         out[split] = {"nrmse_0p8s_ratio": r, "nrmse_0p8s_le_1p05": None if r is None else bool(r <= 1.05)}
     v = results.get("val", {}).get("elwm", {})
-    worst = max((results[s].get("elwm", {}).get("energy_residual") or math.inf) for s in results
-                if "elwm" in results[s]) if results else math.inf
+    residuals = [results[s]["elwm"].get("energy_residual") for s in results if "elwm" in results[s]]
     out["structure"] = {
-        "energy_residual_le_1e-6": worst <= 1e-6,
+        "energy_residual_le_1e-6": bool(residuals) and all(_at_most(r, 1e-6) for r in residuals),
         "dissipation_nonneg_all_steps": all(results[s].get("elwm", {}).get("dissipation_nonneg_fraction") == 1.0
                                             for s in results if "elwm" in results[s]),
-        "probe_r2_delay_ge_0p8": (v.get("probe_r2_delay") or -math.inf) >= 0.8,
-        "probe_r2_motor_tau_ge_0p8": (v.get("probe_r2_motor_tau") or -math.inf) >= 0.8,
+        "probe_r2_delay_ge_0p8": _at_least(v.get("probe_r2_delay"), 0.8),
+        "probe_r2_motor_tau_ge_0p8": _at_least(v.get("probe_r2_motor_tau"), 0.8),
         "kinetic_nrmse_le_0p1": _at_most(v.get("kinetic_nrmse"), 0.1),
         # the same with the least-squares scale: never above kinetic_nrmse, a looser reading of the target
         "kinetic_nrmse_fit_le_0p1": _at_most(v.get("kinetic_nrmse_fit"), 0.1),

@@ -121,8 +121,8 @@ class TrainConfig:
     lambda_slow: float = 0.1  # M is an episode constant: its drift over the K + 1 histories of a window
     # ELWM: c dH, c y^T u h, c gbar^T R gbar h against the simulated KE change, work, losses; off by default: at 0.1
     # it cost motion NRMSE (0.8 s / 3.2 s 0.220 / 0.325 against 0.214 / 0.284, 800-step runs with four gradient
-    # iterations) for a kinetic-energy
-    # NRMSE of 0.79 against 1.00 (target 0.1); the ``phys_tie`` ablation row of ``pcntf bench wm`` turns it on
+    # iterations) for a kinetic-energy NRMSE of 0.79 against 1.00 (target 0.1); the ``phys_tie`` ablation row of
+    # ``pcntf bench wm`` turns it on
     lambda_phys: float = 0.0
     decoder_to_encoder: bool = True  # decoder-loss gradients reach the rollout and the encoder
     stop_grad_targets: bool = False  # LeWorldModel style: no stop-gradient on the same-encoder targets

@@ -150,8 +150,12 @@ def plot_loss_curves(history: list[dict], dest, title: str = "") -> None:
     save_figure(fig, dest)
 
 
+#: ELWMConfig fields :func:`adapt_config` takes from the data.
+DATA_SIZED_FIELDS = ("history", "horizon", "dt", "image_hw", "proprio_dim", "meta_dim", "action_dim")
+
+
 def adapt_config(mcfg: ELWMConfig, batch: WMBatch) -> ELWMConfig:  # frames may be a placeholder
-    """``mcfg`` with the data-dependent sizes (history, horizon, dt, image, proprio, meta, action) of ``batch``."""
+    """``mcfg`` with the data-dependent sizes (:data:`DATA_SIZED_FIELDS`) of ``batch``."""
     return replace(
         mcfg,
         history=batch.history,
