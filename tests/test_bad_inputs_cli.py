@@ -113,6 +113,15 @@ CASES = [
          ("--elwm", "none.pt"), untouched=("{tmp}/b.json",)),
     Case("bplan_elwm_broken", ("bench", "planner", "--elwm", "{fixtures}/empty.usda"), ("--elwm", "empty.usda"),
          setup=_broken_scene),
+    # bench field
+    Case("bfield_points0", ("bench", "field", "--points", "0", "--out", "{tmp}/b.json"), ("--points", ">= 1"),
+         untouched=("{tmp}/b.json",)),
+    Case("bfield_repeats0", ("bench", "field", "--repeats", "0"), ("--repeats", ">= 1")),
+    Case("bfield_threads0", ("bench", "field", "--threads", "0"), ("--threads", ">= 1")),
+    Case("bfield_missing", ("bench", "field", "--field", "{tmp}/none.pt", "--out", "{tmp}/b.json"), ("none.pt",),
+         untouched=("{tmp}/b.json",)),
+    Case("bfield_broken", ("bench", "field", "--field", "{fixtures}/empty.usda"), ("empty.usda", "cannot be read"),
+         setup=_broken_scene),
 ]
 
 

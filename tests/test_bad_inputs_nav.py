@@ -33,6 +33,7 @@ CASES = [
     Case("negative-payload", (*BASE, "--payload", "-3"), ("--payload",)),
     Case("zero-friction", (*BASE, "--friction-scale", "0"), ("--friction-scale",)),
     Case("online-map", (*BASE, "--map", "online"), ("--map",)),
+    Case("zero-field-landmarks", (*BASE, "--field-landmarks", "0"), ("--field-landmarks",)),
     Case("missing-elwm", (*BASE, "--methods", "pcntf", "--elwm", "{tmp}/none"), ("--elwm", "none"),
          untouched=("{tmp}/out/nav.json",)),
     Case("missing-physics", (*BASE, "--methods", "pcntf", "--elwm", "{fixtures}/elwm", "--physics", "{tmp}/np"),

@@ -81,7 +81,8 @@ def test_symmetric_and_zero_at_goal(scene, encoding):
         one = m(a, b[:1])
         assert torch.allclose(one, m(a, b[:1].expand_as(a)), rtol=1e-6, atol=1e-7)
     _, g1, none = m.time_and_grad(a, b[:1], goal_grad=False)
-    assert none is None and torch.allclose(g1, m.time_and_grad(a, b[:1].expand_as(a))[1], rtol=1e-5, atol=1e-6)
+    assert none is None and torch.allclose(g1, m.time_and_grad(a, b[:1].expand_as(a), goal_grad=False)[1], rtol=1e-5,
+                                           atol=1e-6)
     # gradients too: grad_xs T(a, b) == grad_xg T(b, a)
     _, ga, _ = m.time_and_grad(a, b)
     _, _, gb = m.time_and_grad(b, a)
@@ -102,6 +103,107 @@ def test_gradient_matches_finite_differences(scene, encoding):
             fd_b = (m(a, b + e) - m(a, b - e)) / (2 * eps)
             assert torch.allclose(ga[:, k], fd_a, rtol=1e-5, atol=1e-7)
             assert torch.allclose(gb[:, k], fd_b, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("encoding", ["landmarks", "fourier"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_planner_query_matches_autograd(scene, encoding, dtype):
+    """time_and_grad(goal_grad=False) writes the reverse pass out by hand: T bit for bit, grad_xs T to rounding, on
+    a field whose head is not the zero-initialised one (its reverse pass would vanish), at points inside the grid,
+    beyond its edges (the landmark lookup clamps) and at the goal itself."""
+    m = _model(scene, seed=5, encoding=encoding).to(dtype)
+    with torch.no_grad():
+        for p in m.head.parameters():
+            p.copy_(0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel()), dtype=dtype))
+        m.embed[0].bias[:4] += 25.0  # a few softplus units past their threshold (20), where the slope is exactly 1
+    lo, size = np.asarray(scene.grid.origin), np.asarray(scene.grid.size)
+    rng = np.random.default_rng(11)
+    pts = lo + rng.uniform(-0.05, 1.05, (200, 2)) * size
+    xs = torch.as_tensor(pts, dtype=dtype)
+    for xg in (xs[7:8].clone(), torch.as_tensor(pts[::-1].copy(), dtype=dtype)):  # one goal (xs[7] is it), one per row
+        x = xs.clone().requires_grad_(True)
+        t_ref = m(x, xg)
+        (g_ref,) = torch.autograd.grad(t_ref.sum(), x)
+        t, g, none = m.time_and_grad(xs, xg, goal_grad=False)
+        assert none is None and not t.requires_grad and not g.requires_grad
+        assert torch.equal(t, t_ref.detach())
+        # per point, against the gradient's norm: float32 rounds the components of terms that largely cancel
+        err = torch.linalg.vector_norm(g - g_ref, dim=1) / (torch.linalg.vector_norm(g_ref, dim=1) + 1e-3)
+        assert float(err.max()) < (1e-4 if dtype == torch.float32 else 1e-11), float(err.max())
+    assert torch.equal(m.time_and_grad(xs, xs[7:8], goal_grad=False)[1][7], torch.zeros(2, dtype=dtype))
+    # a goal of shape [2] and a single start give the rows of the batched query
+    t1, g1, _ = m.time_and_grad(xs[3:4], xs[7], goal_grad=False)
+    t, g, _ = m.time_and_grad(xs, xs[7:8], goal_grad=False)
+    assert torch.allclose(t1, t[3:4], rtol=1e-6, atol=0) and torch.allclose(g1, g[3:4], rtol=1e-5, atol=1e-6)
+    # with create_graph the query stays autograd's, differentiable in the weights
+    _, g_graph, _ = m.time_and_grad(xs[:8], xs[7:8], create_graph=True, goal_grad=False)
+    assert g_graph.requires_grad and torch.allclose(g_graph, g[:8], rtol=1e-4, atol=1e-5)
+
+
+def test_bench_field_reports_both_paths_and_their_agreement(tmp_path, capsys, scene, trained, speed):
+    import json
+
+    from pcntf_warp.cli import main
+
+    path = tmp_path / "field.pt"
+    save_field(path, trained.model, speed=speed, grid=scene.grid)
+    threads = torch.get_num_threads()
+    try:
+        assert main(["bench", "field", "--field", str(path), "--points", "64", "--repeats", "1", "--json"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    report = json.loads(capsys.readouterr().out)
+    assert report["field"] == str(path) and report["points"] == 64 and report["landmarks"] == 8
+    assert report["time_bit_identical"] and report["max_grad_rel_diff"] < 1e-4
+    assert min(report[k] for k in ("reference_query_ms", "planner_query_ms", "forward_ms", "speedup")) > 0
+
+
+def test_logsumexp_drops_only_what_the_sum_cannot_hold():
+    from pcntf_warp._src.fields.model import _logsumexp
+
+    gen = torch.Generator().manual_seed(0)
+    for dtype in (torch.float32, torch.float64):
+        a = -1000.0 * torch.rand(64, 32, generator=gen, dtype=dtype)  # the landmark soft min's range
+        lse, soft = _logsumexp(a)
+        assert torch.allclose(lse, torch.logsumexp(a, -1), rtol=0, atol=4 * torch.finfo(dtype).eps * 1000)
+        assert torch.allclose(soft, torch.softmax(a, -1), rtol=0, atol=torch.finfo(dtype).eps)
+        assert torch.allclose(soft.sum(-1), torch.ones(64, dtype=dtype))
+
+
+def test_landmark_lookup_follows_new_landmark_times(scene):
+    """The row table of the landmark lookup is a cache: new times (set_landmarks, load_state_dict, a copy re-solved
+    as the planner's conditioning does, a new dtype) replace it."""
+    import copy
+
+    m = _model(scene, encoding="landmarks")
+    x = _points(scene, 50, 9)
+
+    def direct(model, x):  # bilinear between cell centres, from the [K, ny, nx] buffer itself
+        g = model.landmark_times
+        u = (x - model.landmark_origin) / model.landmark_resolution - 0.5
+        ix = u[:, 0].floor().clamp(0, g.shape[2] - 2).long()
+        iy = u[:, 1].floor().clamp(0, g.shape[1] - 2).long()
+        wx = (u[:, 0] - ix).clamp(0, 1)[:, None]
+        wy = (u[:, 1] - iy).clamp(0, 1)[:, None]
+        v = lambda j, i: g[:, j, i].T  # noqa: E731
+        return ((1 - wx) * (1 - wy) * v(iy, ix) + wx * (1 - wy) * v(iy, ix + 1) + (1 - wx) * wy * v(iy + 1, ix)
+                + wx * wy * v(iy + 1, ix + 1))
+
+    assert torch.equal(m.landmark_features(x), direct(m, x))
+    times = 2.0 * m.landmark_times.numpy() * float(m.landmark_scale) + 0.25
+    m.set_landmarks(times, scene.grid.origin, scene.grid.resolution, scale=float(m.landmark_scale))
+    assert torch.equal(m.landmark_features(x), direct(m, x))
+    state = {k: v.clone() for k, v in m.state_dict().items()}
+    state["landmark_times"] = torch.flip(state["landmark_times"], (1,))
+    m.load_state_dict(state)
+    assert torch.equal(m.landmark_features(x), direct(m, x))
+    base = m.landmark_features(x)
+    tuned = copy.deepcopy(m)
+    tuned.set_landmarks(0.5 * times, scene.grid.origin, scene.grid.resolution, scale=float(m.landmark_scale))
+    assert torch.equal(tuned.landmark_features(x), direct(tuned, x))
+    assert not torch.equal(tuned.landmark_features(x), base) and torch.equal(m.landmark_features(x), base)
+    m.double()
+    assert torch.equal(m.landmark_features(x.double()), direct(m, x.double()))
 
 
 def test_training_lowers_the_residual(scene, speed):

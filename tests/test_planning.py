@@ -230,3 +230,16 @@ def test_a_field_conditioned_without_gradient_steps_is_refused(flat_scene):
     Planner("pcntf", g, flat_scene.robot, field, KinematicPredictor(), [s], condition=True)
     with pytest.raises(ArgumentError, match="resolve_landmarks needs a landmark field, got the 'fourier'"):
         NeuralTimeToGo(model, g, field.blocked, np.array([[5.5, 0.8]]), s, resolve_landmarks=True)
+
+
+def test_field_cache_names_carry_the_landmark_count(flat_scene):
+    """A cached field is found only by the configuration it was trained with; 32 landmarks keep the names of the
+    caches (and the shipped field) from before the count could change."""
+    from pcntf_warp._src.planning.evaluate import NavConfig, field_cache_name
+
+    names = {k: field_cache_name(flat_scene, NavConfig(field_steps=300, field_landmarks=k)) for k in (32, 64)}
+    assert names[32].endswith("_landmarks_s300.pt") and names[64].endswith("_landmarks64_s300.pt")
+    assert NavConfig(field_landmarks=64).field_config().landmarks == 64
+    assert field_cache_name(flat_scene, NavConfig(quick=True)).endswith("_landmarks_quick.pt")
+    with pytest.raises(ArgumentError, match="field_landmarks"):
+        NavConfig(field_landmarks=0)

@@ -43,6 +43,8 @@ def register_train(ts) -> None:
                    help="the field's encoding: landmarks (default with --map known: the grid solver's arrival times "
                    "from 32 spread landmarks feed the network and bound T), fourier (default with --map online, "
                    "which cannot use landmarks), grid (learned feature grids)")
+    p.add_argument("--landmarks", type=positive_int, default=None,
+                   help="--encoding landmarks: the number of landmarks (default 32)")
     p.add_argument("--tour-spots", type=positive_int, default=12,
                    help="--map online: places the robot observes from (8 headings each; default 12)")
     p.add_argument("--cycle-steps", type=positive_int, default=None,
@@ -108,7 +110,11 @@ def run_train(args) -> int:
     if encoding == "landmarks" and args.map == "online":
         raise ArgumentError("--encoding landmarks needs --map known: landmark times are solved on the known map, "
                             "and an online map changes every cycle")
+    if args.landmarks is not None and encoding != "landmarks":
+        raise ArgumentError(f"--landmarks needs the landmarks encoding, got --encoding {encoding}")
     config = FieldConfig.quick(encoding) if args.quick else FieldConfig(encoding=encoding)
+    if args.landmarks is not None:
+        config = FieldConfig(**{**asdict(config), "landmarks": args.landmarks})
     train = FieldTrainConfig.quick() if args.quick else FieldTrainConfig()
     if args.steps is not None:
         train = train.with_steps(args.steps)

@@ -40,6 +40,9 @@ def register_eval(es) -> None:
                    "(default runs/fields; trained once per scene)")
     n.add_argument("--field-steps", type=positive_int, default=None,
                    help="training steps of a scene's neural field when it is trained (default: the preset)")
+    n.add_argument("--field-landmarks", type=positive_int, default=32,
+                   help="landmarks of a scene's neural field when it is trained (default 32; the planner re-solves "
+                   "them whenever the physics condition changes)")
     n.add_argument("--latency-cycles", type=positive_int, default=40, help="cycles of the single-robot latency run")
     n.add_argument("--out", default="out/nav", help="output folder (default out/nav)")
     n.add_argument("--quick", action="store_true", help="a few episodes, small fields (seconds to minutes)")
@@ -76,8 +79,8 @@ def run(args) -> int:
     episodes = min(args.episodes, 4) if args.quick else args.episodes
     cfg = NavConfig(episodes=episodes, seed=args.seed, methods=methods, scenes=1 if args.quick else args.scenes,
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
-                    field_steps=args.field_steps, latency_cycles=min(args.latency_cycles, 10) if args.quick
-                    else args.latency_cycles)
+                    field_steps=args.field_steps, field_landmarks=args.field_landmarks,
+                    latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")
     torch.set_num_threads(args.threads)

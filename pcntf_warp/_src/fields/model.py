@@ -61,7 +61,7 @@ class FieldConfig:
     embed_dim: int = 128
     seed: int = 0
     encoding: str = "landmarks"  # or "fourier" (no landmarks), "grid" (learned multi-resolution feature grids)
-    landmarks: int = 32  # landmark arrival-time fields of the "landmarks" encoding
+    landmarks: int = 32  # landmark arrival-time fields of the "landmarks" encoding (README: 32 against 64)
     landmark_sharpness: float = 1000.0  # of the soft min / max over landmarks [1 / normalised time]
     grid_levels: int = 4
     grid_base: int = 16
@@ -257,21 +257,109 @@ def _smooth_lookup(grid: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     i0 = u.detach().floor().clamp(0, r - 1)
     f = u - i0
     w = f * f * (3.0 - 2.0 * f)
-    return _blend_corners(grid, i0, w)
+    return _blend_corners(_corners(grid.reshape(grid.shape[0], -1).T, grid.shape[-1], i0), w)
 
 
-def _blend_corners(grid: torch.Tensor, i0: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``[N, C]``: the values of a ``[C, ny, nx]`` grid at the four nodes ``(ix, iy) .. (ix + 1, iy + 1)`` of
-    ``i0 [N, 2]`` (x, y), blended with the per-axis weights ``w [N, 2]`` of the upper nodes."""
-    nx = grid.shape[-1]
+def _corners(table: torch.Tensor, nx: int, i0: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The rows of a ``[ny * nx, C]`` node table (row-major nodes) at the four nodes ``(ix, iy) .. (ix + 1, iy +
+    1)`` of ``i0 [N, 2]`` (x, y): ``(v00, v01, v10, v11)``, each ``[N, C]`` (``v01`` is ``x + 1``), gathered in one
+    call."""
     ix, iy = i0[:, 0].long(), i0[:, 1].long()
-    flat = grid.reshape(grid.shape[0], -1)
-    def at(jy, jx):
-        return flat[:, jy * nx + jx].T
+    base = iy * nx + ix
+    rows = table[torch.cat([base, base + 1, base + nx, base + nx + 1])]
+    return rows.chunk(4)
 
+
+def _blend_corners(corners, w: torch.Tensor) -> torch.Tensor:
+    """``[N, C]``: the corner values ``(v00, v01, v10, v11)`` of :func:`_corners` blended with the per-axis weights
+    ``w [N, 2]`` of the upper nodes."""
+    v00, v01, v10, v11 = corners
     wx, wy = w[:, :1], w[:, 1:]
-    return ((1 - wx) * (1 - wy) * at(iy, ix) + wx * (1 - wy) * at(iy, ix + 1) + (1 - wx) * wy * at(iy + 1, ix)
-            + wx * wy * at(iy + 1, ix + 1))
+    return (1 - wx) * (1 - wy) * v00 + wx * (1 - wy) * v01 + (1 - wx) * wy * v10 + wx * wy * v11
+
+
+def _mlp_and_input_vjp(mlp: nn.Sequential, x: torch.Tensor):
+    """The output of a Linear / Softplus stack (:func:`_mlp`) at ``x`` and the map from a cotangent of its output to
+    that of its input (the reverse pass without autograd: one product per layer). The cotangent may cover only the
+    first rows of ``x`` (the rows the gradient is wanted for)."""
+    linears, acts, pre = [], [], []
+    h = x
+    for mod in mlp:
+        if isinstance(mod, nn.Linear):
+            linears.append(mod)
+            h = torch.addmm(mod.bias, h, mod.weight.t())
+        else:
+            acts.append(mod)
+            pre.append(h)
+            h = mod(h)
+
+    def vjp(g: torch.Tensor) -> torch.Tensor:
+        for i in range(len(linears) - 1, -1, -1):
+            g = g @ linears[i].weight
+            if i > 0:
+                g = g * _softplus_slope(pre[i - 1][:len(g)], acts[i - 1].beta, acts[i - 1].threshold)
+        return g
+
+    return h, vjp
+
+
+def _softplus_slope(z: torch.Tensor, beta: float = 1.0, threshold: float = 20.0) -> torch.Tensor:
+    """``d softplus / dz`` at the pre-activation ``z`` as torch's backward has it: exactly 1 where softplus is linear
+    (``beta z > threshold``), ``sigmoid(beta z)`` elsewhere (the defaults are ``nn.functional.softplus``'s)."""
+    bz = z * beta if beta != 1 else z
+    return torch.sigmoid(bz).masked_fill_(bz > threshold, 1.0)
+
+
+def _logsumexp(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log sum exp a, softmax a)`` over the last axis, with the arguments floored at 80 below the largest: a term
+    below ``e^-80`` of the largest lies below the sum's precision in float32 and float64, and unfloored it would
+    put ``exp`` on its underflow path, 60x slower on the CPU (measured: 158 against 2.5 us for 288 x 32
+    arguments; the landmark soft min / max, with sharpness 1000, have most of their arguments there)."""
+    m = a.detach().amax(-1, keepdim=True)
+    e = torch.exp((a - m).clamp_min(-80.0))
+    total = e.sum(-1, keepdim=True)
+    return (m + torch.log(total)).squeeze(-1), e / total
+
+
+_LOG_FLOOR = 1e-9  # floor of the reach and the landmark bounds under their logarithms
+_RHO_MIN = 1e-4  # rho = reach / U is kept in [_RHO_MIN, 1 - _RHO_MIN] under the logit
+
+
+def _landmark_bounds(fs: torch.Tensor, fg: torch.Tensor, reach: torch.Tensor, sharpness: float):
+    """``(log(reach / U), log(reach / L), saved)`` from the normalised landmark times of starts ``fs`` and goals
+    ``fg`` ``[N, K]`` and the normalised straight-line reach ``[N]``: ``U = softmin_k (fs + fg)`` the upper and
+    ``L = softmax_k |fs - fg|`` the lower bound on the normalised time; ``saved`` is what
+    :func:`_landmark_bounds_vjp` needs."""
+    lse_up, soft_up = _logsumexp(-sharpness * (fs + fg))
+    upper = -lse_up / sharpness
+    d = fs - fg
+    lse_lo, soft_lo = _logsumexp(sharpness * d.abs())
+    lower = (lse_lo - math.log(fs.shape[-1])) / sharpness
+    floored = [v.clamp_min(_LOG_FLOOR) for v in (reach, upper, lower)]
+    log_r = torch.log(floored[0])
+    saved = ((reach, upper, lower), floored, soft_up, soft_lo, d)
+    return log_r - torch.log(floored[1]), log_r - torch.log(floored[2]), saved
+
+
+def _landmark_bounds_vjp(saved, g_log_ru: torch.Tensor, g_log_rl: torch.Tensor):
+    """Cotangents ``(of reach [N], of fs [N, K])`` from those of :func:`_landmark_bounds`' two logarithms."""
+    raw, (rc, uc, lc), soft_up, soft_lo, d = saved
+    passes = [(v >= _LOG_FLOOR).to(v.dtype) for v in raw]  # clamp_min's gradient mask
+    g_reach = (g_log_ru + g_log_rl) / rc * passes[0]
+    g_upper = -g_log_ru / uc * passes[1]
+    g_lower = -g_log_rl / lc * passes[2]
+    return g_reach, g_upper.unsqueeze(-1) * soft_up + g_lower.unsqueeze(-1) * soft_lo * torch.sign(d)
+
+
+def _bounded_sigmoid(log_ru: torch.Tensor, y: torch.Tensor):
+    """``(sigmoid(logit(rho) + y), d/d log_ru, rho)`` with ``rho = exp(log_ru)`` kept off 0 and 1 (``tau /
+    max_speed`` of a landmark field; the derivative in ``y`` is ``s (1 - s)``)."""
+    rho_raw = torch.exp(log_ru)
+    rho = rho_raw.clamp(_RHO_MIN, 1.0 - _RHO_MIN)
+    sig = torch.sigmoid(torch.log(rho) - torch.log1p(-rho) + y)
+    inside = ((rho_raw >= _RHO_MIN) & (rho_raw <= 1.0 - _RHO_MIN)).to(rho.dtype)
+    # d logit(rho) / d log_ru = rho_raw / (rho (1 - rho)) inside the clamp
+    return sig, inside * rho_raw / (rho * (1.0 - rho)), rho
 
 
 class TimeField(nn.Module):
@@ -374,11 +462,29 @@ class TimeField(nn.Module):
     def landmark_features(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised landmark times ``[N, K]`` at world points ``x [N, 2]`` [m] (bilinear between cell centres,
         clamped to the grid)."""
-        g = self.landmark_times
-        ny, nx = g.shape[1:]
+        corners, u, i0 = self._landmark_corners(x)
+        return _blend_corners(corners, (u - i0).clamp(0.0, 1.0))
+
+    def _landmark_corners(self, x: torch.Tensor):
+        """``(corners, u, i0)``: the four corner rows of the landmark times around ``x`` (:func:`_corners`), the
+        points in cell-centre units and their lower corner."""
+        ny, nx = self.landmark_times.shape[1:]
         u = (x - self.landmark_origin) / self.landmark_resolution - 0.5
         i0 = torch.stack([u[:, 0].detach().floor().clamp(0, nx - 2), u[:, 1].detach().floor().clamp(0, ny - 2)], 1)
-        return _blend_corners(g, i0, (u - i0).clamp(0.0, 1.0))
+        return _corners(self._landmark_table(), nx, i0), u, i0
+
+    def _landmark_table(self) -> torch.Tensor:
+        """The landmark times as a ``[ny * nx, K]`` table, so that a point's corners are four contiguous rows (the
+        ``[K, ny, nx]`` buffer would need a strided gather per landmark). Cached for the buffer object and its
+        version counter: replacing the buffer (``.to``, ``load_state_dict(assign=True)``) or writing it in place
+        (``set_landmarks``, ``load_state_dict``) rebuilds it; a write that bypasses the version counter (through
+        ``.data`` or ``.numpy()``) is not seen."""
+        g = self.landmark_times
+        cached = self.__dict__.get("_table_cache")
+        if cached is None or cached[0] is not g or cached[1] != g._version:
+            cached = (g, g._version, g.detach().reshape(g.shape[0], -1).T.contiguous())
+            self.__dict__["_table_cache"] = cached
+        return cached[2]
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.centre) / self.half_extent
@@ -388,13 +494,32 @@ class TimeField(nn.Module):
 
     def _encode(self, x: torch.Tensor):
         """``(e(p), landmark features or None)``."""
-        p = self.normalise(x)
         if self.grids is not None:
+            p = self.normalise(x)
             return self.embed(torch.cat([p, *(_smooth_lookup(g, p) for g in self.grids)], dim=-1)), None
-        a = (2.0 * math.pi) * (p @ self.freqs)
-        f = self.landmark_features(x) if self.uses_landmarks else None
-        parts = [p, torch.sin(a), torch.cos(a)] + ([f] if f is not None else [])
+        parts, f, _ = self._inputs(x)
         return self.embed(torch.cat(parts, dim=-1)), f
+
+    def _encode_pair(self, xs: torch.Tensor, xg: torch.Tensor):
+        """``(es, fs), (eg, fg)``: :meth:`_encode` of starts and goals, in one batch."""
+        e, f = self._encode(torch.cat([xs, xg]))
+        n = len(xs)
+        return (e[:n], None if f is None else f[:n]), (e[n:], None if f is None else f[n:])
+
+    def _inputs(self, x: torch.Tensor):
+        """``(parts, L(x), saved)``: the embedding's inputs ``[p, sin a, cos a(, L(x))]`` at world points ``x`` [m],
+        the landmark features ``L(x)`` (None without landmarks) and what :meth:`_inputs_vjp` needs: ``(sin a, cos a,
+        lookup)``, ``lookup`` the corners, cell coordinates, lower corners and weights of the landmark lookup (or
+        None)."""
+        p = self.normalise(x)
+        a = (2.0 * math.pi) * (p @ self.freqs)
+        sin_a, cos_a = torch.sin(a), torch.cos(a)
+        if not self.uses_landmarks:
+            return [p, sin_a, cos_a], None, (sin_a, cos_a, None)
+        corners, u, i0 = self._landmark_corners(x)
+        w = (u - i0).clamp(0.0, 1.0)
+        f = _blend_corners(corners, w)
+        return [p, sin_a, cos_a, f], f, (sin_a, cos_a, (corners, u, i0, w))
 
     def tau(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
         """The bounded factor ``tau`` in ``(0, max_speed)`` [m/s]. Landmark fields: the landmark bound's
@@ -402,22 +527,16 @@ class TimeField(nn.Module):
         ``r = softplus(y)``: a sigmoid-like squashing whose approach to ``max_speed`` is polynomial (``1 - 1/y``), not
         exponential, so a large ``y`` never saturates to exactly ``max_speed`` in float32 with a zero gradient (a
         plain sigmoid did, over open space, and then could not learn the slow band along obstacles)."""
-        (es, fs), (eg, fg) = self._encode(xs), self._encode(xg)
+        (es, fs), (eg, fg) = self._encode_pair(xs, xg)
         sym = [torch.maximum(es, eg), torch.minimum(es, eg)]
         if not self.uses_landmarks:
             y = self.head(torch.cat(sym, dim=-1)).squeeze(-1)
             r = nn.functional.softplus(y)
             return self.max_speed * r / (1.0 + r)
-        k = self.config.landmark_sharpness
-        # soft min_k (L_k(xs) + L_k(xg)) and soft max_k |L_k(xs) - L_k(xg)|
-        upper = -torch.logsumexp(-k * (fs + fg), -1) / k
-        lower = (torch.logsumexp(k * (fs - fg).abs(), -1) - math.log(fs.shape[-1])) / k
         reach = torch.linalg.vector_norm(xg - xs, dim=-1) / (self.max_speed * self.landmark_scale)
-        log_ru = torch.log(reach.clamp_min(1e-9)) - torch.log(upper.clamp_min(1e-9))
-        log_rl = torch.log(reach.clamp_min(1e-9)) - torch.log(lower.clamp_min(1e-9))
+        log_ru, log_rl, _ = _landmark_bounds(fs, fg, reach, self.config.landmark_sharpness)
         y = self.head(torch.cat(sym + [log_ru.unsqueeze(-1), log_rl.unsqueeze(-1)], dim=-1)).squeeze(-1)
-        rho = torch.exp(log_ru).clamp(1e-4, 1.0 - 1e-4)
-        return self.max_speed * torch.sigmoid(torch.log(rho) - torch.log1p(-rho) + y)
+        return self.max_speed * _bounded_sigmoid(log_ru, y)[0]
 
     def forward(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
         """``T [N]`` [s] for starts ``xs [N, 2]`` and goals ``xg [N, 2]`` [m]; a single goal ``[2]`` or ``[1, 2]``
@@ -428,8 +547,13 @@ class TimeField(nn.Module):
 
     def time_and_grad(self, xs: torch.Tensor, xg: torch.Tensor, create_graph: bool = False,
                       goal_grad: bool = True):
-        """``T [N]`` and ``(grad_xs T, grad_xg T)`` [s/m] by autograd (``grad_xg T`` is ``None`` when
-        ``goal_grad`` is false: a single goal is then embedded once, the planner's query)."""
+        """``T [N]`` and ``(grad_xs T, grad_xg T)`` [s/m]. ``grad_xg T`` is ``None`` when ``goal_grad`` is false (a
+        single goal is then embedded once: the planner's query); that query, without ``create_graph``, runs the
+        reverse pass by hand (:meth:`_time_and_start_grad`: ``T`` and the gradient carry no autograd graph; faster
+        on the CPU, ``pcntf bench field``; equal to autograd to rounding), except for the ``"grid"`` encoding.
+        Everything else is autograd."""
+        if not (create_graph or goal_grad or self.grids is not None):
+            return (*self._time_and_start_grad(xs, xg), None)
         with torch.enable_grad():
             xs = xs.detach().requires_grad_(True)
             if goal_grad:
@@ -441,6 +565,70 @@ class TimeField(nn.Module):
                 (gs,) = torch.autograd.grad(t.sum(), xs, create_graph=create_graph)
                 gg = None
         return t, gs, gg
+
+    @torch.no_grad()
+    def _time_and_start_grad(self, xs: torch.Tensor, xg: torch.Tensor):
+        """``(T [N] [s], grad_xs T [N, 2] [s/m])`` of :meth:`forward` by the chain rule written out (see
+        :meth:`time_and_grad`); the same arithmetic as the forward pass, so ``T`` is bit-identical to it."""
+        xg = xg.reshape(-1, 2)
+        dim, n = self.config.embed_dim, len(xs)
+        parts, f, saved_inputs = self._inputs(torch.cat([xs, xg]))
+        e, embed_vjp = _mlp_and_input_vjp(self.embed, torch.cat(parts, dim=-1))
+        es, eg = e[:n], e[n:]
+        diff = xg - xs
+        dist = torch.linalg.vector_norm(diff, dim=-1)
+        sym = [torch.maximum(es, eg), torch.minimum(es, eg)]
+        ms = self.max_speed
+        g_fs = None
+        if self.uses_landmarks:
+            fs, fg = f[:n], f[n:]
+            unit_time = ms * self.landmark_scale
+            log_ru, log_rl, saved = _landmark_bounds(fs, fg, dist / unit_time, self.config.landmark_sharpness)
+            y, head_vjp = _mlp_and_input_vjp(self.head, torch.cat(sym + [log_ru.unsqueeze(-1),
+                                                                        log_rl.unsqueeze(-1)], dim=-1))
+            sig, dsig_dlog_ru, _ = _bounded_sigmoid(log_ru, y.squeeze(-1))
+            tau = ms * sig
+            t = dist / tau
+            g_z = -dist / (tau * tau) * ms * sig * (1.0 - sig)  # T = dist / tau, tau = ms sigmoid(z)
+            g_hin = head_vjp(g_z.unsqueeze(-1))  # the head reads [max, min, log_ru, log_rl]
+            g_reach, g_fs = _landmark_bounds_vjp(saved, g_z * dsig_dlog_ru + g_hin[:, 2 * dim], g_hin[:, 2 * dim + 1])
+            g_dist = 1.0 / tau + g_reach / unit_time
+        else:
+            y, head_vjp = _mlp_and_input_vjp(self.head, torch.cat(sym, dim=-1))
+            y = y.squeeze(-1)
+            r = nn.functional.softplus(y)
+            tau = ms * r / (1.0 + r)
+            t = dist / tau
+            g_r = -dist / (tau * tau) * ms / ((1.0 + r) * (1.0 + r))  # T = dist / tau, tau = ms r / (1 + r)
+            g_hin = head_vjp((g_r * _softplus_slope(y)).unsqueeze(-1))
+            g_dist = 1.0 / tau
+        # d max(es, eg) goes to es where it is the larger, d min(es, eg) elsewhere (a tie only at xs = xg, where the
+        # gradient is 0 anyway)
+        g_in = embed_vjp(torch.where(es >= eg, g_hin[:, :dim], g_hin[:, dim:2 * dim]))
+        g_x = self._inputs_vjp(g_in, g_fs, saved_inputs)
+        unit = torch.where(dist.unsqueeze(-1) > 0, diff / dist.clamp_min(1e-30).unsqueeze(-1), 0.0)
+        return t, g_x - g_dist.unsqueeze(-1) * unit
+
+    def _inputs_vjp(self, g_in: torch.Tensor, g_f_extra, saved) -> torch.Tensor:
+        """``[n, 2]`` [s/m]: the cotangent of the first ``n = len(g_in)`` points of :meth:`_inputs` from that of the
+        embedding's input ``g_in [n, C]`` (and, for landmark fields, ``g_f_extra [n, K]`` of the landmark
+        features used outside the embedding: the bounds)."""
+        n, nf = len(g_in), self.config.fourier_features
+        sin_a, cos_a, lookup = saved
+        two_pi_f = (2.0 * math.pi) * self.freqs
+        g_p = g_in[:, :2] + (g_in[:, 2:2 + nf] * cos_a[:n] - g_in[:, 2 + nf:2 + 2 * nf] * sin_a[:n]) @ two_pi_f.T
+        g_x = g_p / self.half_extent
+        if lookup is None:
+            return g_x
+        corners, u, i0, w = lookup
+        g_f = g_in[:, 2 + 2 * nf:] + g_f_extra
+        v00, v01, v10, v11 = (v[:n] for v in corners)
+        wx, wy = w[:n, :1], w[:n, 1:]
+        d_wx = (1 - wy) * (v01 - v00) + wy * (v11 - v10)
+        d_wy = (1 - wx) * (v10 - v00) + wx * (v11 - v01)
+        frac = u[:n] - i0[:n]
+        inside = ((frac >= 0.0) & (frac <= 1.0)).to(g_in.dtype) / self.landmark_resolution  # clamp's gradient mask
+        return g_x + torch.stack([(g_f * d_wx).sum(-1), (g_f * d_wy).sum(-1)], -1) * inside
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -58,6 +58,10 @@ class NavConfig:
     goal_radius: float = 0.3  # [m]
     latency_cycles: int = 40
     field_steps: int | None = None  # neural-field training steps per scene (None: the preset)
+    # landmarks of a scene's neural field (FieldConfig's default; 64 navigated no better in 24 paired episodes per
+    # suite, and the planner re-solves every landmark whenever the decoded condition changes: README, "Landmarks: 32
+    # or 64")
+    field_landmarks: int = 32
     quick: bool = False
 
     def __post_init__(self):
@@ -72,6 +76,14 @@ class NavConfig:
             raise ArgumentError(f"payload must be >= 0 [kg], got {self.payload}")
         if self.friction_scale is not None and not (math.isfinite(self.friction_scale) and self.friction_scale > 0):
             raise ArgumentError(f"friction_scale must be > 0, got {self.friction_scale}")
+        if not isinstance(self.field_landmarks, int) or self.field_landmarks < 1:
+            raise ArgumentError(f"field_landmarks must be an integer >= 1, got {self.field_landmarks!r}")
+
+    def field_config(self):
+        """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields."""
+        from ..fields.model import FieldConfig
+
+        return FieldConfig.quick() if self.quick else FieldConfig(landmarks=self.field_landmarks)
 
 
 @dataclass
@@ -231,21 +243,25 @@ def finetuned_field(scene, finetuned_dir):
 
 
 def field_cache_name(scene, cfg: NavConfig) -> str:
-    """The file name of a scene's cached neural field under ``cache/fields``: scene hash, encoding, steps."""
-    from ..fields.model import FieldConfig, scene_hash
+    """The file name of a scene's cached neural field under ``cache/fields``: scene hash, encoding, steps; the number
+    of landmarks follows the encoding unless it is 32 (the names of the caches from before it could change)."""
+    from ..fields.model import scene_hash
 
-    config = FieldConfig.quick() if cfg.quick else FieldConfig()
+    config = cfg.field_config()
     steps_tag = "quick" if cfg.quick else f"s{cfg.field_steps or 'preset'}"
-    return f"{scene_hash(scene.grid)[:16]}_{config.encoding}_{steps_tag}.pt"
+    encoding = config.encoding
+    if encoding == "landmarks" and config.landmarks != 32 and not cfg.quick:
+        encoding += str(config.landmarks)
+    return f"{scene_hash(scene.grid)[:16]}_{encoding}_{steps_tag}.pt"
 
 
 def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
     """The scene's neural time field (clearance speed), trained once and cached in ``cache`` by scene hash."""
     from ..fields.checkpoint import load_field, save_field
-    from ..fields.model import FieldConfig, GeoSpeed
+    from ..fields.model import GeoSpeed
     from ..fields.train import FieldTrainConfig, train_field
 
-    config = FieldConfig.quick() if cfg.quick else FieldConfig()
+    config = cfg.field_config()
     path = cache / "fields" / field_cache_name(scene, cfg)
     if path.exists():
         return load_field(path, grid=scene.grid)[0]
