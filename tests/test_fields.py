@@ -119,6 +119,7 @@ def test_planner_query_matches_autograd(scene, encoding, dtype):
     lo, size = np.asarray(scene.grid.origin), np.asarray(scene.grid.size)
     rng = np.random.default_rng(11)
     pts = lo + rng.uniform(-0.05, 1.05, (200, 2)) * size
+    pts[8:12] = pts[7] + 1e-5 * rng.standard_normal((4, 2))  # 10 um from the goal xs[7]: rho's clamp binds
     xs = torch.as_tensor(pts, dtype=dtype)
     for xg in (xs[7:8].clone(), torch.as_tensor(pts[::-1].copy(), dtype=dtype)):  # one goal (xs[7] is it), one per row
         x = xs.clone().requires_grad_(True)
@@ -135,6 +136,10 @@ def test_planner_query_matches_autograd(scene, encoding, dtype):
     t1, g1, _ = m.time_and_grad(xs[3:4], xs[7], goal_grad=False)
     t, g, _ = m.time_and_grad(xs, xs[7:8], goal_grad=False)
     assert torch.allclose(t1, t[3:4], rtol=1e-6, atol=0) and torch.allclose(g1, g[3:4], rtol=1e-5, atol=1e-6)
+    # one start towards several goals broadcasts in forward; the query then stays autograd's ([1, 2] gradient)
+    x = xs[:1].clone().requires_grad_(True)
+    (g_many,) = torch.autograd.grad(m(x, xs[20:25]).sum(), x)
+    assert torch.equal(m.time_and_grad(xs[:1], xs[20:25], goal_grad=False)[1], g_many)
     # with create_graph the query stays autograd's, differentiable in the weights
     _, g_graph, _ = m.time_and_grad(xs[:8], xs[7:8], create_graph=True, goal_grad=False)
     assert g_graph.requires_grad and torch.allclose(g_graph, g[:8], rtol=1e-4, atol=1e-5)
@@ -168,6 +173,13 @@ def test_logsumexp_drops_only_what_the_sum_cannot_hold():
         assert torch.allclose(lse, torch.logsumexp(a, -1), rtol=0, atol=4 * torch.finfo(dtype).eps * 1000)
         assert torch.allclose(soft, torch.softmax(a, -1), rtol=0, atol=torch.finfo(dtype).eps)
         assert torch.allclose(soft.sum(-1), torch.ones(64, dtype=dtype))
+        # and its gradient (training runs through it) is torch's
+        x = a.clone().requires_grad_(True)
+        w = torch.rand(64, generator=gen, dtype=dtype)
+        (g,) = torch.autograd.grad((_logsumexp(x)[0] * w).sum(), x)
+        (g_ref,) = torch.autograd.grad((torch.logsumexp(x, -1) * w).sum(), x)
+        # (both round x - lse at |x| up to 1000, where an ulp is ~1000 eps)
+        assert torch.allclose(g, g_ref, rtol=0, atol=100 * torch.finfo(dtype).eps)
 
 
 def test_landmark_lookup_follows_new_landmark_times(scene):

@@ -5,7 +5,8 @@ targets are stated for) towards one goal, ``T`` and ``grad_xs T``, the points un
 Timed in the same run: autograd through :meth:`~..fields.model.TimeField.forward` (the reference: the path
 ``time_and_grad`` took before the reverse pass was written out), :meth:`~..fields.model.TimeField.time_and_grad` with
 ``goal_grad=False`` (the planner's query: the reverse pass by hand), the forward pass alone under ``no_grad`` (the
-floor of any gradient path), and the planner's one-point query at the robot's pose by both paths. Reported beside
+floor of any gradient path), and a one-point query by both paths (the planner's query at the robot's pose has one
+start). Reported beside
 them: their ratios, whether ``T`` is bit-identical, and the largest gradient difference per point relative to the
 gradient's norm plus 1e-3 s/m. The default field is the shipped one of the demo's scene (``checkpoints/fields``);
 without it, an untrained field of the default configuration on that scene (same cost). The ratios are the figures

@@ -44,7 +44,7 @@ def register_train(ts) -> None:
                    "from 32 spread landmarks feed the network and bound T), fourier (default with --map online, "
                    "which cannot use landmarks), grid (learned feature grids)")
     p.add_argument("--landmarks", type=positive_int, default=None,
-                   help="--encoding landmarks: the number of landmarks (default 32)")
+                   help="--encoding landmarks: the number of landmarks (default 32; 8 with --quick)")
     p.add_argument("--tour-spots", type=positive_int, default=12,
                    help="--map online: places the robot observes from (8 headings each; default 12)")
     p.add_argument("--cycle-steps", type=positive_int, default=None,

@@ -352,8 +352,8 @@ def _landmark_bounds_vjp(saved, g_log_ru: torch.Tensor, g_log_rl: torch.Tensor):
 
 
 def _bounded_sigmoid(log_ru: torch.Tensor, y: torch.Tensor):
-    """``(sigmoid(logit(rho) + y), d/d log_ru, rho)`` with ``rho = exp(log_ru)`` kept off 0 and 1 (``tau /
-    max_speed`` of a landmark field; the derivative in ``y`` is ``s (1 - s)``)."""
+    """``(s, dz / d log_ru, rho)``: ``s = sigmoid(z)``, ``z = logit(rho) + y``, with ``rho = exp(log_ru)`` kept off 0
+    and 1 (``s`` is ``tau / max_speed`` of a landmark field; ``ds / dz = s (1 - s)``)."""
     rho_raw = torch.exp(log_ru)
     rho = rho_raw.clamp(_RHO_MIN, 1.0 - _RHO_MIN)
     sig = torch.sigmoid(torch.log(rho) - torch.log1p(-rho) + y)
@@ -552,7 +552,8 @@ class TimeField(nn.Module):
         reverse pass by hand (:meth:`_time_and_start_grad`: ``T`` and the gradient carry no autograd graph; faster
         on the CPU, ``pcntf bench field``; equal to autograd to rounding), except for the ``"grid"`` encoding.
         Everything else is autograd."""
-        if not (create_graph or goal_grad or self.grids is not None):
+        one_goal_per_row = len(xg.reshape(-1, 2)) in (1, len(xs))  # not one start broadcast to several goals
+        if not (create_graph or goal_grad or self.grids is not None) and one_goal_per_row:
             return (*self._time_and_start_grad(xs, xg), None)
         with torch.enable_grad():
             xs = xs.detach().requires_grad_(True)
@@ -586,12 +587,12 @@ class TimeField(nn.Module):
             log_ru, log_rl, saved = _landmark_bounds(fs, fg, dist / unit_time, self.config.landmark_sharpness)
             y, head_vjp = _mlp_and_input_vjp(self.head, torch.cat(sym + [log_ru.unsqueeze(-1),
                                                                         log_rl.unsqueeze(-1)], dim=-1))
-            sig, dsig_dlog_ru, _ = _bounded_sigmoid(log_ru, y.squeeze(-1))
+            sig, dz_dlog_ru, _ = _bounded_sigmoid(log_ru, y.squeeze(-1))
             tau = ms * sig
             t = dist / tau
             g_z = -dist / (tau * tau) * ms * sig * (1.0 - sig)  # T = dist / tau, tau = ms sigmoid(z)
             g_hin = head_vjp(g_z.unsqueeze(-1))  # the head reads [max, min, log_ru, log_rl]
-            g_reach, g_fs = _landmark_bounds_vjp(saved, g_z * dsig_dlog_ru + g_hin[:, 2 * dim], g_hin[:, 2 * dim + 1])
+            g_reach, g_fs = _landmark_bounds_vjp(saved, g_z * dz_dlog_ru + g_hin[:, 2 * dim], g_hin[:, 2 * dim + 1])
             g_dist = 1.0 / tau + g_reach / unit_time
         else:
             y, head_vjp = _mlp_and_input_vjp(self.head, torch.cat(sym, dim=-1))
@@ -602,8 +603,8 @@ class TimeField(nn.Module):
             g_r = -dist / (tau * tau) * ms / ((1.0 + r) * (1.0 + r))  # T = dist / tau, tau = ms r / (1 + r)
             g_hin = head_vjp((g_r * _softplus_slope(y)).unsqueeze(-1))
             g_dist = 1.0 / tau
-        # d max(es, eg) goes to es where it is the larger, d min(es, eg) elsewhere (a tie only at xs = xg, where the
-        # gradient is 0 anyway)
+        # d max(es, eg) goes to es where it is the larger, d min(es, eg) elsewhere; at a tie of a channel (measure
+        # zero) autograd would split it in half
         g_in = embed_vjp(torch.where(es >= eg, g_hin[:, :dim], g_hin[:, dim:2 * dim]))
         g_x = self._inputs_vjp(g_in, g_fs, saved_inputs)
         unit = torch.where(dist.unsqueeze(-1) > 0, diff / dist.clamp_min(1e-30).unsqueeze(-1), 0.0)

@@ -76,11 +76,13 @@ class NavConfig:
             raise ArgumentError(f"payload must be >= 0 [kg], got {self.payload}")
         if self.friction_scale is not None and not (math.isfinite(self.friction_scale) and self.friction_scale > 0):
             raise ArgumentError(f"friction_scale must be > 0, got {self.friction_scale}")
-        if not isinstance(self.field_landmarks, int) or self.field_landmarks < 1:
+        if (not isinstance(self.field_landmarks, (int, np.integer)) or isinstance(self.field_landmarks, bool)
+                or self.field_landmarks < 1):
             raise ArgumentError(f"field_landmarks must be an integer >= 1, got {self.field_landmarks!r}")
 
     def field_config(self):
-        """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields."""
+        """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields (``quick``: the small network of
+        :meth:`~..fields.model.FieldConfig.quick`, whose landmark count ``field_landmarks`` does not change)."""
         from ..fields.model import FieldConfig
 
         return FieldConfig.quick() if self.quick else FieldConfig(landmarks=self.field_landmarks)
