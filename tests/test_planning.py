@@ -243,3 +243,17 @@ def test_field_cache_names_carry_the_landmark_count(flat_scene):
     assert field_cache_name(flat_scene, NavConfig(quick=True)).endswith("_landmarks_quick.pt")
     with pytest.raises(ArgumentError, match="field_landmarks"):
         NavConfig(field_landmarks=0)
+
+
+def test_a_cached_field_of_another_configuration_is_refused(tmp_path, flat_scene):
+    from pcntf_warp._src.fields.checkpoint import save_field
+    from pcntf_warp._src.fields.model import FieldConfig, GeoSpeed, TimeField, scene_box
+    from pcntf_warp._src.planning.evaluate import NavConfig, field_cache_name, scene_field
+    from pcntf_warp.errors import CheckpointError
+
+    cfg = NavConfig(field_steps=300)
+    path = tmp_path / "fields" / field_cache_name(flat_scene, cfg)
+    model = TimeField(FieldConfig.quick(), *scene_box(flat_scene.grid), landmark_grid=flat_scene.grid.shape)
+    save_field(path, model, speed=GeoSpeed.for_robot(flat_scene.robot), grid=flat_scene.grid)
+    with pytest.raises(CheckpointError, match=path.name):
+        scene_field(flat_scene, tmp_path, cfg, log=lambda *a: None)

@@ -266,7 +266,13 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
     config = cfg.field_config()
     path = cache / "fields" / field_cache_name(scene, cfg)
     if path.exists():
-        return load_field(path, grid=scene.grid)[0]
+        model = load_field(path, grid=scene.grid)[0]
+        if model.config != config:
+            from ..errors import CheckpointError
+
+            raise CheckpointError(f"cached time field {str(path)!r} was trained with another configuration than its "
+                                  f"name says ({model.config} != {config}); delete it to retrain")
+        return model
     train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig()
     if cfg.field_steps is not None:
         train = train.with_steps(cfg.field_steps)
