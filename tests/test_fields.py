@@ -169,7 +169,8 @@ def test_logsumexp_drops_only_what_the_sum_cannot_hold():
     gen = torch.Generator().manual_seed(0)
     for dtype in (torch.float32, torch.float64):
         a = -1000.0 * torch.rand(64, 32, generator=gen, dtype=dtype)  # the landmark soft min's range
-        lse, soft = _logsumexp(a)
+        lse, soft = _logsumexp(a, softmax=True)
+        assert _logsumexp(a)[1] is None and torch.equal(_logsumexp(a)[0], lse)
         assert torch.allclose(lse, torch.logsumexp(a, -1), rtol=0, atol=4 * torch.finfo(dtype).eps * 1000)
         assert torch.allclose(soft, torch.softmax(a, -1), rtol=0, atol=torch.finfo(dtype).eps)
         assert torch.allclose(soft.sum(-1), torch.ones(64, dtype=dtype))

@@ -49,18 +49,13 @@ def _field(path):
     shipped = CHECKPOINTS / "fields" / field_cache_name(loaded, NavConfig(field_steps=demo.field_steps))
     if shipped.is_file():
         return load_field(shipped, grid=loaded.grid)[0], str(shipped)
-    return _untrained(loaded), "untrained default (the demo scene's landmarks)"
+    from ..fields.model import FieldConfig, GeoSpeed
+    from ..fields.train import FieldTrainConfig, initial_field, reachable_mask
 
-
-def _untrained(scene):
-    from ..fields.model import FieldConfig, GeoSpeed, TimeField, scene_box
-    from ..fields.train import landmark_times, reachable_mask
-
-    config, speed = FieldConfig(), GeoSpeed.for_robot(scene.robot)
-    model = TimeField(config, *scene_box(scene.grid), max_speed=speed.max_speed, landmark_grid=scene.grid.shape)
-    times = landmark_times(scene.grid, speed, config.landmarks, reachable_mask(scene.grid, speed), config.seed)
-    model.set_landmarks(times, scene.grid.origin, scene.grid.resolution)
-    return model.eval()
+    speed = GeoSpeed.for_robot(loaded.robot)
+    model = initial_field(loaded.grid, FieldConfig(), speed, reachable_mask(loaded.grid, speed),
+                          landmark_seed=FieldTrainConfig().seed + 7)
+    return model.eval(), "untrained default (the demo scene's landmarks)"
 
 
 def _query_points(model, n: int, rng) -> np.ndarray:

@@ -310,34 +310,36 @@ def _softplus_slope(z: torch.Tensor, beta: float = 1.0, threshold: float = 20.0)
     return torch.sigmoid(bz).masked_fill_(bz > threshold, 1.0)
 
 
-def _logsumexp(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(log sum exp a, softmax a)`` over the last axis, with the arguments floored at 80 below the largest: a term
+def _logsumexp(a: torch.Tensor, softmax: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``(log sum exp a, softmax a or None)`` over the last axis (the softmax only when asked: the reverse pass's),
+    with the arguments floored at 80 below the largest: a term
     below ``e^-80`` of the largest lies below the sum's precision in float32 and float64, and unfloored it would
     put ``exp`` on its underflow path, 60x slower on the CPU (measured: 158 against 2.5 us for 288 x 32
     arguments; the landmark soft min / max, with sharpness 1000, have most of their arguments there)."""
     m = a.detach().amax(-1, keepdim=True)
     e = torch.exp((a - m).clamp_min(-80.0))
     total = e.sum(-1, keepdim=True)
-    return (m + torch.log(total)).squeeze(-1), e / total
+    return (m + torch.log(total)).squeeze(-1), e / total if softmax else None
 
 
 _LOG_FLOOR = 1e-9  # floor of the reach and the landmark bounds under their logarithms
 _RHO_MIN = 1e-4  # rho = reach / U is kept in [_RHO_MIN, 1 - _RHO_MIN] under the logit
 
 
-def _landmark_bounds(fs: torch.Tensor, fg: torch.Tensor, reach: torch.Tensor, sharpness: float):
+def _landmark_bounds(fs: torch.Tensor, fg: torch.Tensor, reach: torch.Tensor, sharpness: float,
+                     for_vjp: bool = False):
     """``(log(reach / U), log(reach / L), saved)`` from the normalised landmark times of starts ``fs`` and goals
     ``fg`` ``[N, K]`` and the normalised straight-line reach ``[N]``: ``U = softmin_k (fs + fg)`` the upper and
     ``L = softmax_k |fs - fg|`` the lower bound on the normalised time; ``saved`` is what
-    :func:`_landmark_bounds_vjp` needs."""
-    lse_up, soft_up = _logsumexp(-sharpness * (fs + fg))
+    :func:`_landmark_bounds_vjp` needs (``for_vjp``; None otherwise)."""
+    lse_up, soft_up = _logsumexp(-sharpness * (fs + fg), softmax=for_vjp)
     upper = -lse_up / sharpness
     d = fs - fg
-    lse_lo, soft_lo = _logsumexp(sharpness * d.abs())
+    lse_lo, soft_lo = _logsumexp(sharpness * d.abs(), softmax=for_vjp)
     lower = (lse_lo - math.log(fs.shape[-1])) / sharpness
     floored = [v.clamp_min(_LOG_FLOOR) for v in (reach, upper, lower)]
     log_r = torch.log(floored[0])
-    saved = ((reach, upper, lower), floored, soft_up, soft_lo, d)
+    saved = ((reach, upper, lower), floored, soft_up, soft_lo, d) if for_vjp else None
     return log_r - torch.log(floored[1]), log_r - torch.log(floored[2]), saved
 
 
@@ -351,15 +353,19 @@ def _landmark_bounds_vjp(saved, g_log_ru: torch.Tensor, g_log_rl: torch.Tensor):
     return g_reach, g_upper.unsqueeze(-1) * soft_up + g_lower.unsqueeze(-1) * soft_lo * torch.sign(d)
 
 
-def _bounded_sigmoid(log_ru: torch.Tensor, y: torch.Tensor):
-    """``(s, dz / d log_ru, rho)``: ``s = sigmoid(z)``, ``z = logit(rho) + y``, with ``rho = exp(log_ru)`` kept off 0
-    and 1 (``s`` is ``tau / max_speed`` of a landmark field; ``ds / dz = s (1 - s)``)."""
+def _bounded_sigmoid(log_ru: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``s = sigmoid(z)``, ``z = logit(rho) + y``, with ``rho = exp(log_ru)`` kept off 0 and 1 (``tau / max_speed``
+    of a landmark field; ``ds / dz = s (1 - s)``)."""
+    rho = torch.exp(log_ru).clamp(_RHO_MIN, 1.0 - _RHO_MIN)
+    return torch.sigmoid(torch.log(rho) - torch.log1p(-rho) + y)
+
+
+def _bounded_logit_slope(log_ru: torch.Tensor) -> torch.Tensor:
+    """``dz / d log_ru`` of :func:`_bounded_sigmoid`: ``rho / (rho (1 - rho))`` inside the clamp, 0 outside."""
     rho_raw = torch.exp(log_ru)
     rho = rho_raw.clamp(_RHO_MIN, 1.0 - _RHO_MIN)
-    sig = torch.sigmoid(torch.log(rho) - torch.log1p(-rho) + y)
     inside = ((rho_raw >= _RHO_MIN) & (rho_raw <= 1.0 - _RHO_MIN)).to(rho.dtype)
-    # d logit(rho) / d log_ru = rho_raw / (rho (1 - rho)) inside the clamp
-    return sig, inside * rho_raw / (rho * (1.0 - rho)), rho
+    return inside * rho_raw / (rho * (1.0 - rho))
 
 
 class TimeField(nn.Module):
@@ -536,7 +542,7 @@ class TimeField(nn.Module):
         reach = torch.linalg.vector_norm(xg - xs, dim=-1) / (self.max_speed * self.landmark_scale)
         log_ru, log_rl, _ = _landmark_bounds(fs, fg, reach, self.config.landmark_sharpness)
         y = self.head(torch.cat(sym + [log_ru.unsqueeze(-1), log_rl.unsqueeze(-1)], dim=-1)).squeeze(-1)
-        return self.max_speed * _bounded_sigmoid(log_ru, y)[0]
+        return self.max_speed * _bounded_sigmoid(log_ru, y)
 
     def forward(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
         """``T [N]`` [s] for starts ``xs [N, 2]`` and goals ``xg [N, 2]`` [m]; a single goal ``[2]`` or ``[1, 2]``
@@ -584,15 +590,17 @@ class TimeField(nn.Module):
         if self.uses_landmarks:
             fs, fg = f[:n], f[n:]
             unit_time = ms * self.landmark_scale
-            log_ru, log_rl, saved = _landmark_bounds(fs, fg, dist / unit_time, self.config.landmark_sharpness)
+            log_ru, log_rl, saved = _landmark_bounds(fs, fg, dist / unit_time, self.config.landmark_sharpness,
+                                                     for_vjp=True)
             y, head_vjp = _mlp_and_input_vjp(self.head, torch.cat(sym + [log_ru.unsqueeze(-1),
                                                                         log_rl.unsqueeze(-1)], dim=-1))
-            sig, dz_dlog_ru, _ = _bounded_sigmoid(log_ru, y.squeeze(-1))
+            sig = _bounded_sigmoid(log_ru, y.squeeze(-1))
             tau = ms * sig
             t = dist / tau
             g_z = -dist / (tau * tau) * ms * sig * (1.0 - sig)  # T = dist / tau, tau = ms sigmoid(z)
             g_hin = head_vjp(g_z.unsqueeze(-1))  # the head reads [max, min, log_ru, log_rl]
-            g_reach, g_fs = _landmark_bounds_vjp(saved, g_z * dz_dlog_ru + g_hin[:, 2 * dim], g_hin[:, 2 * dim + 1])
+            g_log_ru = g_z * _bounded_logit_slope(log_ru) + g_hin[:, 2 * dim]
+            g_reach, g_fs = _landmark_bounds_vjp(saved, g_log_ru, g_hin[:, 2 * dim + 1])
             g_dist = 1.0 / tau + g_reach / unit_time
         else:
             y, head_vjp = _mlp_and_input_vjp(self.head, torch.cat(sym, dim=-1))

@@ -220,6 +220,16 @@ def ntf_speed_loss(grad: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
     return q + 1.0 / q - 2.0
 
 
+def initial_field(grid, config: FieldConfig, speed, mask: np.ndarray, landmark_seed: int) -> TimeField:
+    """The untrained field of ``config`` on ``grid``'s box under ``speed`` (a landmark field with its landmarks
+    solved over ``mask``): where :func:`train_field` starts."""
+    model = TimeField(config, *scene_box(grid), max_speed=speed.max_speed, landmark_grid=grid.shape)
+    if model.uses_landmarks:
+        model.set_landmarks(landmark_times(grid, speed, config.landmarks, mask, landmark_seed), grid.origin,
+                            grid.resolution)
+    return model
+
+
 def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfig | None = None, *,
                 speed: GeoSpeed | None = None, device: str = "cpu", progress=None) -> FieldTrainResult:
     """Train a time field for ``scene`` (a loaded :class:`~pcntf_warp._src.scenes.loader.Scene`).
@@ -250,12 +260,7 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
     logt_t, d_t = torch.as_tensor(np.log(t), **f32), torch.as_tensor(d, **f32)
     pool_t, pool_s_t = torch.as_tensor(pool, **f32), torch.as_tensor(pool_s, **f32)
 
-    centre, half = scene_box(grid)
-    model = TimeField(config, centre, half, max_speed=speed.max_speed, landmark_grid=grid.shape)
-    if model.uses_landmarks:
-        model.set_landmarks(landmark_times(grid, speed, config.landmarks, mask, train.seed + 7), grid.origin,
-                            grid.resolution)
-    model = model.to(dev)
+    model = initial_field(grid, config, speed, mask, landmark_seed=train.seed + 7).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     total = train.steps
     gen = torch.Generator(device="cpu").manual_seed(int(train.seed) + 1)

@@ -244,15 +244,19 @@ def finetuned_field(scene, finetuned_dir):
     return load_field(path, grid=scene.grid)[0] if path.is_file() else None
 
 
+#: The landmark count a cache name leaves out: the one of every cache from before the count could change.
+UNNAMED_LANDMARKS = 32
+
+
 def field_cache_name(scene, cfg: NavConfig) -> str:
     """The file name of a scene's cached neural field under ``cache/fields``: scene hash, encoding, steps; the number
-    of landmarks follows the encoding unless it is 32 (the names of the caches from before it could change)."""
+    of landmarks follows the encoding unless it is :data:`UNNAMED_LANDMARKS`."""
     from ..fields.model import scene_hash
 
     config = cfg.field_config()
     steps_tag = "quick" if cfg.quick else f"s{cfg.field_steps or 'preset'}"
     encoding = config.encoding
-    if encoding == "landmarks" and config.landmarks != 32 and not cfg.quick:
+    if encoding == "landmarks" and config.landmarks != UNNAMED_LANDMARKS and not cfg.quick:
         encoding += str(config.landmarks)
     return f"{scene_hash(scene.grid)[:16]}_{encoding}_{steps_tag}.pt"
 

@@ -210,7 +210,7 @@ def _long_horizon_metrics(model, state: LatentState, light, far_z, batch_size: i
     far_z = far_z.double()
     spread = lambda z: centered(z[:, :n], points).norm(dim=-1).mean()  # noqa: E731  # mean |rho(Q)|
     return {"nrmse_3p2s": nrmse(torch.cat(preds), truth).mean().item(),
-            "latent_nmse_3p2s": ((z_end - far_z).square().mean() / far_z.var(0).mean().clamp_min(1e-30)).item(),
+            "latent_nmse_3p2s": (z_end - far_z).square().mean().item() / _latent_variance(far_z),
             "shape_growth_3p2s": (spread(z_end) / spread(far_z).clamp_min(1e-30)).item()}
 
 
@@ -229,16 +229,14 @@ def _physical_energy_nrmse(scale: torch.Tensor, energy, batch) -> dict:
 
     targets = energy_targets(batch, energy.H0.shape[1])
     preds = physical_energy_predictions(scale.detach().double().cpu(), energy)
-    out = {}
-    for key, p, t in zip(PHYSICAL_ENERGY_KEYS, preds, targets):
-        t = t.double()
-        err = (p.double().cpu() - t).square().mean().sqrt()
-        out[key] = (err / t.std().clamp_min(1e-12)).item()
+    def rel_rmse(p, t):
+        return ((p - t).square().mean().sqrt() / t.std().clamp_min(1e-12)).item()
+
+    out = {key: rel_rmse(p.double().cpu(), t.double()) for key, p, t in zip(PHYSICAL_ENERGY_KEYS, preds, targets)}
     # the same for dH with the least-squares scale on this split: whether dH is proportional to the simulated
     # kinetic-energy change at all, whatever c training gave (c has no gradient without the energy tie)
     dh, dke = (energy.H1 - energy.H0).double().cpu().flatten(), targets[0].double().flatten()
-    best = (dh * dke).sum() / dh.square().sum().clamp_min(1e-30)
-    out["kinetic_nrmse_fit"] = ((best * dh - dke).square().mean().sqrt() / dke.std().clamp_min(1e-12)).item()
+    out["kinetic_nrmse_fit"] = rel_rmse((dh * dke).sum() / dh.square().sum().clamp_min(1e-30) * dh, dke)
     return out
 
 
