@@ -30,7 +30,15 @@ from ._src.planning.evaluate import (
     wilson_interval,
 )
 from ._src.planning.methods import ABLATION_METHODS, DEFAULT_METHODS, METHODS, MethodSpec
-from ._src.planning.planner import STAGES, CostConfig, Planner, PlannerConfig, candidate_costs, latency_summary
+from ._src.planning.planner import (
+    STAGES,
+    CostConfig,
+    Planner,
+    PlannerConfig,
+    candidate_costs,
+    latency_summary,
+    speed_change,
+)
 from ._src.planning.predictors import (
     History,
     KinematicPredictor,
@@ -57,6 +65,6 @@ __all__ = [
     "KinematicPredictor", "MethodSpec", "NavConfig", "NavEpisode", "NavModels", "NeuralTimeToGo", "Planner",
     "PlannerConfig", "Prediction", "ProjectionConfig", "SimulatorPredictor", "WorldModelPredictor", "arc_is_safe",
     "candidate_commands", "candidate_costs", "draw_regimes", "episode_scores", "evaluate_nav", "latency_summary",
-    "load_world_models", "optimal_time", "plan_episodes", "project", "run_episodes", "scene_field", "suite_scenes",
-    "summarise", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
+    "load_world_models", "optimal_time", "plan_episodes", "project", "run_episodes", "scene_field", "speed_change",
+    "suite_scenes", "summarise", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
 ]

@@ -497,11 +497,15 @@ def test_conditioning_re_solves_the_landmarks_under_the_new_speed(scene, speed):
     np.testing.assert_allclose(field.models[0].landmark_times.numpy(), before.numpy(), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(field.query(pts)[0][0], t0[0], rtol=1e-5)
     rec = field.condition(0, 0.5 * s, steps=0)
-    assert rec == {"steps": 0, "landmarks": base.config.landmarks}
+    assert rec == {"steps": 0, "landmarks": base.config.landmarks, "solved": True}
     assert field.models[0] is not base and field.models[1] is base
     assert torch.equal(base.landmark_times, before)
     tuned = field.models[0].landmark_times.numpy() * float(field.models[0].landmark_scale)
     np.testing.assert_allclose(tuned, 2.0 * solve_landmarks(g, s, field.sources), rtol=1e-5, atol=1e-5)
+    # without a solve and without steps nothing moves: the field keeps its landmarks and says so
+    assert field.condition(0, 0.25 * s, steps=0, solve=False) == {"steps": 0, "landmarks": 0, "solved": False}
+    np.testing.assert_array_equal(field.speeds[0], 0.5 * s)
+    np.testing.assert_allclose(field.models[0].landmark_times.numpy() * float(field.models[0].landmark_scale), tuned)
     t1, grad1 = field.query(pts)
     np.testing.assert_allclose(t1[1], t0[1], rtol=1e-6)  # robot 1 still plans on the scene's field (other batch)
     ok = np.isfinite(t0[0]) & (t0[0] > 0.5)
@@ -521,6 +525,29 @@ def _free_points(grid, speed, n, seed=0):
     from pcntf_warp._src.fields.train import sample_free
 
     return sample_free(grid, reachable_mask(grid, speed), n, np.random.default_rng(seed))
+
+
+def test_conditioning_without_a_solve_fine_tunes_on_the_landmarks_it_has(scene, speed):
+    """``solve=False`` (the planner's update when ``s_eff`` moved less than ``resolve_change``): the copy keeps the
+    landmark times of its last solve, its network takes the gradient steps under the new speed, and the field says
+    it describes that speed."""
+    from pcntf_warp._src.eikonal.speed import footprint_blocked
+    from pcntf_warp._src.planning.timefield import NeuralTimeToGo
+
+    g = scene.grid
+    s = speed.grid(g).astype(np.float32)
+    base = _model(scene, encoding="landmarks")
+    blocked = footprint_blocked(g, scene.robot.footprint_radius)
+    pts = _free_points(g, speed, 50)
+    c = g.cell_of(pts)
+    goal = pts[~blocked[c[:, 1], c[:, 0]]][:1]  # the fine-tuning solves the grid for the goal: off the footprint
+    field = NeuralTimeToGo(base, g, blocked, goal, s, resolve_landmarks=True)
+    rec = field.condition(0, 0.5 * s, steps=1, batch=64, solve=False)
+    assert rec["steps"] == 1 and rec["landmarks"] == 0 and rec["solved"] is False
+    tuned = field.models[0]
+    assert tuned is not base and torch.equal(tuned.landmark_times, base.landmark_times)
+    assert any(not torch.equal(a, b) for a, b in zip(tuned.parameters(), base.parameters()))
+    np.testing.assert_array_equal(field.speeds[0], 0.5 * s)
 
 
 def test_fill_unreached_matches_whole_grid_averaging_bit_for_bit():
@@ -549,3 +576,29 @@ def test_fill_unreached_matches_whole_grid_averaging_bit_for_bit():
     assert np.array_equal(fill_unreached(T), by_whole_grid(T))
     with pytest.raises(ArgumentError, match=r"\[ny, nx\]"):
         fill_unreached(np.zeros((2, 3, 3)))
+
+
+def test_landmarks_are_filled_together_as_each_alone(monkeypatch):
+    """solve_landmarks fills the landmarks that reach the same cells in one stack: bit for bit what filling each
+    alone gives, also when landmarks lie in different components (different unreached cells)."""
+    from types import SimpleNamespace
+
+    import pcntf_warp._src.eikonal.solver as solver
+    from pcntf_warp._src.fields.train import fill_unreached, solve_landmarks
+
+    rng = np.random.default_rng(5)
+    shape = (29, 41)
+    walls = np.zeros(shape, bool)
+    walls[4:20, 8:25] = True
+    pocket = np.zeros(shape, bool)
+    pocket[22:, 30:] = True
+    grids = []
+    for k in range(5):  # landmarks 0, 2, 4 outside the pocket; 1 and 3 inside it (they reach nothing else)
+        T = rng.uniform(0.0, 30.0, shape)
+        T[walls | (pocket if k % 2 == 0 else ~pocket)] = np.inf
+        grids.append(T)
+    calls = iter(grids)
+    monkeypatch.setattr(solver, "solve_eikonal", lambda *a, **k: SimpleNamespace(T=next(calls)))
+    out = solve_landmarks(SimpleNamespace(shape=shape), np.ones(shape, np.float32), np.zeros((5, 2)))
+    for k, T in enumerate(grids):
+        assert np.array_equal(out[k], fill_unreached(T)), k

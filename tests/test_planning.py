@@ -27,6 +27,7 @@ from pcntf_warp.planning import (
     candidate_commands,
     episode_scores,
     project,
+    speed_change,
     unicycle,
     unsafe_mask,
     wilson_interval,
@@ -137,6 +138,90 @@ def test_planner_prefers_the_slower_candidate_when_slip_is_predicted(flat_scene)
     assert 0.0 < slow[0, 0] <= 0.6  # predicted slip: keep to a speed that tracks
 
 
+class _ScriptedSpeed(KinematicPredictor):
+    """A kinematic predictor whose decoded ``s_eff`` is ``scale(cycle)`` times a base grid (the physics condition
+    of a constructed episode)."""
+
+    def __init__(self, base, scales):
+        super().__init__()
+        self.base, self.scales, self.calls = base, list(scales), 0
+
+    def speed_grid(self, state, grid, footprint_radius, inputs=None):
+        self.calls += 1
+        return (self.scales[self.calls - 1] * self.base)[None]
+
+
+class _CountingNeuralField:
+    """Records what the planner asks of a neural field (``solve`` per robot) and follows every speed, as a neural
+    field that fine-tunes at every update does."""
+
+    kind, sources = "neural", np.zeros((1, 2))
+
+    def __init__(self, grid_field):
+        self.inner, self.solves = grid_field, []
+        self.goals, self.blocked, self.speeds = grid_field.goals, grid_field.blocked, list(grid_field.speeds)
+
+    def query_subset(self, idx, points, grad=True):
+        return self.inner.query_subset(idx, points, grad)
+
+    def set_speed_subset(self, idx, speeds, steps, seed=0, solve=None):
+        self.solves.append(list(solve))
+        for i, sp in zip(idx, speeds):
+            self.speeds[i] = np.asarray(sp, np.float32)
+        return [{"steps": steps, "solved": bool(do)} for do in solve]
+
+
+@pytest.mark.parametrize("threshold, solves, last_solved", [
+    (0.0, [1, 2, 3, 4], 1.2), (0.05, [1, 1, 2, 3], 1.2), (0.5, [1, 1, 1, 1], 1.0)])
+@pytest.mark.parametrize("kind", ["grid", "neural"])
+def test_fields_are_solved_again_only_when_the_decoded_speed_moved(flat_scene, threshold, solves, last_solved, kind):
+    """Decoded speeds x1, x1.02, x1.06, x1.2 over four updates: ``resolve_change`` 0.05 skips the second solve (2%
+    from the solved x1) and takes the third (6%) and the fourth (13% from x1.06); 0 solves at every update, as
+    before the option existed. A grid field keeps the speed it was last solved under; a neural field follows every
+    decoded speed (its fine-tuning runs at every update); the speed-limit penalty uses what the field describes."""
+    from pcntf_warp.eikonal import footprint_blocked
+    from pcntf_warp.fields import GeoSpeed
+
+    g = flat_scene.grid
+    s = GeoSpeed.for_robot(flat_scene.robot).grid(g).astype(np.float32)
+    field = GridTimeToGo(g, footprint_blocked(g, flat_scene.robot.footprint_radius), np.array([[5.5, 0.8]]), s)
+    if kind == "neural":
+        field = _CountingNeuralField(field)
+    scales = (1.0, 1.02, 1.06, 1.2)
+    planner = Planner("test", g, flat_scene.robot, field, _ScriptedSpeed(s, scales), [s.copy()], condition=True,
+                      config=PlannerConfig(condition_every=2, resolve_change=threshold))
+    hist = History(8)
+    hist.pose = np.array([[1.0, 0.8, 0.0]])
+    prev = np.zeros((1, 2), np.float32)
+    seen = []
+    for _ in range(8):
+        planner.act(hist, prev)
+        seen.append(int(planner.resolves[0]))
+    assert seen[::2] == solves and seen[1::2] == solves  # updates on cycles 0, 2, 4, 6 only
+    assert planner.predictor.calls == 4  # the condition is decoded at every update, solved or not
+    described = (last_solved if kind == "grid" else scales[-1]) * s
+    np.testing.assert_array_equal(planner.speed_grids[0], np.maximum(described, 1e-3) * g.free)
+    np.testing.assert_array_equal(field.speeds[0], planner.speed_grids[0])
+    if kind == "neural":
+        assert field.solves == [[True]] + [[b > a] for a, b in zip(solves, solves[1:])]
+
+
+def test_speed_change_is_the_mean_relative_change_over_the_free_cells():
+    old = np.array([[0.0, 1.0], [2.0, 4.0]])
+    assert speed_change(np.array([[9.0, 1.1], [2.0, 3.0]]), old) == pytest.approx((0.1 + 0.0 + 0.25) / 3)
+    assert speed_change(old, np.zeros_like(old)) == 0.0  # no free cell to compare on
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(resolve_change=-0.1), "resolve_change must be a finite relative change >= 0, got -0.1"),
+    (dict(resolve_change=float("nan")), "resolve_change must be a finite"),
+    (dict(condition_every=0), "condition_every must be >= 1 cycle, got 0"),
+])
+def test_planner_config_refuses_bad_condition_settings(bad, message):
+    with pytest.raises(ArgumentError, match=message):
+        PlannerConfig(**bad)
+
+
 def test_simulator_predictor_is_the_environment(flat_scene):
     """The oracle's prediction of a candidate equals what the environment then executes, step for step."""
     regime = Regime(payload_mass=30.0, actuation_delay=0.1, friction_scale=0.4)
@@ -202,8 +287,9 @@ def test_eval_nav_quick_runs_paired_episodes(tmp_path, capsys, flat_scene_path, 
     for name in methods.split(","):
         m = out["methods"][name]
         for key in ("success_rate", "spl", "time_spl", "collision_rate", "eikonal_residual", "latency_ms_median",
-                    "latency_ms_p95", "success_ci"):
+                    "latency_ms_p95", "latency_ms_max", "success_ci"):
             assert key in m
+        assert m["resolves_mean"] == 0 and m["latency_resolves"] == 0  # neither method plans on a decoded speed
         assert 0.0 <= m["success_rate"] <= 1.0 and m["success_ci"][0] <= m["success_rate"] <= m["success_ci"][1]
         assert m["time_spl"] <= m["success_rate"] + 1e-9
     assert out["methods"]["oracle"]["success_rate"] >= 0.75  # a perfect model on a small room

@@ -8,6 +8,7 @@ from .args import add_force, nonnegative_float, positive_float, positive_int, se
 def register_eval(es) -> None:
     from ..planning.evaluate import SUITES
     from ..planning.methods import DEFAULT_METHODS, METHODS
+    from ..planning.planner import RESOLVE_CHANGE
 
     n = es.add_parser("nav", help="closed-loop navigation benchmark (PC-NTF against ANTF, MPC, the oracle)",
                       description="Drive the same episodes (paired, seeded) with every method in the Warp simulator "
@@ -42,7 +43,12 @@ def register_eval(es) -> None:
                    help="training steps of a scene's neural field when it is trained (default: the preset)")
     n.add_argument("--field-landmarks", type=positive_int, default=32,
                    help="landmarks of a scene's neural field when it is trained (default 32; the planner re-solves "
-                   "them whenever the physics condition changes)")
+                   "them when the physics condition moves, see --resolve-change)")
+    n.add_argument("--resolve-change", type=nonnegative_float, default=RESOLVE_CHANGE,
+                   help="redo the grid solve of a robot's field (its grid, or its landmark times) at an update "
+                   "(every 10 cycles) only when the decoded s_eff moved by this mean relative change since the last "
+                   f"(default {RESOLVE_CHANGE}; 0: at every update; a neural field is fine-tuned at every update "
+                   "either way, which solves the grid once for the robot's goal)")
     n.add_argument("--latency-cycles", type=positive_int, default=40, help="cycles of the single-robot latency run")
     n.add_argument("--out", default="out/nav", help="output folder (default out/nav)")
     n.add_argument("--quick", action="store_true", help="a few episodes, small fields (seconds to minutes)")
@@ -80,6 +86,7 @@ def run(args) -> int:
     cfg = NavConfig(episodes=episodes, seed=args.seed, methods=methods, scenes=1 if args.quick else args.scenes,
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
                     field_steps=args.field_steps, field_landmarks=args.field_landmarks,
+                    resolve_change=args.resolve_change,
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")

@@ -122,35 +122,51 @@ def fill_unreached(T: np.ndarray) -> np.ndarray:
     their finite 4-neighbours, so that bilinear reads next to walls stay finite and continuous.
 
     Each round fills the unfilled cells that have a known 4-neighbour with the mean of those neighbours (summed
-    up, down, left, right); a round visits the unfilled cells only, not the whole grid."""
-    T = np.array(T, dtype=np.float64)
+    up, down, left, right), all from the values before the round; a round visits only the cells that can fill."""
+    T = np.asarray(T, dtype=np.float64)
     if T.ndim != 2:
         raise ArgumentError(f"fill_unreached needs one [ny, nx] grid, got shape {T.shape}")
-    bad = ~np.isfinite(T)
+    return _fill_stack(T[None])[0]
+
+
+def _fill_stack(T: np.ndarray) -> np.ndarray:
+    """:func:`fill_unreached` of every grid of ``T [G, ny, nx]`` that has the same unreached cells: the rounds
+    (which cells fill, from which neighbours) depend on those cells only, so they are found once and applied to
+    all grids together, with each grid's arithmetic that of filling it alone.
+
+    A cell fills in the first round after one of its neighbours became known, so after the first round only the
+    unknown neighbours of the cells filled in the last round are visited (each cell about once, however far the
+    fill has to reach: a landmark in a small pocket fills nearly the whole grid)."""
+    g, ny, nx = T.shape
+    bad = ~np.isfinite(T[0])
     if bad.all():
         raise ArgumentError("an arrival-time grid without any reached cell cannot be filled")
-    ny, nx = T.shape
-    # padded flat layout [ny + 2, nx + 2]: the border is never known, so neighbours need no bounds checks
-    val = np.zeros((ny + 2, nx + 2))
-    known = np.zeros(val.shape, bool)
-    val[1:-1, 1:-1] = np.where(bad, 0.0, T)
-    known[1:-1, 1:-1] = ~bad
-    val, known = val.reshape(-1), known.reshape(-1)
-    iy, ix = np.nonzero(bad)
-    cells = (iy + 1) * (nx + 2) + ix + 1
-    steps = np.array([-(nx + 2), nx + 2, -1, 1])  # up, down, left, right: the order the sums are taken in
+    # flat cells plus one sentinel column that stands for every neighbour beyond the border: never known, value 0
+    outside = ny * nx
+    val = np.zeros((g, outside + 1))
+    val[:, :-1] = T.reshape(g, -1)
+    val[:, :-1][:, bad.reshape(-1)] = 0.0
+    known = np.append(~bad.reshape(-1), True)  # the sentinel counts as known to the frontier, never to a mean
+    counts = np.append(np.ones(outside), 0.0)  # what a neighbour adds to a cell's count of known neighbours
+
+    def neighbours(cells):  # [len, 4]: up, down, left, right (the order the sums are taken in)
+        iy, ix = np.divmod(cells, nx)
+        return np.stack([np.where(iy > 0, cells - nx, outside), np.where(iy < ny - 1, cells + nx, outside),
+                         np.where(ix > 0, cells - 1, outside), np.where(ix < nx - 1, cells + 1, outside)], 1)
+
+    cells = np.flatnonzero(bad)
     while cells.size:
-        nbr = cells[:, None] + steps
-        have = known[nbr].astype(np.float64)
+        nbr = neighbours(cells)
+        have = np.where(known[nbr], counts[nbr], 0.0)
         cnt = ((have[:, 0] + have[:, 1]) + have[:, 2]) + have[:, 3]
-        v = val[nbr]  # unknown neighbours hold 0
-        acc = ((v[:, 0] + v[:, 1]) + v[:, 2]) + v[:, 3]
         grow = cnt > 0
-        new = cells[grow]
-        val[new] = acc[grow] / cnt[grow]
+        new, nbr = cells[grow], nbr[grow]
+        v = val[:, nbr]  # [G, cells, 4]; unknown neighbours and the sentinel hold 0
+        val[:, new] = (((v[..., 0] + v[..., 1]) + v[..., 2]) + v[..., 3]) / cnt[grow]
         known[new] = True
-        cells = cells[~grow]
-    return np.ascontiguousarray(val.reshape(ny + 2, nx + 2)[1:-1, 1:-1])
+        nxt = nbr.reshape(-1)
+        cells = np.unique(nxt[~known[nxt]])
+    return val[:, :-1].reshape(g, ny, nx)
 
 
 def farthest_point_order(points: np.ndarray, count: int, first: int = 0) -> list[int]:
@@ -177,11 +193,19 @@ def landmark_times(grid, speed, count: int, mask: np.ndarray, seed: int) -> np.n
 
 def solve_landmarks(grid, speed_grid: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``[K, ny, nx]`` grid-solver arrival times [s] (order 2) under ``speed_grid [ny, nx]`` [m/s] from each of
-    ``points [K, 2]`` [m], unreached cells filled (:func:`fill_unreached`)."""
+    ``points [K, 2]`` [m], unreached cells filled (:func:`fill_unreached`, bit for bit; the landmarks that reach
+    the same cells are filled together)."""
     from ..eikonal.solver import EikonalConfig, solve_eikonal
 
     cfg = EikonalConfig(order=2)
-    return np.stack([fill_unreached(solve_eikonal(grid, tuple(p), speed_grid, config=cfg).T) for p in points])
+    times = np.stack([solve_eikonal(grid, tuple(p), speed_grid, config=cfg).T for p in points])
+    out = np.empty(times.shape)
+    groups: dict[bytes, list[int]] = {}  # landmarks with the same unreached cells (the same connected component)
+    for k, t in enumerate(times):
+        groups.setdefault(np.packbits(~np.isfinite(t)).tobytes(), []).append(k)
+    for rows in groups.values():
+        out[rows] = _fill_stack(times[rows])
+    return out
 
 
 def grid_targets(grid, speed: GeoSpeed, goals: np.ndarray, points_per_goal: int, mask, rng, exclude: float,

@@ -19,9 +19,11 @@ the drawn values for every episode. All methods run the same episodes with the s
 - ``collision_rate``: episodes with any contact between the footprint and an obstacle (the episode ends there);
 - ``eikonal_residual``: mean ``|S |grad T| - 1|`` of the field the method planned with, at the end of the episode,
   against the speed it planned with (``s_geo``, the decoded ``s_eff`` or the true ``s*``), over 2,000 free points;
+- ``resolves_mean``: how many times per episode the grid solve of a robot's field (its grid, or its landmark times)
+  was redone under the decoded ``s_eff`` (0 for a method on a fixed speed; see ``resolve_change``);
 - ``latency_ms_median`` / ``latency_ms_p95``: the replanning cycle of one robot (a dedicated single-robot run of
   ``latency_cycles`` cycles of the first episode), with the per-stage medians and means (``stages_ms_median``,
-  ``stages_ms_mean``);
+  ``stages_ms_mean``), its longest cycle (``latency_ms_max``) and its re-solves (``latency_resolves``);
 - ``success_ci``: the Wilson 95% interval of the success rate.
 """
 
@@ -36,6 +38,7 @@ import numpy as np
 
 from ..errors import ArgumentError
 from .methods import DEFAULT_METHODS, METHODS
+from .planner import RESOLVE_CHANGE
 
 NAV_SCENE_SEED = 1000
 SUITES = ("rooms", "heldout", "terrain")
@@ -59,9 +62,12 @@ class NavConfig:
     latency_cycles: int = 40
     field_steps: int | None = None  # neural-field training steps per scene (None: the preset)
     # landmarks of a scene's neural field (FieldConfig's default; 64 navigated no better in 24 paired episodes per
-    # suite, and the planner re-solves every landmark whenever the decoded condition changes: README, "Landmarks: 32
-    # or 64")
+    # suite, and the planner re-solves every landmark when the decoded condition moves: README, "Landmarks: 32 or
+    # 64")
     field_landmarks: int = 32
+    # PlannerConfig.resolve_change: the decoded s_eff's mean relative change since a field's last grid solve (its
+    # grid, or its landmark times) that solves it again; 0: at every update
+    resolve_change: float = RESOLVE_CHANGE
     quick: bool = False
 
     def __post_init__(self):
@@ -79,6 +85,14 @@ class NavConfig:
         if (not isinstance(self.field_landmarks, (int, np.integer)) or isinstance(self.field_landmarks, bool)
                 or self.field_landmarks < 1):
             raise ArgumentError(f"field_landmarks must be an integer >= 1, got {self.field_landmarks!r}")
+        if not (math.isfinite(self.resolve_change) and self.resolve_change >= 0):
+            raise ArgumentError(f"resolve_change must be a finite relative change >= 0, got {self.resolve_change}")
+
+    def planner_config(self):
+        """The :class:`~.planner.PlannerConfig` every method plans with."""
+        from .planner import PlannerConfig
+
+        return PlannerConfig(resolve_change=self.resolve_change)
 
     def field_config(self):
         """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields (``quick``: the small network of
@@ -347,7 +361,7 @@ def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int,
     env = NavVectorEnv([scene], EnvConfig(goal_radius=cfg.goal_radius, history=history,
                                           render=spec.world_model is not None))
     obs = env.reset([e.start for e in eps], params, 0, [e.goal for e in eps], seed=seed, max_steps=limits)
-    planner = build_planner(spec, scene, eps, models, params, history, plan_cfg)
+    planner = build_planner(spec, scene, eps, models, params, history, plan_cfg or cfg.planner_config())
     hist = History(hist_len)
     hist.push(obs, env)
     traj = [env.state[:, :3].copy()]
@@ -362,7 +376,7 @@ def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int,
     t = env.done_step * 0.1
     success = env.goal_reached & ~env.collision
     return dict(success=success, time=t, length=length, collision=env.collision.copy(),
-                trajectory=np.stack(traj, 1), planner=planner)
+                trajectory=np.stack(traj, 1), resolves=planner.resolves.copy(), planner=planner)
 
 
 def episode_residual(planner, i: int, goal, n: int = 2000, seed: int = 0) -> float:
@@ -405,19 +419,20 @@ def episode_rows(res: dict, eps, seeds) -> list[dict]:
                         np.array([e.geodesic for e in eps]))
     return [dict(success=bool(res["success"][j]), collision=bool(res["collision"][j]), time=float(res["time"][j]),
                  length=float(res["length"][j]), spl=float(sc["spl"][j]), time_spl=float(sc["time_spl"][j]),
+                 resolves=int(res["resolves"][j]),
                  residual=episode_residual(res["planner"], j, e.goal, seed=int(seed)))
             for j, (e, seed) in enumerate(zip(eps, seeds))]
 
 
 def summarise(rows: list[dict]) -> dict:
     """The JSON block of one method over episode rows (``success``, ``spl``, ``time_spl``, ``collision``,
-    ``residual``)."""
+    ``residual``, ``resolves``)."""
     n = len(rows)
     s = int(sum(r["success"] for r in rows))
     mean = lambda k: float(np.mean([r[k] for r in rows])) if n else float("nan")  # noqa: E731
     return {"episodes": n, "success_rate": s / n if n else float("nan"), "spl": mean("spl"),
             "time_spl": mean("time_spl"), "collision_rate": mean("collision"), "eikonal_residual": mean("residual"),
-            "success_ci": wilson_interval(s, n)}
+            "resolves_mean": mean("resolves"), "success_ci": wilson_interval(s, n)}
 
 
 def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Path | None = None, progress=None,
@@ -447,7 +462,8 @@ def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Pa
         first = [e for e in eps if e.scene == eps[0].scene][: 2 if spec.shuffle_M else 1]
         lat_res = run_episodes(spec, scenes[first[0].scene], first, models, cfg, seed=cfg.seed,
                                max_cycles=cfg.latency_cycles)
-        latency[name] = latency_summary(lat_res["planner"].timings)
+        latency[name] = {**latency_summary(lat_res["planner"].timings),
+                         "latency_resolves": int(lat_res["resolves"].sum())}
         log(f"{name}: success {np.mean([r['success'] for r in rows[name]]):.2f}, "
             f"latency {latency[name].get('latency_ms_median', float('nan')):.1f} ms")
         if out is not None:  # what is finished survives an interrupted run

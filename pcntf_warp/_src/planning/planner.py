@@ -9,9 +9,11 @@ In the paper's order, every cycle (:meth:`Planner.act`):
 5. the first command of the cheapest feasible candidate passes the projection ``Pi_C`` (:mod:`.projection`).
 
 The time field changes only with the decoded physics condition: every ``condition_every`` cycles the method's
-speed (``s_eff`` decoded from the world model's current context) replaces the field's (a grid re-solve, or a
-landmark re-solve and a bounded fine-tuning of the neural field); that time is its own
-latency stage, ``field_update``. The sampling-MPC baseline (``planner="cem"``) replaces steps 2-4 by cross-entropy
+speed (``s_eff`` decoded from the world model's current context) is applied to the field: a neural field is
+fine-tuned under it (a bounded number of steps); the grid solve, of a grid field or of a landmark field's landmark
+times, is redone when the decoded speed has moved by ``resolve_change`` or more since the last solve
+(:func:`speed_change`; 0: at every update). The decode and the update are their own latency stage,
+``field_update``. The sampling-MPC baseline (``planner="cem"``) replaces steps 2-4 by cross-entropy
 search with the same model-evaluation budget.
 """
 
@@ -27,6 +29,11 @@ from ..errors import ArgumentError
 from .candidates import CandidateConfig, CommandLimits, candidate_commands
 from .predictors import History, Prediction
 from .projection import ProjectionConfig, cells_hit, project, unsafe_mask
+
+#: The default ``PlannerConfig.resolve_change``: 5% of mean relative change of ``s_eff``. Against 0 (a solve at every
+#: update) it halved the solves and the p95 latency, at the same success over 96 paired episodes (README,
+#: "Re-solving only when s_eff moved").
+RESOLVE_CHANGE = 0.05
 
 #: Latency stages of a cycle, in order.
 STAGES = ("field_update", "field_query", "candidates", "encode", "rollout", "decode", "cost", "projection")
@@ -54,9 +61,27 @@ class PlannerConfig:
     # gradient steps of a neural field's update (after the landmark re-solve of NeuralTimeToGo's resolve_landmarks,
     # which may run alone with 0 steps; without it a field needs >= 1)
     condition_steps: int = 8
+    # the smallest speed_change of the decoded s_eff since a robot's field was last solved (a grid field, a landmark
+    # field's landmark times) that solves it again (0: every update; the first update of an episode always solves).
+    # Fine-tuning runs at every update: gating it too stalled robots (README, "Re-solving only when s_eff moved")
+    resolve_change: float = RESOLVE_CHANGE
     cem_iterations: int = 2
     cem_elites: int = 4
     seed: int = 0
+
+    def __post_init__(self):
+        if self.condition_every < 1:
+            raise ArgumentError(f"PlannerConfig.condition_every must be >= 1 cycle, got {self.condition_every}")
+        if not (np.isfinite(self.resolve_change) and self.resolve_change >= 0):
+            raise ArgumentError(f"PlannerConfig.resolve_change must be a finite relative change >= 0, got "
+                                f"{self.resolve_change}")
+
+
+def speed_change(new: np.ndarray, old: np.ndarray) -> float:
+    """Mean relative change ``|new - old| / old`` of a speed grid [m/s] over the cells where ``old > 0`` (the free
+    cells of a field's speed): how far a newly decoded condition has moved from the one a field describes."""
+    cells = old > 0
+    return float(np.mean(np.abs(new[cells] - old[cells]) / old[cells])) if cells.any() else 0.0
 
 
 def candidate_costs(pred: Prediction, t_end, speed_at, cands, prev, infeasible, cost: CostConfig):
@@ -124,6 +149,9 @@ class Planner:
         self.unsafe_plan = unsafe_mask(grid, robot.footprint_radius, config.cost.margin)
         self.unsafe_exec = unsafe_mask(grid, robot.footprint_radius, config.projection.margin)
         self.cycles = 0
+        # per robot: the speed its field was last solved under (None: not yet) and how many grid solves it got
+        self.solved: list[np.ndarray | None] = [None] * len(speed_grids)
+        self.resolves = np.zeros(len(speed_grids), np.int64)
         self.timings: list[dict] = []
         self.flags: list[np.ndarray] = []
         self.rng = np.random.default_rng(config.seed)
@@ -238,16 +266,28 @@ class Planner:
         return best, times
 
     def _update_condition(self, state, idx) -> None:
-        """The physics condition of the robots' fields: ``s_eff`` decoded from their current context."""
+        """The physics condition of the robots' fields: ``s_eff`` decoded from their current context; the grid
+        solves redone for the robots where it moved by ``resolve_change`` or more since their last."""
         from ..wm.physics import speed_inputs
 
         if self._inputs is None:
             self._inputs = speed_inputs(self.grid, self.robot.footprint_radius)
         grids = self.predictor.speed_grid(state, self.grid, self.robot.footprint_radius, self._inputs)
+        speeds, solve = [], []
         for j, i in enumerate(idx):
-            self.speed_grids[i] = np.maximum(grids[j], 1e-3) * self.grid.free
-        self.field.set_speed_subset(idx, [self.speed_grids[i] for i in idx], self.config.condition_steps,
-                                    seed=self.config.seed + self.cycles)
+            new = np.maximum(grids[j], 1e-3) * self.grid.free
+            old = self.solved[i]
+            # "not <": a change that cannot be measured (NaN) solves, so 0 means every update whatever the speed
+            solve.append(old is None or not speed_change(new, old) < self.config.resolve_change)
+            if solve[-1]:
+                self.solved[i] = new
+            speeds.append(new)
+        records = self.field.set_speed_subset(idx, speeds, self.config.condition_steps,
+                                              seed=self.config.seed + self.cycles, solve=solve)
+        for i, rec in zip(idx, records):
+            self.resolves[i] += rec["solved"]  # a field without landmarks (pcntf-noresolve) solves nothing
+            # what the field now describes: the speed of the speed-limit penalty and of the episode's residual
+            self.speed_grids[i] = self.field.speeds[i]
 
 
 class _SubHistory:
@@ -261,13 +301,14 @@ class _SubHistory:
 
 
 def latency_summary(timings: list[dict]) -> dict:
-    """Median and p95 [ms] of the total cycle time, and the median and mean of every stage (the mean shows the
+    """Median, p95 and maximum [ms] of the total cycle time, and the median and mean of every stage (the mean shows the
     amortised cost of a stage that runs on some cycles only, the field update)."""
     if not timings:
         return {"cycles": 0}
     tot = np.array([sum(t.values()) for t in timings]) * 1e3
     out = {"cycles": len(timings), "latency_ms_median": float(np.median(tot)),
-           "latency_ms_p95": float(np.percentile(tot, 95)), "stages_ms_median": {}, "stages_ms_mean": {}}
+           "latency_ms_p95": float(np.percentile(tot, 95)), "latency_ms_max": float(tot.max()),
+           "stages_ms_median": {}, "stages_ms_mean": {}}
     for s in STAGES:
         v = np.array([t[s] for t in timings]) * 1e3
         out["stages_ms_median"][s] = float(np.median(v))

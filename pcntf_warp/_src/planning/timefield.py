@@ -1,8 +1,8 @@
 """Time-to-go ``T(x, g)`` for the planner: the grid solver's field or a neural time field, per robot of a batch.
 
 - :class:`GridTimeToGo`: the grid Eikonal solve for each robot's goal under a speed grid (the clearance speed
-  ``s_geo``, the decoded ``s_eff``, or the simulator's true envelope ``s*`` for the oracle), re-solved when the speed
-  changes; queried bilinearly (``sample_time``).
+  ``s_geo``, the decoded ``s_eff``, or the simulator's true envelope ``s*`` for the oracle), re-solved when the
+  planner asks (``PlannerConfig.resolve_change``); queried bilinearly (``sample_time``).
 - :class:`NeuralTimeToGo`: a :class:`~pcntf_warp._src.fields.model.TimeField` (one network per scene, any goal)
   queried in one batched call; :meth:`NeuralTimeToGo.condition` moves a per-robot copy to a new speed (the decoded
   physics condition) within a step budget: the NTFields Eikonal loss under that speed plus the grid solver's
@@ -63,10 +63,14 @@ class GridTimeToGo:
             t[j], g[j] = sample_time(self.solutions[i], points[j])
         return t, g
 
-    def set_speed_subset(self, idx, speeds, steps: int = 0, seed: int = 0) -> list[dict]:
-        """Re-solve robots ``idx`` under their new speeds (``steps`` is a neural field's budget; unused here)."""
-        self.set_speed(list(speeds), robots=idx)
-        return [{"steps": 0} for _ in idx]
+    def set_speed_subset(self, idx, speeds, steps: int = 0, seed: int = 0, solve=None) -> list[dict]:
+        """Re-solve robots ``idx`` under their new speeds; ``solve`` (one bool per robot, default all): the robots
+        to re-solve, the others keep their speed and solution (``steps`` is a neural field's budget; unused)."""
+        solve = [True] * len(idx) if solve is None else list(solve)
+        robots = [i for i, do in zip(idx, solve) if do]
+        if robots:
+            self.set_speed([s for s, do in zip(speeds, solve) if do], robots=robots)
+        return [{"steps": 0, "solved": bool(do)} for do in solve]
 
 
 class NeuralTimeToGo:
@@ -121,28 +125,32 @@ class NeuralTimeToGo:
         t[bad] = np.inf
         return t, g
 
-    def set_speed_subset(self, idx, speeds, steps: int, seed: int = 0) -> list[dict]:
-        """:meth:`condition` robots ``idx`` on their new speeds."""
-        return [self.condition(i, s, steps, seed=seed) for i, s in zip(idx, speeds)]
+    def set_speed_subset(self, idx, speeds, steps: int, seed: int = 0, solve=None) -> list[dict]:
+        """:meth:`condition` robots ``idx`` on their new speeds; ``solve`` (one bool per robot, default all):
+        whether to re-solve each one's landmarks."""
+        solve = [True] * len(idx) if solve is None else list(solve)
+        return [self.condition(i, s, steps, seed=seed, solve=do) for i, s, do in zip(idx, speeds, solve)]
 
     def condition(self, i: int, speed: np.ndarray, steps: int, batch: int = 512, lr: float = 5e-4,
-                  seed: int = 0) -> dict:
-        """Move robot ``i``'s field to ``speed [ny, nx]`` [m/s]: with ``resolve_landmarks``, re-solve its landmarks
-        under it; then ``steps`` gradient steps (see the module docstring); returns ``{"steps", "landmarks",
-        "eikonal", "data"}`` (``landmarks``: how many were re-solved)."""
+                  seed: int = 0, solve: bool = True) -> dict:
+        """Move robot ``i``'s field to ``speed [ny, nx]`` [m/s]: with ``resolve_landmarks`` and ``solve``, re-solve
+        its landmarks under it (without ``solve`` they stay those of the last re-solve); then ``steps`` gradient
+        steps (see the module docstring); returns ``{"steps", "landmarks", "solved", "eikonal", "data"}``
+        (``landmarks``: how many were re-solved)."""
         from ..eikonal.query import sample_time
         from ..eikonal.solver import EikonalConfig, solve_eikonal
         from ..fields.train import ntf_speed_loss, solve_landmarks
 
         speed = np.asarray(speed, np.float32)
-        self.speeds[i] = speed
-        rec = {"steps": 0, "landmarks": 0}
-        if steps <= 0 and self.sources is None:
+        resolve = self.sources is not None and solve
+        rec = {"steps": 0, "landmarks": 0, "solved": resolve}
+        if steps <= 0 and not resolve:  # nothing moves the field: it keeps describing its speed
             return rec
+        self.speeds[i] = speed
         if self.models[i] is self.base:
             self.models[i] = copy.deepcopy(self.base)
         model = self.models[i]
-        if self.sources is not None:
+        if resolve:
             times = solve_landmarks(self.grid, speed, self.sources)
             model.set_landmarks(times, self.grid.origin, self.grid.resolution, scale=float(model.landmark_scale))
             rec["landmarks"] = len(self.sources)
