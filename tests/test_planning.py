@@ -218,8 +218,13 @@ def test_speed_change_is_the_mean_relative_change_over_the_free_cells():
     (dict(condition_every=0), "condition_every must be >= 1 cycle, got 0"),
 ])
 def test_planner_config_refuses_bad_condition_settings(bad, message):
+    from pcntf_warp._src.planning.evaluate import NavConfig
+
     with pytest.raises(ArgumentError, match=message):
         PlannerConfig(**bad)
+    if "resolve_change" in bad:  # the benchmark's configuration passes it on, checked the same way
+        with pytest.raises(ArgumentError, match=message):
+            NavConfig(resolve_change=bad["resolve_change"])
 
 
 def test_simulator_predictor_is_the_environment(flat_scene):

@@ -146,8 +146,7 @@ def _fill_stack(T: np.ndarray) -> np.ndarray:
     val = np.zeros((g, outside + 1))
     val[:, :-1] = T.reshape(g, -1)
     val[:, :-1][:, bad.reshape(-1)] = 0.0
-    known = np.append(~bad.reshape(-1), True)  # the sentinel counts as known to the frontier, never to a mean
-    counts = np.append(np.ones(outside), 0.0)  # what a neighbour adds to a cell's count of known neighbours
+    known = np.append(~bad.reshape(-1), False).astype(np.float64)  # 1 where known: a neighbour's share of a count
 
     def neighbours(cells):  # [len, 4]: up, down, left, right (the order the sums are taken in)
         iy, ix = np.divmod(cells, nx)
@@ -157,15 +156,15 @@ def _fill_stack(T: np.ndarray) -> np.ndarray:
     cells = np.flatnonzero(bad)
     while cells.size:
         nbr = neighbours(cells)
-        have = np.where(known[nbr], counts[nbr], 0.0)
+        have = known[nbr]
         cnt = ((have[:, 0] + have[:, 1]) + have[:, 2]) + have[:, 3]
         grow = cnt > 0
         new, nbr = cells[grow], nbr[grow]
         v = val[:, nbr]  # [G, cells, 4]; unknown neighbours and the sentinel hold 0
         val[:, new] = (((v[..., 0] + v[..., 1]) + v[..., 2]) + v[..., 3]) / cnt[grow]
-        known[new] = True
+        known[new] = 1.0
         nxt = nbr.reshape(-1)
-        cells = np.unique(nxt[~known[nxt]])
+        cells = np.unique(nxt[(known[nxt] == 0.0) & (nxt != outside)])
     return val[:, :-1].reshape(g, ny, nx)
 
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from ..errors import ArgumentError
 from .methods import DEFAULT_METHODS, METHODS
-from .planner import RESOLVE_CHANGE
+from .planner import RESOLVE_CHANGE, Planner, PlannerConfig, latency_summary
 
 NAV_SCENE_SEED = 1000
 SUITES = ("rooms", "heldout", "terrain")
@@ -85,13 +85,10 @@ class NavConfig:
         if (not isinstance(self.field_landmarks, (int, np.integer)) or isinstance(self.field_landmarks, bool)
                 or self.field_landmarks < 1):
             raise ArgumentError(f"field_landmarks must be an integer >= 1, got {self.field_landmarks!r}")
-        if not (math.isfinite(self.resolve_change) and self.resolve_change >= 0):
-            raise ArgumentError(f"resolve_change must be a finite relative change >= 0, got {self.resolve_change}")
+        self.planner_config()  # checks resolve_change
 
-    def planner_config(self):
+    def planner_config(self) -> PlannerConfig:
         """The :class:`~.planner.PlannerConfig` every method plans with."""
-        from .planner import PlannerConfig
-
         return PlannerConfig(resolve_change=self.resolve_change)
 
     def field_config(self):
@@ -310,7 +307,6 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
     from ..eikonal.speed import footprint_blocked
     from ..fields.model import GeoSpeed
     from ..sim.speed import effective_speed_grid
-    from .planner import Planner, PlannerConfig
     from .predictors import KinematicPredictor, SimulatorPredictor, WorldModelPredictor
     from .timefield import GridTimeToGo, NeuralTimeToGo
 
@@ -376,7 +372,7 @@ def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int,
     t = env.done_step * 0.1
     success = env.goal_reached & ~env.collision
     return dict(success=success, time=t, length=length, collision=env.collision.copy(),
-                trajectory=np.stack(traj, 1), resolves=planner.resolves.copy(), planner=planner)
+                trajectory=np.stack(traj, 1), planner=planner)
 
 
 def episode_residual(planner, i: int, goal, n: int = 2000, seed: int = 0) -> float:
@@ -419,7 +415,7 @@ def episode_rows(res: dict, eps, seeds) -> list[dict]:
                         np.array([e.geodesic for e in eps]))
     return [dict(success=bool(res["success"][j]), collision=bool(res["collision"][j]), time=float(res["time"][j]),
                  length=float(res["length"][j]), spl=float(sc["spl"][j]), time_spl=float(sc["time_spl"][j]),
-                 resolves=int(res["resolves"][j]),
+                 resolves=int(res["planner"].resolves[j]),
                  residual=episode_residual(res["planner"], j, e.goal, seed=int(seed)))
             for j, (e, seed) in enumerate(zip(eps, seeds))]
 
@@ -438,8 +434,6 @@ def summarise(rows: list[dict]) -> dict:
 def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Path | None = None, progress=None,
                  log=print) -> dict:
     """Run every method of ``cfg`` on the same episodes of ``scenes``; returns the JSON of ``pcntf eval nav``."""
-    from .planner import latency_summary
-
     eps = plan_episodes(scenes, cfg.episodes, cfg)
     rows = {m: [] for m in cfg.methods}
     trajectories = {}
@@ -463,7 +457,7 @@ def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Pa
         lat_res = run_episodes(spec, scenes[first[0].scene], first, models, cfg, seed=cfg.seed,
                                max_cycles=cfg.latency_cycles)
         latency[name] = {**latency_summary(lat_res["planner"].timings),
-                         "latency_resolves": int(lat_res["resolves"].sum())}
+                         "latency_resolves": int(lat_res["planner"].resolves.sum())}
         log(f"{name}: success {np.mean([r['success'] for r in rows[name]]):.2f}, "
             f"latency {latency[name].get('latency_ms_median', float('nan')):.1f} ms")
         if out is not None:  # what is finished survives an interrupted run
