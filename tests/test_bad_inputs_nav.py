@@ -36,6 +36,8 @@ CASES = [
     Case("zero-field-landmarks", (*BASE, "--field-landmarks", "0"), ("--field-landmarks",)),
     Case("negative-resolve-change", (*BASE, "--resolve-change", "-0.1"), ("--resolve-change",)),
     Case("nan-resolve-change", (*BASE, "--resolve-change", "nan"), ("--resolve-change",)),
+    Case("field-steps-with-quick", (*BASE, "--quick", "--field-steps", "50"), ("--field-steps", "--quick"),
+         untouched=("{tmp}/out",)),
     Case("missing-elwm", (*BASE, "--methods", "pcntf", "--elwm", "{tmp}/none"), ("--elwm", "none"),
          untouched=("{tmp}/out/nav.json",)),
     Case("missing-physics", (*BASE, "--methods", "pcntf", "--elwm", "{fixtures}/elwm", "--physics", "{tmp}/np"),

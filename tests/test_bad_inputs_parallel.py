@@ -1,4 +1,5 @@
-"""Bad input on the parallel options of ``pcntf data generate`` (``--workers``, ``--ray-address``), one row per
+"""Bad input on the parallel options of ``pcntf data generate`` and ``pcntf eval nav`` (``--workers``,
+``--ray-address``), one row per
 case (see ``tests/badinput.py`` for the standard: one line naming what was wrong, a non-zero exit, nothing half
 written). Grow the table with every new option of an episode-parallel command."""
 
@@ -8,9 +9,10 @@ import sys
 
 import pytest
 
-from badinput import Case, run_case
+from badinput import SCENES, Case, run_case
 
 GEN = ("data", "generate", "--out", "{tmp}/ds", "--quick")
+NAV = ("eval", "nav", "--scene", str(SCENES / "rooms_0.usda"), "--quick", "--methods", "oracle", "--out", "{tmp}/nav")
 
 CASES = [
     Case("workers_zero", (*GEN, "--workers", "0"), ("--workers", ">= 1"), untouched=("{tmp}/ds",)),
@@ -18,6 +20,10 @@ CASES = [
     Case("workers_text", (*GEN, "--workers", "two"), ("--workers", "two"), untouched=("{tmp}/ds",)),
     Case("workers_float", (*GEN, "--workers", "1.5"), ("--workers", "1.5"), untouched=("{tmp}/ds",)),
     Case("ray_address_empty", (*GEN, "--ray-address", ""), ("--ray-address", "HOST:PORT"), untouched=("{tmp}/ds",)),
+    Case("nav_workers_zero", (*NAV, "--workers", "0"), ("--workers", ">= 1"), untouched=("{tmp}/nav",)),
+    Case("nav_workers_text", (*NAV, "--workers", "two"), ("--workers", "two"), untouched=("{tmp}/nav",)),
+    Case("nav_ray_address_blank", (*NAV, "--ray-address", " "), ("--ray-address", "HOST:PORT"),
+         untouched=("{tmp}/nav",)),
 ]
 
 #: Rows that need Ray installed (they reach the connection step); skipped where the extra is missing.
@@ -41,6 +47,9 @@ def test_ray_address_without_ray_names_the_extra(tmp_path, capsys, monkeypatch):
     case = Case("ray_missing", (*GEN, "--ray-address", "auto"), ("--ray-address", "pcntf-warp[ray]", "pip install"),
                 untouched=("{tmp}/ds",))
     run_case(case, tmp_path, capsys)
+    nav = Case("nav_ray_missing", (*NAV, "--ray-address", "auto"), ("--ray-address", "pcntf-warp[ray]", "pip install"),
+               untouched=("{tmp}/nav",))
+    run_case(nav, tmp_path, capsys)
 
 
 @pytest.mark.parametrize("case", RAY_CASES, ids=[c.id for c in RAY_CASES])

@@ -334,6 +334,10 @@ def test_field_cache_names_carry_the_landmark_count(flat_scene):
     assert field_cache_name(flat_scene, NavConfig(quick=True)).endswith("_landmarks_quick.pt")
     with pytest.raises(ArgumentError, match="field_landmarks"):
         NavConfig(field_landmarks=0)
+    with pytest.raises(ArgumentError, match="field_steps=50 with quick"):
+        NavConfig(quick=True, field_steps=50)
+    assert NavConfig().field_train_steps == 300 and NavConfig(quick=True).field_train_steps is None
+    assert field_cache_name(flat_scene, NavConfig()) == names[32]  # the default is the shipped 300-step field
 
 
 def test_a_cached_field_of_another_configuration_is_refused(tmp_path, flat_scene):
@@ -348,3 +352,19 @@ def test_a_cached_field_of_another_configuration_is_refused(tmp_path, flat_scene
     save_field(path, model, speed=GeoSpeed.for_robot(flat_scene.robot), grid=flat_scene.grid)
     with pytest.raises(CheckpointError, match=path.name):
         scene_field(flat_scene, tmp_path, cfg, log=lambda *a: None)
+
+
+def test_eval_nav_results_do_not_depend_on_the_workers(flat_scene, tmp_path):
+    """Two scenes' batches in two worker processes give the serial run's episodes, row for row, on the neural field
+    (torch), the grid field and the simulator."""
+    from pcntf_warp._src.planning.evaluate import NavConfig, NavModels, evaluate_nav, scene_field
+
+    cfg = NavConfig(episodes=4, methods=("antf", "antf-grid", "oracle"), scenes=2, quick=True, latency_cycles=3)
+    field = scene_field(flat_scene, tmp_path, cfg, log=lambda msg: None)
+    scenes = [flat_scene, flat_scene]
+    runs = [evaluate_nav(["a.usda", "b.usda"], scenes, cfg, NavModels(fields={0: field, 1: field}),
+                         log=lambda msg: None, workers=w) for w in (None, 2)]
+    serial, sharded = (r["per_episode"] for r in runs)
+    assert [r["episode"] for r in serial["oracle"]] == [0, 1, 2, 3]  # scene 0: episodes 0 and 1, scene 1: 2 and 3
+    assert serial == sharded
+    assert runs[0]["methods"]["oracle"]["success_rate"] == runs[1]["methods"]["oracle"]["success_rate"]

@@ -62,6 +62,17 @@ def init_warp():
     return wp
 
 
+def load_kernel_modules(*names: str, device: str = "cpu") -> None:
+    """Import the Warp kernel modules ``names`` (e.g. ``"kernels.rollout"``) and load them on ``device``, compiling
+    them into Warp's kernel cache if they are not there yet: what a parent process does before it starts workers
+    that launch them, so that the workers only ever read finished cache entries."""
+    import importlib
+
+    wp = init_warp()
+    for name in names:
+        wp.load_module(importlib.import_module(name), device=device)
+
+
 def parse_device(device) -> str:
     """The one device syntax of the project, shared by Warp and torch: ``"cpu"``, ``"cuda"`` (= ``"cuda:0"``),
     ``"cuda:N"`` with ``N >= 0``, or a ``torch.device``; returns the canonical name. Existence is not checked."""

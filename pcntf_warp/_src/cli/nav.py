@@ -6,7 +6,7 @@ from .args import add_force, nonnegative_float, positive_float, positive_int, se
 
 
 def register_eval(es) -> None:
-    from ..planning.evaluate import SUITES
+    from ..planning.evaluate import NAV_FIELD_STEPS, SUITES
     from ..planning.methods import DEFAULT_METHODS, METHODS
     from ..planning.planner import RESOLVE_CHANGE
 
@@ -40,7 +40,9 @@ def register_eval(es) -> None:
     n.add_argument("--fields", default="runs/fields", help="cache of per-scene time fields and benchmark scenes "
                    "(default runs/fields; trained once per scene)")
     n.add_argument("--field-steps", type=positive_int, default=None,
-                   help="training steps of a scene's neural field when it is trained (default: the preset)")
+                   help=f"training steps of a scene's neural field when it is trained (default {NAV_FIELD_STEPS}, "
+                   "what every figure uses; the field preset has 1,250; not with --quick, which trains the quick "
+                   "preset)")
     n.add_argument("--field-landmarks", type=positive_int, default=32,
                    help="landmarks of a scene's neural field when it is trained (default 32; the planner re-solves "
                    "them when the physics condition moves, see --resolve-change)")
@@ -52,7 +54,18 @@ def register_eval(es) -> None:
     n.add_argument("--latency-cycles", type=positive_int, default=40, help="cycles of the single-robot latency run")
     n.add_argument("--out", default="out/nav", help="output folder (default out/nav)")
     n.add_argument("--quick", action="store_true", help="a few episodes, small fields (seconds to minutes)")
-    n.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
+    n.add_argument("--threads", type=positive_int, default=2,
+                   help="torch threads of every episode batch, in this process and in each worker (default 2; the "
+                   "results depend on it at round-off level, not on --workers: with --workers N on C cores, give "
+                   "C / N)")
+    n.add_argument("--workers", type=positive_int, default=None, metavar="N",
+                   help="run each method's per-scene episode batches in N worker processes (default 1: in this "
+                   "process); the results are the same for any N; the latency runs follow in this process, after the "
+                   "workers are shut down")
+    n.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="run the per-scene batches as Ray tasks on the cluster at ADDR ('auto', HOST:6379 or "
+                   "ray://HOST:10001; 'local' starts a private Ray on this machine), one task per scene; needs the "
+                   "ray extra: pip install 'pcntf-warp[ray]'")
     add_force(n)
     n.add_argument("--json", action="store_true", help="print the results as JSON")
     n.set_defaults(func=run)
@@ -64,6 +77,7 @@ def run(args) -> int:
     from pathlib import Path
 
     import torch
+    from tqdm import tqdm
 
     from ..errors import ArgumentError
     from ..io import _json_default, claim_output, write_json
@@ -72,6 +86,7 @@ def run(args) -> int:
         evaluate_nav,
         finetuned_field,
         load_world_models,
+        nav_workers,
         scene_field,
         suite_scenes,
     )
@@ -82,6 +97,9 @@ def run(args) -> int:
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         raise ArgumentError(f"--methods: unknown method(s) {bad or methods!r}; choose from {','.join(METHODS)}")
+    if args.quick and args.field_steps is not None:
+        raise ArgumentError(f"--field-steps {args.field_steps} with --quick, which trains the quick preset's fields: "
+                            "drop one of them")
     episodes = min(args.episodes, 4) if args.quick else args.episodes
     cfg = NavConfig(episodes=episodes, seed=args.seed, methods=methods, scenes=1 if args.quick else args.scenes,
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
@@ -90,28 +108,28 @@ def run(args) -> int:
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")
-    torch.set_num_threads(args.threads)
-    cache = Path(args.fields)
-    wms = {METHODS[m].world_model for m in methods} - {None}
-    models = load_world_models(wms, args.elwm, args.generic, args.physics, args.finetuned)
-    if args.suite:
-        per = -(-cfg.episodes // cfg.scenes)
-        paths, scenes = suite_scenes(args.suite, cfg.scenes, per, cache)
-    else:
-        paths, scenes = [Path(args.scene)], [load_scene(args.scene)]
-    log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
-    if any(METHODS[m].field == "neural" for m in methods):
-        for i, scene in enumerate(scenes):
-            models.fields[i] = scene_field(scene, cache, cfg, log=log)
-            tuned = finetuned_field(scene, args.finetuned) if "pcntf-ft" in methods else None
-            if tuned is not None:
-                models.finetuned_fields[i] = tuned
-    out.mkdir(parents=True, exist_ok=True)
-    from tqdm import tqdm
-
-    with tqdm(total=cfg.episodes * len(methods), desc="eval nav", unit="episode", disable=args.json,
-              file=sys.stderr) as bar:
-        result = evaluate_nav(paths, scenes, cfg, models, out=out, progress=bar.update, log=log)
+    # entered first: a bad --workers / --ray-address, a missing Ray or an unreachable cluster fails before any work
+    with nav_workers(args.workers, args.ray_address) as workers:
+        torch.set_num_threads(args.threads)
+        cache = Path(args.fields)
+        wms = {METHODS[m].world_model for m in methods} - {None}
+        models = load_world_models(wms, args.elwm, args.generic, args.physics, args.finetuned)
+        if args.suite:
+            per = -(-cfg.episodes // cfg.scenes)
+            paths, scenes = suite_scenes(args.suite, cfg.scenes, per, cache)
+        else:
+            paths, scenes = [Path(args.scene)], [load_scene(args.scene)]
+        log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
+        if any(METHODS[m].field == "neural" for m in methods):
+            for i, scene in enumerate(scenes):
+                models.fields[i] = scene_field(scene, cache, cfg, log=log)
+                tuned = finetuned_field(scene, args.finetuned) if "pcntf-ft" in methods else None
+                if tuned is not None:
+                    models.finetuned_fields[i] = tuned
+        out.mkdir(parents=True, exist_ok=True)
+        with tqdm(total=cfg.episodes * len(methods), desc="eval nav", unit="episode", disable=args.json,
+                  file=sys.stderr) as bar:
+            result = evaluate_nav(paths, scenes, cfg, models, out=out, progress=bar.update, log=log, workers=workers)
     write_json(out / "nav.json", result)
     if args.json:
         brief = {k: v for k, v in result.items() if k not in ("per_episode", "episode_table")}

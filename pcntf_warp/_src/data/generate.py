@@ -253,6 +253,7 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
     bit-identical results. ``progress`` (a tqdm bar or None) advances by one per robot-step.
     """
     from .. import parallel
+    from ..sim.sensors import portable_scenes
 
     if not plans:
         return Episodes({})
@@ -262,7 +263,7 @@ def simulate_episodes(plans: list[EpisodePlan], scenes, config: DatasetConfig, p
     if not isinstance(workers, parallel.Workers):
         with parallel.Workers(workers, warm=warm_kernels) as pool:
             return simulate_episodes(plans, scenes, config, progress, pool)
-    source = scenes if workers.serial else _portable_scenes(scenes)
+    source = scenes if workers.serial else portable_scenes(scenes)
     update = progress.update if progress is not None else None
     parts = workers.map_shards(_simulate_chunk, plans, source, config, progress=update, what="episode")
     arrays = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
@@ -277,34 +278,14 @@ WORKER_MODULES = ("pcntf_warp._src.data.generate", "pcntf_warp.sim", "pcntf_warp
 def warm_kernels() -> None:
     """Load (compiling once into Warp's shared kernel cache) every Warp module :func:`simulate_episodes` launches,
     so parallel workers only read finished cache entries."""
-    from ..runtime import init_warp
+    from ..runtime import load_kernel_modules
 
-    wp = init_warp()
-    import kernels.rollout
-    import kernels.sensors
-
-    for module in (kernels.rollout, kernels.sensors):
-        wp.load_module(module, device="cpu")
+    load_kernel_modules("kernels.rollout", "kernels.sensors")
 
 
 def split_seed(config: DatasetConfig, split_index: int) -> int:
     """Seed of the sensor noise of one split (IMU ``seed``, camera ``seed + 1``)."""
     return int(np.random.default_rng([config.seed, 2, split_index]).integers(2**31))
-
-
-def _portable_scenes(scenes) -> tuple:
-    """The scenes as workers need them (picklable): without the Newton model, which the simulation does not use
-    (building it would import Newton in every worker), and with the obstacle mesh the renderer needs."""
-    from dataclasses import replace
-
-    from ..sim.sensors import obstacle_mesh
-
-    out = []
-    for scene in scenes:
-        mesh = scene.cache.get("obstacle_mesh") or obstacle_mesh(scene.obstacles)
-        scene.cache["obstacle_mesh"] = mesh
-        out.append(replace(scene, model=None, cache={"obstacle_mesh": mesh}))
-    return tuple(out)
 
 
 def _simulate_chunk(plans, start: int, report, scenes, config: DatasetConfig) -> dict:

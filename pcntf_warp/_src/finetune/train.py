@@ -229,13 +229,13 @@ class _EnvSensing:
 
 # -- sources and outputs --------------------------------------------------------------------------------------------
 def scene_fields(scenes, cache: Path, quick: bool, log=print) -> tuple[dict, list[str]]:
-    """The scenes' neural time fields of 300 steps (``quick``: the quick preset), in the cache layout of ``pcntf eval
-    nav --field-steps 300`` (``cache/fields``; else the shipped ``checkpoints/fields``; else trained and cached in
+    """The scenes' neural time fields of ``NAV_FIELD_STEPS`` (300) steps (``quick``: the quick preset), in the cache
+    layout of ``pcntf eval nav`` (``cache/fields``; else the shipped ``checkpoints/fields``; else trained and cached in
     ``cache``), and the file each came from."""
     from ..nav_demo import CHECKPOINTS
     from ..planning.evaluate import NavConfig, field_cache_name, scene_field
 
-    cfg = NavConfig(episodes=1, quick=quick, field_steps=None if quick else 300)
+    cfg = NavConfig(episodes=1, quick=quick)
     fields, sources = {}, []
     for i, scene in enumerate(scenes):
         name = field_cache_name(scene, cfg)

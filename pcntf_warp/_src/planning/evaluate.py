@@ -41,6 +41,9 @@ from .methods import DEFAULT_METHODS, METHODS
 from .planner import RESOLVE_CHANGE, Planner, PlannerConfig, latency_summary
 
 NAV_SCENE_SEED = 1000
+#: Training steps of a benchmark scene's neural field: what every navigation figure and the demo use (the field
+#: preset's 1,250 steps take about 10 min a scene on 2 cores, 300 about 2 min; ``field_steps=1250`` trains those).
+NAV_FIELD_STEPS = 300
 SUITES = ("rooms", "heldout", "terrain")
 #: (split, probability) of an episode's regime.
 REGIME_MIX = (("in_range", 0.4), ("extrap_actuation", 0.2), ("extrap_payload", 0.2), ("extrap_ground", 0.2))
@@ -60,7 +63,8 @@ class NavConfig:
     friction_scale: float | None = None  # overrides the drawn regimes
     goal_radius: float = 0.3  # [m]
     latency_cycles: int = 40
-    field_steps: int | None = None  # neural-field training steps per scene (None: the preset)
+    # neural-field training steps per scene (None: NAV_FIELD_STEPS); quick trains the quick preset (leave None)
+    field_steps: int | None = None
     # landmarks of a scene's neural field (FieldConfig's default; 64 navigated no better in 24 paired episodes per
     # suite, and the planner re-solves every landmark when the decoded condition moves: README, "Landmarks: 32 or
     # 64")
@@ -85,7 +89,19 @@ class NavConfig:
         if (not isinstance(self.field_landmarks, (int, np.integer)) or isinstance(self.field_landmarks, bool)
                 or self.field_landmarks < 1):
             raise ArgumentError(f"field_landmarks must be an integer >= 1, got {self.field_landmarks!r}")
+        if self.field_steps is not None:
+            if self.quick:
+                raise ArgumentError(f"field_steps={self.field_steps} with quick, which trains the quick preset's "
+                                    "fields: leave field_steps unset")
+            if not isinstance(self.field_steps, (int, np.integer)) or self.field_steps < 1:
+                raise ArgumentError(f"field_steps must be an integer >= 1, got {self.field_steps!r}")
         self.planner_config()  # checks resolve_change
+
+    @property
+    def field_train_steps(self) -> int | None:
+        """The training steps of a scene's neural field: ``field_steps`` or :data:`NAV_FIELD_STEPS`; None with
+        ``quick`` (the quick preset's)."""
+        return None if self.quick else int(self.field_steps or NAV_FIELD_STEPS)
 
     def planner_config(self) -> PlannerConfig:
         """The :class:`~.planner.PlannerConfig` every method plans with."""
@@ -265,7 +281,7 @@ def field_cache_name(scene, cfg: NavConfig) -> str:
     from ..fields.model import scene_hash
 
     config = cfg.field_config()
-    steps_tag = "quick" if cfg.quick else f"s{cfg.field_steps or 'preset'}"
+    steps_tag = "quick" if cfg.quick else f"s{cfg.field_train_steps}"
     encoding = config.encoding
     if encoding == "landmarks" and config.landmarks != UNNAMED_LANDMARKS and not cfg.quick:
         encoding += str(config.landmarks)
@@ -288,9 +304,7 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
             raise CheckpointError(f"cached time field {str(path)!r} was trained with another configuration than its "
                                   f"name says ({model.config} != {config}); delete it to retrain")
         return model
-    train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig()
-    if cfg.field_steps is not None:
-        train = train.with_steps(cfg.field_steps)
+    train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig().with_steps(cfg.field_train_steps)
     t0 = time.perf_counter()
     res = train_field(scene, config, train)
     speed = GeoSpeed.for_robot(scene.robot)
@@ -431,40 +445,102 @@ def summarise(rows: list[dict]) -> dict:
             "resolves_mean": mean("resolves"), "success_ci": wilson_interval(s, n)}
 
 
+#: The Warp modules a navigation worker launches (the simulator, the renderer, the grid solver).
+NAV_KERNELS = ("kernels.eikonal", "kernels.rollout", "kernels.sensors")
+
+
+def warm_nav_kernels() -> None:
+    """Load :data:`NAV_KERNELS` in this process (compiling them into Warp's shared cache if needed) before navigation
+    workers start, so that they only read finished cache entries."""
+    from ..runtime import load_kernel_modules
+
+    load_kernel_modules(*NAV_KERNELS)
+
+
+def nav_workers(workers: int | None = None, ray_address: str | None = None):
+    """The :class:`~pcntf_warp._src.parallel.Workers` of :func:`evaluate_nav` (enter it early to find a bad option
+    or an unreachable Ray cluster before any work)."""
+    from ..parallel import Workers
+
+    return Workers(workers, ray_address, warm=warm_nav_kernels)
+
+
+def _run_nav_jobs(jobs, start, report, scenes, eps, models: NavModels, cfg: NavConfig, threads: int) -> list[dict]:
+    """Run ``jobs``, ``(method, scene index)`` pairs, each the episodes of that scene in one :func:`run_episodes`
+    batch (seeded by the scene) with ``threads`` torch threads (restored afterwards): per job its episode indices,
+    metric rows and, for scene 0, the trajectories."""
+    import torch
+
+    saved = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    try:
+        out = []
+        for name, si in jobs:
+            idx = [i for i, e in enumerate(eps) if e.scene == si]
+            sub = [eps[i] for i in idx]
+            res = run_episodes(METHODS[name], scenes[si], sub, models, cfg, seed=cfg.seed * 1000 + si)
+            out.append(dict(episodes=idx, rows=episode_rows(res, sub, seeds=idx),
+                            trajectory=res["trajectory"] if si == 0 else None))
+            report(len(sub))
+        return out
+    finally:
+        torch.set_num_threads(saved)
+
+
 def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Path | None = None, progress=None,
-                 log=print) -> dict:
-    """Run every method of ``cfg`` on the same episodes of ``scenes``; returns the JSON of ``pcntf eval nav``."""
+                 log=print, workers=None) -> dict:
+    """Run every method of ``cfg`` on the same episodes of ``scenes``; returns the JSON of ``pcntf eval nav``.
+
+    For each method, the episodes of each scene are one batch. ``workers`` (a number of local processes, or the
+    entered :func:`nav_workers`, also for Ray) runs the scenes' batches side by side; default: one after another in
+    this process. Every batch runs with this process's torch thread count, wherever it runs, and a batch is the same
+    batch whoever runs it, so the episodes' results do not depend on ``workers`` (with N workers on C cores, give
+    each C / N threads: ``torch.set_num_threads``, ``pcntf eval nav --threads``). One scene is one batch: nothing to
+    share out. ``workers`` is closed when every method's batches are done; then the methods' single-robot latency
+    runs follow, in this process, each after an untimed warm-up of two cycles (so that the one-time costs of a first
+    cycle, which a serial run's batches have already paid, are paid in both cases before the clock starts). Idle
+    workers left open slowed this process's torch by 1.7-2.8x (ANTF 4.2 -> 7.3 ms median, PC-NTF about 40 -> 110
+    ms, 2 torch threads here, 1-2 in each worker); closed, the latency is the serial run's."""
+    import torch
+
+    from ..parallel import Workers
+    from ..sim.sensors import portable_scenes
+
+    if not isinstance(workers, Workers):
+        with nav_workers(workers) as pool:
+            return evaluate_nav(scene_paths, scenes, cfg, models, out, progress, log, pool)
+    from ..io import write_json
+
     eps = plan_episodes(scenes, cfg.episodes, cfg)
+    scene_ids = sorted({e.scene for e in eps})
+    source = scenes if workers.serial else portable_scenes(scenes)
+    threads = torch.get_num_threads()
     rows = {m: [] for m in cfg.methods}
     trajectories = {}
+    for name in cfg.methods:
+        done = workers.map_shards(_run_nav_jobs, [(name, si) for si in scene_ids], source, eps, models, cfg, threads,
+                                  chunks=len(scene_ids), progress=progress, what=f"{name} episodes of scene")
+        for job in (j for part in done for j in part):
+            for i, row in zip(job["episodes"], job["rows"]):
+                rows[name].append(dict(episode=i, split=eps[i].split, **row))
+            if job["trajectory"] is not None:
+                trajectories[name] = job["trajectory"]
+        log(f"{name}: success {np.mean([r['success'] for r in rows[name]]):.2f}")
+        if out is not None:  # what is finished survives an interrupted run
+            write_json(out / "nav.partial.json", {"methods": {m: summarise(rows[m]) for m in rows if rows[m]},
+                                                  "per_episode": rows})
+    workers.close()  # idle workers slow this process's torch (see above): the latency runs go without them
     latency = {}
     for name in cfg.methods:
         spec = METHODS[name]
-        for si, scene in enumerate(scenes):
-            idx = [i for i, e in enumerate(eps) if e.scene == si]
-            if not idx:
-                continue
-            sub = [eps[i] for i in idx]
-            res = run_episodes(spec, scene, sub, models, cfg, seed=cfg.seed * 1000 + si)
-            for i, row in zip(idx, episode_rows(res, sub, seeds=idx)):
-                rows[name].append(dict(episode=i, split=eps[i].split, **row))
-            if si == 0:
-                trajectories[name] = res["trajectory"]
-            if progress is not None:
-                progress(len(sub))
         # one robot (two for the shuffled-M ablation, which swaps M between robots)
         first = [e for e in eps if e.scene == eps[0].scene][: 2 if spec.shuffle_M else 1]
-        lat_res = run_episodes(spec, scenes[first[0].scene], first, models, cfg, seed=cfg.seed,
-                               max_cycles=cfg.latency_cycles)
+        for cycles in (2, cfg.latency_cycles):  # the warm-up, then the timed run
+            lat_res = run_episodes(spec, scenes[first[0].scene], first, models, cfg, seed=cfg.seed,
+                                   max_cycles=cycles)
         latency[name] = {**latency_summary(lat_res["planner"].timings),
                          "latency_resolves": int(lat_res["planner"].resolves.sum())}
-        log(f"{name}: success {np.mean([r['success'] for r in rows[name]]):.2f}, "
-            f"latency {latency[name].get('latency_ms_median', float('nan')):.1f} ms")
-        if out is not None:  # what is finished survives an interrupted run
-            from ..io import write_json
-
-            write_json(out / "nav.partial.json", {"methods": {m: {**summarise(rows[m]), **latency[m]}
-                                                              for m in latency}, "per_episode": rows})
+        log(f"{name}: latency median {latency[name].get('latency_ms_median', float('nan')):.1f} ms")
     result = {"episodes": len(eps), "suite_scenes": [str(p) for p in scene_paths], "methods": {}, "splits": {},
               "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
               "regime_mix": dict(REGIME_MIX)}

@@ -115,6 +115,20 @@ def obstacle_mesh(obstacles):
             np.concatenate(colors).astype(np.float32))
 
 
+def portable_scenes(scenes) -> tuple:
+    """The scenes as worker processes need them (picklable): without the Newton model, which the simulation does not
+    use (building it would import Newton in every worker), and with the obstacle mesh the renderer needs (built
+    once, kept in each scene's cache)."""
+    from dataclasses import replace
+
+    out = []
+    for scene in scenes:
+        mesh = scene.cache.get("obstacle_mesh") or obstacle_mesh(scene.obstacles)
+        scene.cache["obstacle_mesh"] = mesh
+        out.append(replace(scene, model=None, cache={"obstacle_mesh": mesh}))
+    return tuple(out)
+
+
 class SceneRenderer:
     """Renders RGB-D frames of robots in one or more loaded scenes (world index = position in ``scenes``)."""
 
