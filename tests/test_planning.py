@@ -289,6 +289,7 @@ def test_eval_nav_quick_runs_paired_episodes(tmp_path, capsys, flat_scene_path, 
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert out["episodes"] == 4
+    assert out["config"]["field_train_steps"] is None  # --quick: the quick preset
     for name in methods.split(","):
         m = out["methods"][name]
         for key in ("success_rate", "spl", "time_spl", "collision_rate", "eikonal_residual", "latency_ms_median",

@@ -542,7 +542,8 @@ def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Pa
                          "latency_resolves": int(lat_res["planner"].resolves.sum())}
         log(f"{name}: latency median {latency[name].get('latency_ms_median', float('nan')):.1f} ms")
     result = {"episodes": len(eps), "suite_scenes": [str(p) for p in scene_paths], "methods": {}, "splits": {},
-              "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
+              "config": {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
+                         "field_train_steps": cfg.field_train_steps},
               "regime_mix": dict(REGIME_MIX)}
     for name in cfg.methods:
         result["methods"][name] = {**summarise(rows[name]), **latency[name]}
