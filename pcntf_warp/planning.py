@@ -21,6 +21,7 @@ from ._src.planning.evaluate import (
     episode_scores,
     evaluate_nav,
     load_world_models,
+    nav_workers,
     optimal_time,
     plan_episodes,
     run_episodes,
@@ -65,6 +66,6 @@ __all__ = [
     "KinematicPredictor", "MethodSpec", "NavConfig", "NavEpisode", "NavModels", "NeuralTimeToGo", "Planner",
     "PlannerConfig", "Prediction", "ProjectionConfig", "SimulatorPredictor", "WorldModelPredictor", "arc_is_safe",
     "candidate_commands", "candidate_costs", "draw_regimes", "episode_scores", "evaluate_nav", "latency_summary",
-    "load_world_models", "optimal_time", "plan_episodes", "project", "run_episodes", "scene_field", "speed_change",
-    "suite_scenes", "summarise", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
+    "load_world_models", "nav_workers", "optimal_time", "plan_episodes", "project", "run_episodes", "scene_field",
+    "speed_change", "suite_scenes", "summarise", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
 ]

@@ -71,6 +71,19 @@ def device(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def add_workers(parser: argparse.ArgumentParser, runs: str, ray_tasks: str, same: str) -> None:
+    """``--workers N`` and ``--ray-address ADDR`` of an episode-parallel command (:class:`~..parallel.Workers`):
+    ``runs`` says what the workers do, ``ray_tasks`` how many Ray tasks there are, ``same`` what stays the same for
+    any N."""
+    parser.add_argument("--workers", type=positive_int, default=None, metavar="N",
+                        help=f"{runs} in N worker processes (default 1: in this process; with --ray-address: "
+                        f"{ray_tasks}); {same}")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="run the workers as tasks on the Ray cluster at ADDR ('auto', HOST:6379 or "
+                        "ray://HOST:10001; 'local' starts a private Ray on this machine); needs the ray extra: "
+                        "pip install 'pcntf-warp[ray]'")
+
+
 def add_force(parser: argparse.ArgumentParser) -> None:
     """``--force``: replace an existing output (atomically) instead of refusing to."""
     parser.add_argument("--force", action="store_true", help="replace the output if it already exists")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .args import add_force, positive_int, seed
+from .args import add_force, add_workers, seed
 
 
 def register(sub) -> None:
@@ -17,14 +17,8 @@ def register(sub) -> None:
     g.add_argument("--quick", action="store_true", help="tiny dataset for smoke tests")
     g.add_argument("--seed", type=seed, default=0, help="dataset seed, an integer in [0, 2**32) (default 0)")
     add_force(g)
-    g.add_argument("--workers", type=positive_int, default=None, metavar="N",
-                   help="simulate the episodes in N worker processes (default 1: in this process; with "
-                   "--ray-address: N Ray tasks per split, default the cluster's CPUs); the dataset is identical "
-                   "for any N")
-    g.add_argument("--ray-address", default=None, metavar="ADDR",
-                   help="run the workers as tasks on the Ray cluster at ADDR ('auto', HOST:6379 or "
-                   "ray://HOST:10001; 'local' starts a private Ray on this machine); needs the ray extra: "
-                   "pip install 'pcntf-warp[ray]'")
+    add_workers(g, "simulate the episodes", "N Ray tasks per split, default the cluster's CPUs",
+                "the dataset is identical for any N")
     g.add_argument("--json", action="store_true", help="print the manifest as JSON")
     g.set_defaults(func=_generate)
     i = ds.add_parser("info", help="summarise a dataset",

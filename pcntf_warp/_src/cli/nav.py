@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .args import add_force, nonnegative_float, positive_float, positive_int, seed
+from .args import add_force, add_workers, nonnegative_float, positive_float, positive_int, seed
 
 
 def register_eval(es) -> None:
@@ -58,14 +58,9 @@ def register_eval(es) -> None:
                    help="torch threads of every episode batch, in this process and in each worker (default 2; the "
                    "results depend on it at round-off level, not on --workers: with --workers N on C cores, give "
                    "C / N)")
-    n.add_argument("--workers", type=positive_int, default=None, metavar="N",
-                   help="run each method's per-scene episode batches in N worker processes (default 1: in this "
-                   "process); the results are the same for any N; the latency runs follow in this process, after the "
-                   "workers are shut down")
-    n.add_argument("--ray-address", default=None, metavar="ADDR",
-                   help="run the per-scene batches as Ray tasks on the cluster at ADDR ('auto', HOST:6379 or "
-                   "ray://HOST:10001; 'local' starts a private Ray on this machine), one task per scene; needs the "
-                   "ray extra: pip install 'pcntf-warp[ray]'")
+    add_workers(n, "run each method's per-scene episode batches", "one Ray task per scene",
+                "the results are the same for any N; the latency runs follow in this process, after the workers "
+                "are shut down")
     add_force(n)
     n.add_argument("--json", action="store_true", help="print the results as JSON")
     n.set_defaults(func=run)
