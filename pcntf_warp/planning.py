@@ -12,11 +12,13 @@ Example (success: ``out["methods"]["oracle"]["success_rate"]`` near 1, ANTF's ti
 
 from ._src.planning.candidates import CandidateConfig, CommandLimits, candidate_commands, unicycle, wrap
 from ._src.planning.evaluate import (
+    MAP_KINDS,
     REGIME_MIX,
     SUITES,
     NavConfig,
     NavEpisode,
     NavModels,
+    blank_scene,
     draw_regimes,
     episode_scores,
     evaluate_nav,
@@ -30,6 +32,7 @@ from ._src.planning.evaluate import (
     summarise,
     wilson_interval,
 )
+from ._src.planning.maps import KnownMaps, OnlineMaps
 from ._src.planning.methods import ABLATION_METHODS, DEFAULT_METHODS, METHODS, MethodSpec
 from ._src.planning.planner import (
     STAGES,
@@ -55,17 +58,19 @@ from ._src.planning.projection import (
     TURN_ONLY,
     ProjectionConfig,
     arc_is_safe,
+    cells_hit,
     project,
     unsafe_mask,
 )
 from ._src.planning.timefield import GridTimeToGo, NeuralTimeToGo
 
 __all__ = [
-    "ABLATION_METHODS", "ADMITTED", "DEFAULT_METHODS", "EMERGENCY_STOP", "METHODS", "REGIME_MIX", "SLOWED", "STAGES",
-    "SUITES", "TURN_ONLY", "CandidateConfig", "CommandLimits", "CostConfig", "GridTimeToGo", "History",
-    "KinematicPredictor", "MethodSpec", "NavConfig", "NavEpisode", "NavModels", "NeuralTimeToGo", "Planner",
-    "PlannerConfig", "Prediction", "ProjectionConfig", "SimulatorPredictor", "WorldModelPredictor", "arc_is_safe",
-    "candidate_commands", "candidate_costs", "draw_regimes", "episode_scores", "evaluate_nav", "latency_summary",
-    "load_world_models", "nav_workers", "optimal_time", "plan_episodes", "project", "run_episodes", "scene_field",
-    "speed_change", "suite_scenes", "summarise", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
+    "ABLATION_METHODS", "ADMITTED", "DEFAULT_METHODS", "EMERGENCY_STOP", "MAP_KINDS", "METHODS", "REGIME_MIX", "SLOWED",
+    "STAGES", "SUITES", "TURN_ONLY", "CandidateConfig", "CommandLimits", "CostConfig", "GridTimeToGo", "History",
+    "KinematicPredictor", "KnownMaps", "MethodSpec", "NavConfig", "NavEpisode", "NavModels", "NeuralTimeToGo",
+    "OnlineMaps", "Planner", "PlannerConfig", "Prediction", "ProjectionConfig", "SimulatorPredictor",
+    "WorldModelPredictor", "arc_is_safe", "blank_scene", "candidate_commands", "candidate_costs", "cells_hit",
+    "draw_regimes", "episode_scores", "evaluate_nav", "latency_summary", "load_world_models", "nav_workers",
+    "optimal_time", "plan_episodes", "project", "run_episodes", "scene_field", "speed_change", "suite_scenes",
+    "summarise", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
 ]

@@ -32,7 +32,7 @@ CASES = [
     Case("repeated-method", (*BASE, "--methods", "antf,antf"), ("methods repeat",)),
     Case("negative-payload", (*BASE, "--payload", "-3"), ("--payload",)),
     Case("zero-friction", (*BASE, "--friction-scale", "0"), ("--friction-scale",)),
-    Case("online-map", (*BASE, "--map", "online"), ("--map",)),
+    Case("unknown-map", (*BASE, "--map", "sketch"), ("--map", "sketch")),
     Case("zero-field-landmarks", (*BASE, "--field-landmarks", "0"), ("--field-landmarks",)),
     Case("negative-resolve-change", (*BASE, "--resolve-change", "-0.1"), ("--resolve-change",)),
     Case("nan-resolve-change", (*BASE, "--resolve-change", "nan"), ("--resolve-change",)),

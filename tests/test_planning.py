@@ -159,7 +159,7 @@ class _CountingNeuralField:
 
     def __init__(self, grid_field):
         self.inner, self.solves = grid_field, []
-        self.goals, self.blocked, self.speeds = grid_field.goals, grid_field.blocked, list(grid_field.speeds)
+        self.goals, self.blockeds, self.speeds = grid_field.goals, grid_field.blockeds, list(grid_field.speeds)
 
     def query_subset(self, idx, points, grad=True):
         return self.inner.query_subset(idx, points, grad)
@@ -321,7 +321,7 @@ def test_a_field_conditioned_without_gradient_steps_is_refused(flat_scene):
                 config=PlannerConfig(condition_steps=0))
     Planner("pcntf", g, flat_scene.robot, field, KinematicPredictor(), [s], condition=True)
     with pytest.raises(ArgumentError, match="resolve_landmarks needs a landmark field, got the 'fourier'"):
-        NeuralTimeToGo(model, g, field.blocked, np.array([[5.5, 0.8]]), s, resolve_landmarks=True)
+        NeuralTimeToGo(model, g, field.blockeds[0], np.array([[5.5, 0.8]]), s, resolve_landmarks=True)
 
 
 def test_field_cache_names_carry_the_landmark_count(flat_scene):

@@ -28,9 +28,11 @@ def register_eval(es) -> None:
     n.add_argument("--payload", type=nonnegative_float, default=None, help="payload [kg] for every episode")
     n.add_argument("--friction-scale", type=positive_float, default=None,
                    help="friction scale for every episode (e.g. 0.15: traction binds)")
-    n.add_argument("--map", choices=["known"], default="known",
-                   help="the map the methods plan on: known (the scene's grid; the online map is not wired into "
-                   "the closed loop yet)")
+    n.add_argument("--map", choices=["known", "online"], default="known",
+                   help="the map the methods plan on: known (default: the scene's grid) or online (each robot starts "
+                   "from an empty map built from its depth camera every cycle; its field is re-solved and "
+                   "fine-tuned on it every 10 cycles, the neural fields start untrained (the landmark bound) on the "
+                   "scene's box without obstacles, and the projection executes only into observed free space)")
     n.add_argument("--elwm", default="runs/elwm", help="ELWM training folder (default runs/elwm)")
     n.add_argument("--generic", default="runs/generic", help="generic-WM training folder (default runs/generic)")
     n.add_argument("--physics", default="runs/physics", help="folder with elwm_physics.pt and generic_physics.pt "
@@ -99,7 +101,7 @@ def run(args) -> int:
     cfg = NavConfig(episodes=episodes, seed=args.seed, methods=methods, scenes=1 if args.quick else args.scenes,
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
                     field_steps=args.field_steps, field_landmarks=args.field_landmarks,
-                    resolve_change=args.resolve_change,
+                    resolve_change=args.resolve_change, map=args.map,
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")

@@ -14,7 +14,8 @@ Every pixel of a depth frame is back-projected through the camera model the rend
 - a pixel without a return marks nothing (the ray may have passed over a low obstacle).
 
 A cell is ``OBSTACLE`` once its hits reach its passes (hits are rarer and more certain), ``FREE`` once it has been
-passed or seen as ground, ``UNKNOWN`` until then; the disc under the robot is free (it stands there).
+passed or seen as ground, ``UNKNOWN`` until then; the disc under the robot is free (it stands there), except cells
+already seen as obstacles.
 :meth:`OnlineMap.to_grid` turns the map into a :class:`~pcntf_warp._src.scenes.grid.SceneGrid` for the speed
 models and the solvers: signed distance from the observed obstacles only, truncated at ``sdf_range`` (unknown
 space counts as free for the distance, the optimistic convention every method shares), material and coefficients
@@ -203,11 +204,16 @@ class OnlineMap:
         np.add.at(counts, (c[:, 1], c[:, 0]), 1)
 
     def _mark_disc(self, centers, radius: float) -> None:
+        """One pass on every cell of the disc around each centre, except cells seen as obstacles (a disc wider than
+        the footprint may reach a wall beside the robot, and passes would outvote its hits)."""
         r = int(math.ceil(radius / self.resolution))
         offsets = np.stack(np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)), -1).reshape(-1, 2)
         offsets = offsets[np.hypot(*offsets.T) * self.resolution <= radius]
         for cxy in centers:
-            self._count(self.passes, cxy + offsets * self.resolution)
+            c = self._cells(cxy + offsets * self.resolution)
+            c = c[c[:, 0] >= 0]
+            c = c[self.hits[c[:, 1], c[:, 0]] == 0]
+            np.add.at(self.passes, (c[:, 1], c[:, 0]), 1)
 
 
 def truncated_sdf(obstacle: np.ndarray, resolution: float, max_distance: float) -> np.ndarray:
@@ -220,7 +226,7 @@ def truncated_sdf(obstacle: np.ndarray, resolution: float, max_distance: float) 
         big = float((2 * r + 2) ** 2)
         ny, nx = source.shape
         row = np.full(source.shape, big)
-        for dx in range(-r, r + 1):
+        for dx in range(-min(r, nx - 1), min(r, nx - 1) + 1):  # a shift past the edge brings nothing in
             shifted = np.full(source.shape, False)
             if dx >= 0:
                 shifted[:, : nx - dx] = source[:, dx:]
@@ -228,7 +234,7 @@ def truncated_sdf(obstacle: np.ndarray, resolution: float, max_distance: float) 
                 shifted[:, -dx:] = source[:, : nx + dx]
             row = np.where(shifted, np.minimum(row, dx * dx), row)
         out = np.full(source.shape, big)
-        for dy in range(-r, r + 1):
+        for dy in range(-min(r, ny - 1), min(r, ny - 1) + 1):
             shifted = np.full(source.shape, big)
             if dy >= 0:
                 shifted[: ny - dy] = row[dy:]
@@ -239,6 +245,14 @@ def truncated_sdf(obstacle: np.ndarray, resolution: float, max_distance: float) 
 
     if not obstacle.any():
         return np.full(obstacle.shape, max_distance, np.float32)
-    outside = one_sided(obstacle)
-    inside = one_sided(~obstacle) if (~obstacle).any() else np.full(obstacle.shape, max_distance)
-    return np.where(obstacle, -inside, outside).astype(np.float32)
+    # Only the box around the obstacle cells, widened by the range and a cell, can differ from max_distance: an
+    # online map's obstacles cover a small part of it (the same values as the whole grid, tested).
+    r = int(math.ceil(max_distance / resolution)) + 1
+    iy, ix = np.nonzero(obstacle)
+    box = (slice(max(0, iy.min() - r), iy.max() + r + 1), slice(max(0, ix.min() - r), ix.max() + r + 1))
+    crop = obstacle[box]
+    outside = one_sided(crop)
+    inside = one_sided(~crop) if (~crop).any() else np.full(crop.shape, max_distance)
+    out = np.full(obstacle.shape, max_distance, np.float32)
+    out[box] = np.where(crop, -inside, outside)
+    return out

@@ -9,6 +9,13 @@ one factor outside (actuation delay / motor lag, payload 48-80 kg, friction x0.1
 values from the world-model datasets' tables (``DatasetConfig``). ``--payload`` / ``--friction-scale`` override
 the drawn values for every episode. All methods run the same episodes with the same seeds (paired).
 
+**Maps.** ``map="known"`` (default): every method plans and executes on the scene's grid. ``map="online"``: each
+robot starts from an empty map and adds its camera's newest depth frame every cycle (:mod:`.maps`); its field is
+re-solved (grid, landmark times) and fine-tuned on the robot's map at every update (``condition_every`` cycles)
+after the map changed, plans through unknown space optimistically, and the projection executes only into observed
+free space. The neural fields then start untrained on the scene's box without obstacles (:func:`scene_field`), so
+no method starts from the scene's geometry.
+
 **Metrics** (per method, over all episodes and per split), each a fraction or in seconds:
 
 - ``success_rate``: the robot's centre came within ``goal_radius`` (0.3 m) of the goal before the time limit
@@ -18,9 +25,12 @@ the drawn values for every episode. All methods run the same episodes with the s
 - ``time_spl``: success x ``t* / max(t, t*)`` (SPL rewards cutting across slow ground, time-SPL does not);
 - ``collision_rate``: episodes with any contact between the footprint and an obstacle (the episode ends there);
 - ``eikonal_residual``: mean ``|S |grad T| - 1|`` of the field the method planned with, at the end of the episode,
-  against the speed it planned with (``s_geo``, the decoded ``s_eff`` or the true ``s*``), over 2,000 free points;
+  against the speed it planned with (``s_geo``, the decoded ``s_eff`` or the true ``s*``), over 2,000 free points
+  of the map it was last solved on;
 - ``resolves_mean``: how many times per episode the grid solve of a robot's field (its grid, or its landmark times)
-  was redone under the decoded ``s_eff`` (0 for a method on a fixed speed; see ``resolve_change``);
+  was redone under the decoded ``s_eff`` or, online, on new geometry (0 for a method on a fixed speed on the known
+  map; see ``resolve_change``);
+- ``map_known_mean``: the fraction of the map's cells the robot had observed at the end (1 on the known map);
 - ``latency_ms_median`` / ``latency_ms_p95``: the replanning cycle of one robot (a dedicated single-robot run of
   ``latency_cycles`` cycles of the first episode), with the per-stage medians and means (``stages_ms_median``,
   ``stages_ms_mean``), its longest cycle (``latency_ms_max``) and its re-solves (``latency_resolves``);
@@ -49,6 +59,8 @@ SUITES = ("rooms", "heldout", "terrain")
 REGIME_MIX = (("in_range", 0.4), ("extrap_actuation", 0.2), ("extrap_payload", 0.2), ("extrap_ground", 0.2))
 #: Splits reported beside the totals: by regime, and all regimes outside the training ranges together.
 OUTSIDE = "outside_training"
+#: What the methods plan on (``NavConfig.map``, ``--map``).
+MAP_KINDS = ("known", "online")
 
 
 @dataclass(frozen=True)
@@ -72,9 +84,14 @@ class NavConfig:
     # PlannerConfig.resolve_change: the decoded s_eff's mean relative change since a field's last grid solve (its
     # grid, or its landmark times) that solves it again; 0: at every update
     resolve_change: float = RESOLVE_CHANGE
+    # "known": every method plans on the scene's grid; "online": each robot starts from an empty map built from its
+    # depth camera (planning.maps), and the neural fields are the scene's box trained without its obstacles
+    map: str = "known"
     quick: bool = False
 
     def __post_init__(self):
+        if self.map not in MAP_KINDS:
+            raise ArgumentError(f"map must be one of {', '.join(MAP_KINDS)}, got {self.map!r}")
         if self.episodes < 1 or self.scenes < 1:
             raise ArgumentError(f"episodes and scenes must be >= 1, got {self.episodes}, {self.scenes}")
         unknown = [m for m in self.methods if m not in METHODS]
@@ -288,13 +305,37 @@ def field_cache_name(scene, cfg: NavConfig) -> str:
     return f"{scene_hash(scene.grid)[:16]}_{encoding}_{steps_tag}.pt"
 
 
+def blank_scene(scene):
+    """``scene`` with its grid replaced by what a robot knows before it has seen anything: the same box, every cell
+    free, no obstacle within the online map's distance range, the default material (an empty
+    :class:`~..fields.online.OnlineMap` planned on optimistically). The neural fields of ``--map online`` start on
+    it (:func:`scene_field`), so that no method knows the scene's geometry before its camera shows it."""
+    from dataclasses import replace as replace_
+
+    from ..fields.active import optimistic_grid
+    from ..fields.online import OnlineMap
+
+    return replace_(scene, grid=optimistic_grid(OnlineMap.like(scene.grid).to_grid()), cache={})
+
+
 def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
-    """The scene's neural time field (clearance speed), trained once and cached in ``cache`` by scene hash."""
+    """The scene's neural time field (clearance speed), trained once and cached in ``cache`` by scene hash.
+
+    With ``cfg.map == "online"``: the untrained network of ``cfg.field_config()`` on the scene's
+    :func:`blank_scene`, its landmarks spread over the whole box. Its head starts at zero, so ``T`` is the landmark
+    bound ``U``; the planner re-solves the landmark times on each robot's map and fine-tunes the network there.
+    Why not a network trained on the obstacle-free box: it learned to pull the bound down to the straight-line
+    time, which walls then contradict, and its robots stalled more (README, "Planning on a map built online")."""
     from ..fields.checkpoint import load_field, save_field
     from ..fields.model import GeoSpeed
-    from ..fields.train import FieldTrainConfig, train_field
+    from ..fields.train import FieldTrainConfig, initial_field, reachable_mask, train_field
 
     config = cfg.field_config()
+    if cfg.map == "online":
+        blank = blank_scene(scene).grid
+        speed = GeoSpeed.for_robot(scene.robot)
+        seed = FieldTrainConfig.quick().seed if cfg.quick else FieldTrainConfig().seed
+        return initial_field(blank, config, speed, reachable_mask(blank, speed), landmark_seed=seed + 7).eval()
     path = cache / "fields" / field_cache_name(scene, cfg)
     if path.exists():
         model = load_field(path, grid=scene.grid)[0]
@@ -315,32 +356,49 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
 
 
 # -- one method on the episodes of one scene ------------------------------------------------------------------------
-def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, history: int, plan_cfg=None):
-    """The :class:`~.planner.Planner` of method ``spec`` for episodes ``eps`` of ``scene``."""
+def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, history: int, plan_cfg=None,
+                  map_kind: str = "known", camera=None):
+    """The :class:`~.planner.Planner` of method ``spec`` for episodes ``eps`` of ``scene``, on the scene's grid
+    (``map_kind="known"``) or on maps built online from ``camera`` (a ``CameraConfig``, the environment's)."""
     from ..data.fields import meta_vector
-    from ..eikonal.speed import footprint_blocked
     from ..fields.model import GeoSpeed
     from ..sim.speed import effective_speed_grid
+    from .maps import KnownMaps, OnlineMaps
     from .predictors import KinematicPredictor, SimulatorPredictor, WorldModelPredictor
     from .timefield import GridTimeToGo, NeuralTimeToGo
 
     plan_cfg = plan_cfg or PlannerConfig()
-    g, robot = scene.grid, scene.robot
-    blocked = footprint_blocked(g, robot.footprint_radius)
+    robot = scene.robot
+    margins = plan_cfg.cost.margin, plan_cfg.projection.margin
     goals = np.array([e.goal for e in eps])
-    s_geo = GeoSpeed.for_robot(robot).grid(g).astype(np.float32)
-    if spec.speed == "true":
-        speeds = [effective_speed_grid(g, e.regime.robot(robot), friction_scale=e.regime.friction_scale,
-                                       rolling_scale=e.regime.rolling_scale) for e in eps]
+    if map_kind == "online":
+        maps = OnlineMaps(scene.grid, robot, goals, camera, *margins)
     else:
-        speeds = [s_geo.copy() for _ in eps]  # "eff" replaces these with the decoded speed at the first cycle
+        maps = KnownMaps(scene.grid, robot, goals, *margins)
+    # what the fields start from: the scene's grid, or (online) the empty map every robot starts with
+    g, blocked = maps.planning_grid(0), maps.blocked(0)
+    geo = GeoSpeed.for_robot(robot)
+
+    def speed_model(i, grid):
+        """The fixed speed of the method on ``grid``: ``s_geo``, or the true envelope ``s*`` of episode ``i``."""
+        if spec.speed == "true":
+            r = eps[i].regime
+            return effective_speed_grid(grid, r.robot(robot), friction_scale=r.friction_scale,
+                                        rolling_scale=r.rolling_scale)
+        return geo.grid(grid).astype(np.float32)
+
+    s_geo = geo.grid(g).astype(np.float32)
+    # "eff" replaces these with the decoded speed at the first cycle
+    speeds = [speed_model(i, g) if spec.speed == "true" else s_geo.copy() for i in range(len(eps))]
     if spec.field == "grid":
         field_ = GridTimeToGo(g, blocked, goals, speeds)
     else:
         si = eps[0].scene
         tuned = models.finetuned_fields.get(si) if spec.predictor == "elwm-ft" else None
+        # online, every neural field re-solves its landmarks on the robot's map (pcntf-noresolve excepted)
+        resolve = spec.resolves_landmarks or (maps.online and spec.resolve_landmarks)
         field_ = NeuralTimeToGo(tuned if tuned is not None else models.fields[si], g, blocked, goals, s_geo,
-                                resolve_landmarks=spec.resolves_landmarks)
+                                resolve_landmarks=resolve)
     if spec.predictor == "kinematic":
         pred = KinematicPredictor()
     elif spec.predictor == "simulator":
@@ -349,8 +407,9 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
         wm = models.world_model(spec.predictor)
         meta = np.array([meta_vector(e.regime.robot(robot)) for e in eps], np.float32)
         pred = WorldModelPredictor(wm, models.decoders[spec.predictor], meta, spec.predictor, spec.shuffle_M)
-    return Planner(spec.name, g, robot, field_, pred, speeds, condition=spec.speed == "eff", config=plan_cfg,
-                   planner=spec.search)
+    return Planner(spec.name, scene.grid, robot, field_, pred, speeds, condition=spec.speed == "eff",
+                   config=plan_cfg, planner=spec.search, maps=maps,
+                   speed_model=None if spec.speed == "eff" else speed_model)
 
 
 def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int, max_cycles: int | None = None,
@@ -368,10 +427,12 @@ def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int,
     limits = np.array([int(math.ceil(e.time_limit / 0.1)) for e in eps])
     if max_cycles is not None:
         limits = np.minimum(limits, max_cycles)
-    env = NavVectorEnv([scene], EnvConfig(goal_radius=cfg.goal_radius, history=history,
-                                          render=spec.world_model is not None))
+    online = cfg.map == "online"
+    env_cfg = EnvConfig(goal_radius=cfg.goal_radius, history=history, render=online or spec.world_model is not None)
+    env = NavVectorEnv([scene], env_cfg)
     obs = env.reset([e.start for e in eps], params, 0, [e.goal for e in eps], seed=seed, max_steps=limits)
-    planner = build_planner(spec, scene, eps, models, params, history, plan_cfg or cfg.planner_config())
+    planner = build_planner(spec, scene, eps, models, params, history, plan_cfg or cfg.planner_config(),
+                            map_kind=cfg.map, camera=env_cfg.camera_config())
     hist = History(hist_len)
     hist.push(obs, env)
     traj = [env.state[:, :3].copy()]
@@ -393,8 +454,8 @@ def episode_residual(planner, i: int, goal, n: int = 2000, seed: int = 0) -> flo
     """Mean ``|S |grad T| - 1|`` of robot ``i``'s field against its planning speed at ``n`` free points."""
     from ..eikonal.residual import residual_points
 
-    g = planner.grid
-    pts = residual_points(g, n, goal=np.asarray(goal)[None], blocked=planner.field.blocked, seed=seed)
+    g = planner.field.grids[i]  # the map the field was last solved on (the scene's, or the robot's online map)
+    pts = residual_points(g, n, goal=np.asarray(goal)[None], blocked=planner.field.blockeds[i], seed=seed)
     _, grad = planner.field.query_subset([i], pts[None])
     s = g.sample(planner.speed_grids[i], pts)
     ok = s > 1e-3
@@ -429,7 +490,7 @@ def episode_rows(res: dict, eps, seeds) -> list[dict]:
                         np.array([e.geodesic for e in eps]))
     return [dict(success=bool(res["success"][j]), collision=bool(res["collision"][j]), time=float(res["time"][j]),
                  length=float(res["length"][j]), spl=float(sc["spl"][j]), time_spl=float(sc["time_spl"][j]),
-                 resolves=int(res["planner"].resolves[j]),
+                 resolves=int(res["planner"].resolves[j]), map_known=res["planner"].maps.known_fraction(j),
                  residual=episode_residual(res["planner"], j, e.goal, seed=int(seed)))
             for j, (e, seed) in enumerate(zip(eps, seeds))]
 
@@ -442,7 +503,8 @@ def summarise(rows: list[dict]) -> dict:
     mean = lambda k: float(np.mean([r[k] for r in rows])) if n else float("nan")  # noqa: E731
     return {"episodes": n, "success_rate": s / n if n else float("nan"), "spl": mean("spl"),
             "time_spl": mean("time_spl"), "collision_rate": mean("collision"), "eikonal_residual": mean("residual"),
-            "resolves_mean": mean("resolves"), "success_ci": wilson_interval(s, n)}
+            "resolves_mean": mean("resolves"), "map_known_mean": mean("map_known"),
+            "success_ci": wilson_interval(s, n)}
 
 
 #: The Warp modules a navigation worker launches (the simulator, the renderer, the grid solver).

@@ -8,13 +8,15 @@ In the paper's order, every cycle (:meth:`Planner.act`):
 4. each candidate costs ``T(x_hat_{t+H}, g) + dT_phys`` plus penalties (:func:`candidate_costs`);
 5. the first command of the cheapest feasible candidate passes the projection ``Pi_C`` (:mod:`.projection`).
 
-The time field changes only with the decoded physics condition: every ``condition_every`` cycles the method's
-speed (``s_eff`` decoded from the world model's current context) is applied to the field: a neural field is
-fine-tuned under it (a bounded number of steps); the grid solve, of a grid field or of a landmark field's landmark
-times, is redone when the decoded speed has moved by ``resolve_change`` or more since the last solve
-(:func:`speed_change`; 0: at every update). The decode and the update are their own latency stage,
-``field_update``. The sampling-MPC baseline (``planner="cem"``) replaces steps 2-4 by cross-entropy
-search with the same model-evaluation budget.
+The time field changes only with the decoded physics condition and, on an online map (:mod:`.maps`), with the
+observed geometry: every ``condition_every`` cycles the method's speed (``s_eff`` decoded from the world model's
+current context; online, also a fixed speed model's speed on the robot's current map) is applied to the field: a
+neural field is fine-tuned under it (a bounded number of steps); the grid solve, of a grid field or of a landmark
+field's landmark times, is redone when the robot's map changed or the decoded speed has moved by ``resolve_change``
+or more since the last solve (:func:`speed_change`; 0: at every update). The decode and the update are their own
+latency stage, ``field_update``; integrating the newest depth frame into an online map is the ``map`` stage. The
+sampling-MPC baseline (``planner="cem"``) replaces steps 2-4 by cross-entropy search with the same model-evaluation
+budget.
 """
 
 from __future__ import annotations
@@ -27,8 +29,9 @@ import torch
 
 from ..errors import ArgumentError
 from .candidates import CandidateConfig, CommandLimits, candidate_commands
+from .maps import KnownMaps
 from .predictors import History, Prediction
-from .projection import ProjectionConfig, cells_hit, project, unsafe_mask
+from .projection import ProjectionConfig, cells_hit, project
 
 #: The default ``PlannerConfig.resolve_change``: 5% of mean relative change of ``s_eff``. Against 0 (a solve at every
 #: update) it halved the solves and the p95 latency, at the same success over 96 paired episodes (README,
@@ -36,7 +39,7 @@ from .projection import ProjectionConfig, cells_hit, project, unsafe_mask
 RESOLVE_CHANGE = 0.05
 
 #: Latency stages of a cycle, in order.
-STAGES = ("field_update", "field_query", "candidates", "encode", "rollout", "decode", "cost", "projection")
+STAGES = ("map", "field_update", "field_query", "candidates", "encode", "rollout", "decode", "cost", "projection")
 
 
 @dataclass(frozen=True)
@@ -129,12 +132,15 @@ class Planner:
     """One method for the robots of one scene (see the module docstring).
 
     ``field``: a :class:`~.timefield.GridTimeToGo` or :class:`~.timefield.NeuralTimeToGo` for the robots' goals;
-    ``speed``: the method's field speed, ``"geo"`` (a fixed grid, given), ``"eff"`` (decoded from the world model)
-    or a fixed per-robot list (the oracle's true envelope); ``predictor``: from :mod:`.predictors`.
+    ``speed_grids``: the field speed of each robot, the given start of ``"eff"`` (``condition``: decoded from the
+    world model at every update) or a fixed speed (``s_geo``, the oracle's true envelope); ``predictor``: from
+    :mod:`.predictors`. ``maps``: the robots' maps (:mod:`.maps`; default the scene's grid, ``grid``); on an online
+    map a method with a fixed speed gets it on the robot's current map from ``speed_model(i, grid)``.
     """
 
     def __init__(self, name: str, grid, robot, field, predictor, speed_grids, condition: bool,
-                 config: PlannerConfig = PlannerConfig(), planner: str = "rank", dt: float = 0.1):
+                 config: PlannerConfig = PlannerConfig(), planner: str = "rank", dt: float = 0.1, maps=None,
+                 speed_model=None):
         if planner not in ("rank", "cem"):
             raise ArgumentError(f"planner must be 'rank' or 'cem', got {planner!r}")
         self.name, self.grid, self.robot, self.field, self.predictor = name, grid, robot, field, predictor
@@ -142,15 +148,21 @@ class Planner:
         self.limits = CommandLimits.for_robot(robot, dt)
         self.speed_grids = speed_grids  # [E] list of [ny, nx] speed of the field, for the speed-limit penalty
         self.condition = condition
-        if condition and field.kind == "neural" and field.sources is None and config.condition_steps < 1:
+        self.maps = maps if maps is not None else KnownMaps(grid, robot, field.goals, config.cost.margin,
+                                                            config.projection.margin)
+        if self.maps.online and not condition and speed_model is None:
+            raise ArgumentError(f"method {name!r} plans on a fixed speed on an online map: give speed_model(i, grid)")
+        self.speed_model = speed_model
+        self.updates = condition or self.maps.online  # whether the field changes during an episode
+        if self.updates and field.kind == "neural" and field.sources is None and config.condition_steps < 1:
             raise ArgumentError(f"method {name!r}: its neural field is conditioned on the decoded speed by fine-tuning "
                                 f"alone (no landmark re-solve): PlannerConfig.condition_steps must be >= 1, got "
                                 f"{config.condition_steps}")
-        self.unsafe_plan = unsafe_mask(grid, robot.footprint_radius, config.cost.margin)
-        self.unsafe_exec = unsafe_mask(grid, robot.footprint_radius, config.projection.margin)
         self.cycles = 0
-        # per robot: the speed its field was last solved under (None: not yet) and how many grid solves it got
+        # per robot: the speed its field was last solved under (None: not yet), the map version it was solved on,
+        # and how many grid solves it got
         self.solved: list[np.ndarray | None] = [None] * len(speed_grids)
+        self.solved_version = np.full(len(speed_grids), -1, np.int64)
         self.resolves = np.zeros(len(speed_grids), np.int64)
         self.timings: list[dict] = []
         self.flags: list[np.ndarray] = []
@@ -169,12 +181,16 @@ class Planner:
         if len(idx) == 0:
             return out
         sub = _SubHistory(hist, idx)
+        if self.maps.online:
+            t0 = time.perf_counter()
+            self.maps.observe(idx, sub.pose, sub.rgbd[:, -1])
+            times["map"] = time.perf_counter() - t0
         state = None
         t0 = time.perf_counter()
         if hasattr(self.predictor, "encode"):
             state = self.predictor.encode(sub)
         t_enc = time.perf_counter() - t0
-        if self.condition and self.cycles % self.config.condition_every == 0:
+        if self.updates and self.cycles % self.config.condition_every == 0:
             t0 = time.perf_counter()
             self._update_condition(state, idx)
             times["field_update"] = time.perf_counter() - t0
@@ -192,7 +208,7 @@ class Planner:
             best, stages = self._cem(sub, idx, nominal, prev[idx], state, times)
         times["encode"] += t_enc
         t0 = time.perf_counter()
-        safe, flags = project(best, prev[idx], pose, self.unsafe_exec, self.grid, self.limits,
+        safe, flags = project(best, prev[idx], pose, self.maps.unsafe_exec(idx), self.grid, self.limits,
                               self.config.projection)
         times["projection"] = time.perf_counter() - t0
         out[idx] = safe
@@ -211,10 +227,9 @@ class Planner:
         t0 = time.perf_counter()
         e, n, h1 = pred.poses.shape[:3]
         t_end, _ = self.field.query_subset(idx, pred.poses[:, :, -1, :2], grad=False)
-        xy = pred.poses[..., :2].reshape(-1, 2)
         speed_at = np.stack([self.grid.sample(self.speed_grids[i], pred.poses[j, ..., :2].reshape(-1, 2))
                              for j, i in enumerate(idx)]).reshape(e, n, h1)
-        infeasible = cells_hit(self.unsafe_plan, self.grid, xy).reshape(e, n, h1)[:, :, 1:].any(-1)
+        infeasible = cells_hit(self.maps.unsafe_plan(idx), self.grid, pred.poses[..., :2])[:, :, 1:].any(-1)
         cost = candidate_costs(pred, t_end, speed_at, cands, prev, infeasible, self.config.cost)
         times["cost"] += time.perf_counter() - t0
         return cost
@@ -265,23 +280,40 @@ class Planner:
         best[~np.isfinite(best_cost)] = 0.0
         return best, times
 
-    def _update_condition(self, state, idx) -> None:
-        """The physics condition of the robots' fields: ``s_eff`` decoded from their current context; the grid
-        solves redone for the robots where it moved by ``resolve_change`` or more since their last."""
+    def _speeds(self, state, idx) -> list[np.ndarray]:
+        """The field speed of robots ``idx`` on their current maps: decoded (``condition``) or the fixed model's."""
         from ..wm.physics import speed_inputs
 
-        if self._inputs is None:
-            self._inputs = speed_inputs(self.grid, self.robot.footprint_radius)
-        grids = self.predictor.speed_grid(state, self.grid, self.robot.footprint_radius, self._inputs)
-        speeds, solve = [], []
+        fr = self.robot.footprint_radius
+        if not self.condition:
+            return [np.asarray(self.speed_model(i, self.maps.planning_grid(i)), np.float32) for i in idx]
+        if not self.maps.online:
+            if self._inputs is None:
+                self._inputs = speed_inputs(self.grid, fr)
+            grids = self.predictor.speed_grid(state, self.grid, fr, self._inputs)
+            return [np.maximum(grids[j], 1e-3) * self.grid.free for j in range(len(idx))]
+        out = []
         for j, i in enumerate(idx):
-            new = np.maximum(grids[j], 1e-3) * self.grid.free
+            grid = self.maps.planning_grid(i)
+            s = self.predictor.speed_grid(state, grid, fr, speed_inputs(grid, fr), rows=[j])[0]
+            out.append(np.maximum(s, 1e-3) * grid.free)
+        return out
+
+    def _update_condition(self, state, idx) -> None:
+        """The field of each robot under its current speed (:meth:`_speeds`) and map: the grid solves redone for
+        the robots whose map changed or whose decoded speed moved by ``resolve_change`` or more since their last."""
+        speeds, solve = self._speeds(state, idx), []
+        for new, i in zip(speeds, idx):
             old = self.solved[i]
+            moved = self.maps.version[i] != self.solved_version[i]
             # "not <": a change that cannot be measured (NaN) solves, so 0 means every update whatever the speed
-            solve.append(old is None or not speed_change(new, old) < self.config.resolve_change)
+            solve.append(old is None or bool(moved and self.maps.online)
+                         or not speed_change(new, old) < self.config.resolve_change)
             if solve[-1]:
                 self.solved[i] = new
-            speeds.append(new)
+                self.solved_version[i] = self.maps.version[i]
+                if self.maps.online:
+                    self.field.set_geometry(i, self.maps.planning_grid(i), self.maps.blocked(i))
         records = self.field.set_speed_subset(idx, speeds, self.config.condition_steps,
                                               seed=self.config.seed + self.cycles, solve=solve)
         for i, rec in zip(idx, records):

@@ -149,13 +149,14 @@ class WorldModelPredictor:
                           {"encode": t1 - t0, "rollout": t2 - t1, "decode": t3 - t2})
 
     @torch.no_grad()
-    def speed_grid(self, state, grid, footprint_radius: float, inputs=None) -> np.ndarray:
-        """``[E, ny, nx]`` the decoded ``s_eff`` [m/s] of every robot over the free cells of ``grid`` (0 elsewhere):
-        the physics condition of the robot's field."""
+    def speed_grid(self, state, grid, footprint_radius: float, inputs=None, rows=None) -> np.ndarray:
+        """``[E, ny, nx]`` the decoded ``s_eff`` [m/s] of every robot of ``state`` (or of its ``rows``) over the free
+        cells of ``grid`` (0 elsewhere): the physics condition of the robot's field."""
         from ..wm.physics import speed_inputs
 
         inputs = inputs or speed_inputs(grid, footprint_radius)
-        return decoded_speed_grid(self.decoders, state.ctx, grid.shape, inputs).numpy()
+        ctx = state.ctx if rows is None else state.ctx[list(rows)]
+        return decoded_speed_grid(self.decoders, ctx, grid.shape, inputs).numpy()
 
 
 def decoded_speed_grid(decoders, ctx: torch.Tensor, shape: tuple[int, int], inputs) -> torch.Tensor:

@@ -33,24 +33,32 @@ class ProjectionConfig:
 def unsafe_mask(grid, footprint_radius: float, margin: float) -> np.ndarray:
     """``[ny, nx]`` cells where the robot's centre may not be: within ``footprint_radius + margin`` of an obstacle,
     or with unknown space under the footprint."""
-    from ..sim.speed import min_filter
+    from ..fields.online import truncated_sdf
 
     r = footprint_radius + margin
-    unknown = (grid.occupancy == UNKNOWN).astype(np.float32)
-    cells = int(np.ceil(r / grid.resolution))
-    near_unknown = -min_filter(-unknown, cells) > 0 if unknown.any() else np.zeros(grid.shape, bool)
+    known = grid.occupancy != UNKNOWN
+    # within r of an unknown cell's boundary, measured as the signed distance measures obstacles (a disc, not the
+    # box around it: the box kept a robot on a freshly observed disc of its own size from ever moving); from the
+    # known side, whose cells an online map has few of
+    near_unknown = (truncated_sdf(known, grid.resolution, r + grid.resolution) > -r if not known.all()
+                    else np.zeros(grid.shape, bool))
     return (np.asarray(grid.sdf) < r) | near_unknown | ~(grid.free | (grid.occupancy == UNKNOWN))
 
 
 def cells_hit(unsafe: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
     """Whether the world points ``xy [..., 2]`` [m] lie outside ``grid`` or in a cell of the ``[ny, nx]`` mask
-    ``unsafe``."""
+    ``unsafe``; a mask per robot, ``[E, ny, nx]`` (each robot's own map), takes points ``[E, ..., 2]``."""
     c = grid.cell_of(xy)
     ny, nx = grid.shape
     inside = (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
     hit = ~inside
     ix, iy = np.clip(c[..., 0], 0, nx - 1), np.clip(c[..., 1], 0, ny - 1)
-    return hit | unsafe[iy, ix]
+    if unsafe.ndim == 2:
+        return hit | unsafe[iy, ix]
+    if len(unsafe) != len(ix):
+        raise ValueError(f"cells_hit: {len(unsafe)} masks for points of {len(ix)} robots")
+    robot = np.arange(len(unsafe)).reshape((-1,) + (1,) * (ix.ndim - 1))
+    return hit | unsafe[robot, iy, ix]
 
 
 def arc_is_safe(unsafe: np.ndarray, grid, pose: np.ndarray, cmd: np.ndarray, config: ProjectionConfig,
@@ -77,7 +85,8 @@ def arc_is_safe(unsafe: np.ndarray, grid, pose: np.ndarray, cmd: np.ndarray, con
 def project(cmd: np.ndarray, prev: np.ndarray, pose: np.ndarray, unsafe: np.ndarray, grid, limits: CommandLimits,
             config: ProjectionConfig = ProjectionConfig()) -> tuple[np.ndarray, np.ndarray]:
     """``(safe commands [E, 2], flags [E])`` for planned commands ``cmd [E, 2]`` after ``prev [E, 2]`` at ``pose
-    [E, 3]``; ``unsafe`` from :func:`unsafe_mask` on the map the robot has observed (see the module docstring)."""
+    [E, 3]``; ``unsafe`` from :func:`unsafe_mask` on the map the robot has observed (see the module docstring), one
+    ``[ny, nx]`` mask for all robots or ``[E, ny, nx]``, one each."""
     out, flags, _ = project_decisions(cmd, prev, pose, unsafe, grid, limits, config)
     return out, flags
 

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from ..errors import ArgumentError
+from .projection import cells_hit
 
 
 class GridTimeToGo:
@@ -32,10 +33,16 @@ class GridTimeToGo:
     kind = "grid"
 
     def __init__(self, grid, blocked: np.ndarray, goals: np.ndarray, speed: np.ndarray | list):
-        self.grid, self.blocked, self.goals = grid, blocked, np.asarray(goals, np.float64)
+        self.goals = np.asarray(goals, np.float64)
+        # per robot: the map its field is solved on (an online map changes it, set_geometry)
+        self.grids, self.blockeds = [grid] * len(self.goals), [blocked] * len(self.goals)
         self.solutions = [None] * len(self.goals)
         self.speeds = [None] * len(self.goals)
         self.set_speed(speed)
+
+    def set_geometry(self, i: int, grid, blocked: np.ndarray) -> None:
+        """Robot ``i``'s field is solved on ``grid`` with the centre kept out of ``blocked`` from its next solve on."""
+        self.grids[i], self.blockeds[i] = grid, blocked
 
     def set_speed(self, speed, robots=None) -> None:
         """Re-solve robots ``robots`` (default all) under ``speed``: one ``[ny, nx]`` grid for all of them, or a
@@ -46,8 +53,8 @@ class GridTimeToGo:
         grids = speed if isinstance(speed, list) else [speed] * len(robots)
         for i, s in zip(robots, grids):
             self.speeds[i] = np.asarray(s, np.float32)
-            self.solutions[i] = solve_eikonal(self.grid, tuple(self.goals[i]), self.speeds[i], blocked=self.blocked,
-                                              config=EikonalConfig(order=2))
+            self.solutions[i] = solve_eikonal(self.grids[i], tuple(self.goals[i]), self.speeds[i],
+                                              blocked=self.blockeds[i], config=EikonalConfig(order=2))
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.query_subset(np.arange(len(self.goals)), points)
@@ -84,12 +91,18 @@ class NeuralTimeToGo:
         if resolve_landmarks and not model.uses_landmarks:
             raise ArgumentError(f"resolve_landmarks needs a landmark field, got the {model.config.encoding!r} "
                                 "encoding")
-        self.base, self.grid, self.blocked = model.eval(), grid, blocked
+        self.base = model.eval()
         self.goals = np.asarray(goals, np.float64)
+        self.grids, self.blockeds = [grid] * len(self.goals), [blocked] * len(self.goals)
         self.models = [self.base] * len(self.goals)
         # the landmarks re-solved under each new speed (None: the network's own, solved under the training speed)
         self.sources = model.landmark_sources(grid.free) if resolve_landmarks else None
         self.speeds = [None if speed is None else np.asarray(speed, np.float32)] * len(self.goals)
+
+    def set_geometry(self, i: int, grid, blocked: np.ndarray) -> None:
+        """Robot ``i``'s field describes ``grid`` (its free cells are where :meth:`condition` trains, its landmarks
+        are solved on it) with the centre kept out of ``blocked``, from the next query on."""
+        self.grids[i], self.blockeds[i] = grid, blocked
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.query_subset(np.arange(len(self.goals)), points)
@@ -118,11 +131,8 @@ class NeuralTimeToGo:
                     tt = model(xs, xg)
             t[rows] = tt.detach().numpy().reshape(len(rows), m)
         # the network has no notion of walls: points the robot's centre cannot occupy are unreachable
-        c = self.grid.cell_of(points)
-        ny, nx = self.grid.shape
-        inside = (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
-        bad = ~inside | self.blocked[np.clip(c[..., 1], 0, ny - 1), np.clip(c[..., 0], 0, nx - 1)]
-        t[bad] = np.inf
+        for j, i in enumerate(idx):
+            t[j, cells_hit(self.blockeds[i], self.grids[i], points[j])] = np.inf
         return t, g
 
     def set_speed_subset(self, idx, speeds, steps: int, seed: int = 0, solve=None) -> list[dict]:
@@ -151,20 +161,21 @@ class NeuralTimeToGo:
             self.models[i] = copy.deepcopy(self.base)
         model = self.models[i]
         if resolve:
-            times = solve_landmarks(self.grid, speed, self.sources)
-            model.set_landmarks(times, self.grid.origin, self.grid.resolution, scale=float(model.landmark_scale))
+            times = solve_landmarks(self.grids[i], speed, sources_on(self.grids[i], self.sources))
+            model.set_landmarks(times, self.grids[i].origin, self.grids[i].resolution,
+                                scale=float(model.landmark_scale))
             rec["landmarks"] = len(self.sources)
         if steps <= 0:
             return rec
         rng = np.random.default_rng([seed, i])
-        free = np.argwhere(self.grid.free & ~self.blocked)
-        h, o = self.grid.resolution, self.grid.origin
+        grid, blocked = self.grids[i], self.blockeds[i]
+        free = np.argwhere(grid.free & ~blocked)
+        h, o = grid.resolution, grid.origin
         cells = free[rng.integers(0, len(free), size=steps * batch)]
         pts = np.stack([o[0] + (cells[:, 1] + rng.random(len(cells))) * h,
                         o[1] + (cells[:, 0] + rng.random(len(cells))) * h], 1)
-        s_pts = self.grid.sample(speed, pts)
-        sol = solve_eikonal(self.grid, tuple(self.goals[i]), speed, blocked=self.blocked,
-                            config=EikonalConfig(order=2))
+        s_pts = grid.sample(speed, pts)
+        sol = solve_eikonal(grid, tuple(self.goals[i]), speed, blocked=blocked, config=EikonalConfig(order=2))
         t_sup, _ = sample_time(sol, pts)
         far = np.linalg.norm(pts - self.goals[i], axis=1) > 2 * h
         ok = np.isfinite(t_sup) & (t_sup > 0) & far
@@ -186,3 +197,22 @@ class NeuralTimeToGo:
             rec.update(steps=k + 1, eikonal=float(eik.detach()), data=float(data.detach()))
         model.eval()
         return rec
+
+
+def sources_on(grid, points: np.ndarray) -> np.ndarray:
+    """``points [K, 2]`` [m] with every one whose cell is not free on ``grid`` (a landmark that an online map has
+    since seen inside an obstacle) moved to the centre of the nearest free cell: the landmark bound stays a true
+    upper bound on ``T`` whatever the source (the triangle inequality)."""
+    points = np.asarray(points, np.float64)
+    c = grid.cell_of(points)
+    ny, nx = grid.shape
+    inside = (c[:, 0] >= 0) & (c[:, 0] < nx) & (c[:, 1] >= 0) & (c[:, 1] < ny)
+    ok = inside & grid.free[np.clip(c[:, 1], 0, ny - 1), np.clip(c[:, 0], 0, nx - 1)]
+    if ok.all():
+        return points
+    free = np.argwhere(grid.free)  # (iy, ix)
+    out = points.copy()
+    for k in np.nonzero(~ok)[0]:
+        iy, ix = free[np.argmin((free[:, 0] - c[k, 1]) ** 2 + (free[:, 1] - c[k, 0]) ** 2)]
+        out[k] = (grid.origin[0] + (ix + 0.5) * grid.resolution, grid.origin[1] + (iy + 0.5) * grid.resolution)
+    return out
