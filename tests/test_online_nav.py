@@ -76,15 +76,26 @@ def test_cells_hit_with_a_mask_per_robot_is_each_robots_own(open_grid, rng):
         cells_hit(masks[:2], g, pts)
 
 
-def test_the_disc_under_the_robot_does_not_clear_observed_obstacles(rooms_scene):
+def test_the_disc_under_the_robot_has_no_holes_and_yields_to_obstacles_seen_later(rooms_scene):
+    """The assumed-free disc around the robot's cell is whole wherever the robot stands in its cell (offsets in
+    metres left holes on cell borders), and an obstacle the camera sees there later is one at its first hit,
+    however many frames assumed it free."""
     g = rooms_scene.grid
-    m = OnlineMap.like(g, config=OnlineMapConfig(robot_radius=0.4))
+    h = g.resolution
     xs, ys = g.cell_centers()
-    centre = np.array([xs[40], ys[40]])
-    m.hits[40, 44] = 1  # an obstacle seen 4 cells away
-    for _ in range(5):
-        m._mark_disc(centre[None], 0.4)
-    assert m.occupancy[40, 44] == OBSTACLE and m.occupancy[40, 40] == FREE and m.occupancy[40, 43] == FREE
+    for dx in (-0.5 * h, -0.499 * h, 0.0, 0.25 * h, 0.4999 * h):
+        m = OnlineMap.like(g, config=OnlineMapConfig(robot_radius=0.4))
+        m._mark_disc(np.array([[xs[40] + dx, ys[40]]]), 0.4)
+        known = np.argwhere(m.occupancy == FREE)
+        c = g.cell_of(np.array([xs[40] + dx, ys[40]]))
+        assert len(known) == len(np.argwhere(np.hypot(*np.mgrid[-8:9, -8:9]) * h <= 0.4))
+        assert np.hypot(known[:, 0] - c[1], known[:, 1] - c[0]).max() * h <= 0.4 + 1e-9
+    m = OnlineMap.like(g, config=OnlineMapConfig(robot_radius=0.4))
+    for _ in range(20):
+        m._mark_disc(np.array([[xs[40], ys[40]]]), 0.4)
+    assert m.occupancy[40, 44] == FREE
+    m.hits[40, 44] = 1  # the camera's first return from an obstacle 4 cells away
+    assert m.occupancy[40, 44] == OBSTACLE and m.occupancy[40, 43] == FREE
 
 
 def test_landmarks_seen_inside_obstacles_move_to_the_nearest_free_cell(flat_scene):
@@ -190,3 +201,59 @@ def test_eval_nav_online_runs_paired_and_reproducible_episodes(tmp_path, capsys,
         assert m["collision_rate"] == 0.0
     cached = sorted(p.name for p in (tmp_path / "f" / "fields").iterdir())
     assert len(cached) == 1  # the scene's own field (known); online starts untrained, nothing to cache
+
+
+def test_the_planner_does_not_reverse_on_an_online_map(flat_scene):
+    """Behind the robot lies space its forward camera has not observed: command sequences that reverse (the
+    sampling MPC's can; the shared candidates never do) are infeasible, and no command backs up; on the known map
+    the same sequences stay feasible."""
+    from pcntf_warp._src.eikonal.speed import footprint_blocked
+    from pcntf_warp._src.env.vector import EnvConfig, NavVectorEnv, Regime
+    from pcntf_warp._src.fields.model import GeoSpeed
+    from pcntf_warp._src.planning.maps import OnlineMaps
+    from pcntf_warp._src.planning.planner import STAGES, Planner, _SubHistory
+    from pcntf_warp._src.planning.predictors import History, KinematicPredictor
+    from pcntf_warp._src.planning.timefield import GridTimeToGo
+
+    g, robot = flat_scene.grid, flat_scene.robot
+    goals = np.array([[0.8, 3.0]])
+    env = NavVectorEnv([flat_scene], EnvConfig(history=3))
+    obs = env.reset([(2.0, 2.2, 0.0)], np.stack([Regime().params(robot)]), 0, goals, seed=0)
+    hist = History(3)
+    hist.push(obs, env)
+    geo = lambda i, grid: GeoSpeed.for_robot(robot).grid(grid).astype(np.float32)  # noqa: E731
+    seqs = np.zeros((1, 4, 8, 2), np.float32)
+    seqs[0, :, :, 0] = np.array([0.1, 0.05, -0.05, -0.1])[:, None]  # two forward, two backing up slowly
+    feasible = {}
+    for kind in ("known", "online"):
+        maps = OnlineMaps(g, robot, goals, EnvConfig().camera_config(), 0.0, 0.05) if kind == "online" else None
+        grid0 = maps.planning_grid(0) if maps else g
+        blocked0 = maps.blocked(0) if maps else footprint_blocked(g, robot.footprint_radius)
+        s = geo(0, grid0)
+        p = Planner(kind, g, robot, GridTimeToGo(grid0, blocked0, goals, s), KinematicPredictor(), [s],
+                    condition=False, maps=maps, speed_model=geo)
+        assert p.act(hist, np.zeros((1, 2), np.float32))[0, 0] >= 0.0
+        cost = p._evaluate(_SubHistory(hist, np.arange(1)), np.arange(1), seqs, np.zeros((1, 2)), None,
+                           dict.fromkeys(STAGES, 0.0))
+        feasible[kind] = np.isfinite(cost[0])
+    assert feasible["known"].all()
+    np.testing.assert_array_equal(feasible["online"], [True, True, False, False])
+
+
+def test_eval_nav_online_decodes_the_speed_on_each_robots_map(tmp_path, capsys, flat_scene_path):
+    """``pcntf-grid`` online on the shipped ELWM and decoders: ``s_eff`` is decoded on each robot's own map (one
+    robot at a time) and its grid field re-solved there."""
+    from pathlib import Path
+
+    from pcntf_warp.cli import main
+
+    root = Path(__file__).resolve().parents[1] / "checkpoints"
+    code = main(["eval", "nav", "--scene", str(flat_scene_path), "--quick", "--methods", "pcntf-grid", "--episodes",
+                 "2", "--latency-cycles", "2", "--map", "online", "--elwm", str(root / "elwm.pt"), "--physics",
+                 str(root), "--fields", str(tmp_path / "f"), "--out", str(tmp_path / "nav"), "--json"])
+    assert code == 0
+    m = json.loads(capsys.readouterr().out)["methods"]["pcntf-grid"]
+    assert m["resolves_mean"] >= 1 and 0.0 < m["map_known_mean"] < 1.0
+    assert m["stages_ms_median"]["map"] > 0.0 and m["stages_ms_median"]["rollout"] > 0.0
+    assert m["collision_rate"] == 0.0
+

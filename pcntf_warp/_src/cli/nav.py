@@ -120,7 +120,8 @@ def run(args) -> int:
         if any(METHODS[m].field == "neural" for m in methods):
             for i, scene in enumerate(scenes):
                 models.fields[i] = scene_field(scene, cache, cfg, log=log)
-                tuned = finetuned_field(scene, args.finetuned) if "pcntf-ft" in methods else None
+                online = cfg.map == "online"  # every neural field then starts untrained (scene_field)
+                tuned = finetuned_field(scene, args.finetuned) if "pcntf-ft" in methods and not online else None
                 if tuned is not None:
                     models.finetuned_fields[i] = tuned
         out.mkdir(parents=True, exist_ok=True)

@@ -14,8 +14,8 @@ Every pixel of a depth frame is back-projected through the camera model the rend
 - a pixel without a return marks nothing (the ray may have passed over a low obstacle).
 
 A cell is ``OBSTACLE`` once its hits reach its passes (hits are rarer and more certain), ``FREE`` once it has been
-passed or seen as ground, ``UNKNOWN`` until then; the disc under the robot is free (it stands there), except cells
-already seen as obstacles.
+passed or seen as ground, ``UNKNOWN`` until then; the disc of ``robot_radius`` under the robot is assumed free (it
+stands there), a mark kept apart from the camera's passes so that the first hit of an obstacle seen later wins.
 :meth:`OnlineMap.to_grid` turns the map into a :class:`~pcntf_warp._src.scenes.grid.SceneGrid` for the speed
 models and the solvers: signed distance from the observed obstacles only, truncated at ``sdf_range`` (unknown
 space counts as free for the distance, the optimistic convention every method shares), material and coefficients
@@ -73,6 +73,7 @@ class OnlineMap:
         self.hits = np.zeros((ny, nx), np.int32)
         self.passes = np.zeros((ny, nx), np.int32)
         self.ground_votes = np.zeros((max(1, len(self.materials)), ny, nx), np.int32)
+        self.assumed = np.zeros((ny, nx), bool)  # the disc under the robot (no camera pass)
         self.frames = 0
 
     @classmethod
@@ -88,7 +89,7 @@ class OnlineMap:
     def occupancy(self) -> np.ndarray:
         """``[ny, nx]`` int8: ``FREE``, ``OBSTACLE`` or ``UNKNOWN`` (see the module docstring)."""
         occ = np.full(self.shape, UNKNOWN, np.int8)
-        occ[self.passes > 0] = FREE
+        occ[(self.passes > 0) | self.assumed] = FREE
         occ[(self.hits > 0) & (self.hits >= self.passes)] = OBSTACLE
         return occ
 
@@ -204,16 +205,18 @@ class OnlineMap:
         np.add.at(counts, (c[:, 1], c[:, 0]), 1)
 
     def _mark_disc(self, centers, radius: float) -> None:
-        """One pass on every cell of the disc around each centre, except cells seen as obstacles (a disc wider than
-        the footprint may reach a wall beside the robot, and passes would outvote its hits)."""
+        """Assume free the cells whose centres lie within ``radius`` [m] of each centre's cell centre (integer
+        offsets from that cell, so the disc has no holes wherever the robot stands in its cell)."""
         r = int(math.ceil(radius / self.resolution))
         offsets = np.stack(np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)), -1).reshape(-1, 2)
         offsets = offsets[np.hypot(*offsets.T) * self.resolution <= radius]
-        for cxy in centers:
-            c = self._cells(cxy + offsets * self.resolution)
-            c = c[c[:, 0] >= 0]
-            c = c[self.hits[c[:, 1], c[:, 0]] == 0]
-            np.add.at(self.passes, (c[:, 1], c[:, 0]), 1)
+        ny, nx = self.shape
+        for c in self._cells(np.asarray(centers).reshape(-1, 2)):
+            if c[0] < 0:
+                continue
+            cells = c[None] + offsets
+            cells = cells[(cells[:, 0] >= 0) & (cells[:, 0] < nx) & (cells[:, 1] >= 0) & (cells[:, 1] < ny)]
+            self.assumed[cells[:, 1], cells[:, 0]] = True
 
 
 def truncated_sdf(obstacle: np.ndarray, resolution: float, max_distance: float) -> np.ndarray:

@@ -394,7 +394,8 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
         field_ = GridTimeToGo(g, blocked, goals, speeds)
     else:
         si = eps[0].scene
-        tuned = models.finetuned_fields.get(si) if spec.predictor == "elwm-ft" else None
+        # a fine-tuned field was tuned on the scene's geometry: online, pcntf-ft starts untrained like the others
+        tuned = models.finetuned_fields.get(si) if spec.predictor == "elwm-ft" and not maps.online else None
         # online, every neural field re-solves its landmarks on the robot's map (pcntf-noresolve excepted)
         resolve = spec.resolves_landmarks or (maps.online and spec.resolve_landmarks)
         field_ = NeuralTimeToGo(tuned if tuned is not None else models.fields[si], g, blocked, goals, s_geo,

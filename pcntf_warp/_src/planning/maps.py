@@ -13,12 +13,16 @@ Both give, per robot, what the planner reads:
 - ``unsafe_plan(idx)`` / ``unsafe_exec(idx)``: the masks of the candidates' feasibility (observed obstacles,
   inflated by the footprint and the cost margin; unknown space allowed) and of the projection (observed
   obstacles and unknown space under the footprint: the projection executes only into observed free space);
-- ``version[i]``: a counter that moves when robot ``i``'s map changes, so that a field is re-solved on new geometry.
+- ``version[i]``: a counter that moves when robot ``i``'s map changes (occupancy or ground classes), so that a field
+  is re-solved on the new map.
 
 Online, every replanning cycle integrates each running robot's newest RGB-D frame at its pose (the ``map`` stage of
-the latency); the disc of ``footprint_radius + projection margin + 2 cells`` under the robot is marked free
+the latency); the disc of ``footprint_radius + projection margin + 2 cells`` under the robot is assumed free
 (:class:`~pcntf_warp._src.fields.online.OnlineMapConfig` ``robot_radius``: the robot stands there, and without it
-the emergency stop would hold a robot whose sides it has not seen), except cells already seen as obstacles.
+the emergency stop would hold a robot whose sides it has not seen; an obstacle the camera sees there later is an
+obstacle at its first hit). The camera looks forward only, so the planner does not reverse on an online map (its
+reversing candidates are infeasible): the disc is re-assumed at every pose, and backing up would creep into space
+nobody observed.
 """
 
 from __future__ import annotations
@@ -50,9 +54,11 @@ class KnownMaps:
         """Nothing to learn: the map is known."""
 
     def planning_grid(self, i: int):
+        """The scene's grid."""
         return self.grid
 
     def blocked(self, i: int) -> np.ndarray:
+        """``[ny, nx]``: the free cells within the footprint of an obstacle."""
         return self._blocked
 
     def unsafe_plan(self, idx) -> np.ndarray:
@@ -60,6 +66,7 @@ class KnownMaps:
         return self._plan
 
     def unsafe_exec(self, idx) -> np.ndarray:
+        """``[ny, nx]`` (the same mask for every robot)."""
         return self._exec
 
     def known_fraction(self, i: int) -> float:
@@ -74,7 +81,7 @@ class OnlineMaps:
     def __init__(self, grid, robot, goals, camera, cost_margin: float, projection_margin: float):
         from ..fields.online import OnlineMap, OnlineMapConfig
 
-        self.grid, self.robot, self.n = grid, robot, len(goals)
+        self.robot, self.n = robot, len(goals)
         self.goal_cells = grid.cell_of(np.asarray(goals, np.float64))  # [n, 2] (ix, iy)
         self.cost_margin, self.projection_margin = float(cost_margin), float(projection_margin)
         near = robot.footprint_radius + self.projection_margin + NEAR_FIELD_CELLS * grid.resolution
@@ -89,9 +96,10 @@ class OnlineMaps:
         """Integrate the newest frame ``rgbd [len(idx), 4, H, W]`` (RGB in [0, 1], depth [m]) of robots ``idx`` taken
         at ``poses [len(idx), 3]``."""
         for j, i in enumerate(idx):
-            before = self.maps[i].occupancy
-            self.maps[i].integrate(poses[j : j + 1], rgbd[j : j + 1, 3], rgbd[j : j + 1, :3])
-            if not np.array_equal(before, self.maps[i].occupancy):
+            m = self.maps[i]
+            before = m.occupancy, m.material
+            m.integrate(poses[j : j + 1], rgbd[j : j + 1, 3], rgbd[j : j + 1, :3])
+            if not (np.array_equal(before[0], m.occupancy) and np.array_equal(before[1], m.material)):
                 self._update(i)
 
     def _update(self, i: int) -> None:

@@ -208,6 +208,8 @@ class Planner:
             best, stages = self._cem(sub, idx, nominal, prev[idx], state, times)
         times["encode"] += t_enc
         t0 = time.perf_counter()
+        if self.maps.online:
+            best[:, 0] = np.maximum(best[:, 0], 0.0)
         safe, flags = project(best, prev[idx], pose, self.maps.unsafe_exec(idx), self.grid, self.limits,
                               self.config.projection)
         times["projection"] = time.perf_counter() - t0
@@ -230,6 +232,8 @@ class Planner:
         speed_at = np.stack([self.grid.sample(self.speed_grids[i], pred.poses[j, ..., :2].reshape(-1, 2))
                              for j, i in enumerate(idx)]).reshape(e, n, h1)
         infeasible = cells_hit(self.maps.unsafe_plan(idx), self.grid, pred.poses[..., :2])[:, :, 1:].any(-1)
+        if self.maps.online:  # the camera looks forward: behind the robot lies space it has not observed
+            infeasible |= (cands[..., 0] < 0).any(-1)
         cost = candidate_costs(pred, t_end, speed_at, cands, prev, infeasible, self.config.cost)
         times["cost"] += time.perf_counter() - t0
         return cost
@@ -307,7 +311,7 @@ class Planner:
             old = self.solved[i]
             moved = self.maps.version[i] != self.solved_version[i]
             # "not <": a change that cannot be measured (NaN) solves, so 0 means every update whatever the speed
-            solve.append(old is None or bool(moved and self.maps.online)
+            solve.append(old is None or (self.maps.online and moved)
                          or not speed_change(new, old) < self.config.resolve_change)
             if solve[-1]:
                 self.solved[i] = new

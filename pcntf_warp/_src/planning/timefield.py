@@ -204,15 +204,14 @@ def sources_on(grid, points: np.ndarray) -> np.ndarray:
     since seen inside an obstacle) moved to the centre of the nearest free cell: the landmark bound stays a true
     upper bound on ``T`` whatever the source (the triangle inequality)."""
     points = np.asarray(points, np.float64)
-    c = grid.cell_of(points)
-    ny, nx = grid.shape
-    inside = (c[:, 0] >= 0) & (c[:, 0] < nx) & (c[:, 1] >= 0) & (c[:, 1] < ny)
-    ok = inside & grid.free[np.clip(c[:, 1], 0, ny - 1), np.clip(c[:, 0], 0, nx - 1)]
-    if ok.all():
+    bad = cells_hit(~grid.free, grid, points)
+    if not bad.any():
         return points
+    c = grid.cell_of(points)
     free = np.argwhere(grid.free)  # (iy, ix)
+    xs, ys = grid.cell_centers()
     out = points.copy()
-    for k in np.nonzero(~ok)[0]:
+    for k in np.nonzero(bad)[0]:
         iy, ix = free[np.argmin((free[:, 0] - c[k, 1]) ** 2 + (free[:, 1] - c[k, 0]) ** 2)]
-        out[k] = (grid.origin[0] + (ix + 0.5) * grid.resolution, grid.origin[1] + (iy + 0.5) * grid.resolution)
+        out[k] = (xs[ix], ys[iy])
     return out
