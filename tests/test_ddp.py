@@ -67,6 +67,9 @@ def _worker(rank: int, rdzv: str, out: str, kind: str):
                 pickle.dump({"losses": losses, "sigreg": sig, "grads": grads, "history": result.history,
                              "state": {k: v.clone() for k, v in result.model.state_dict().items()},
                              "steps_run": result.steps_run}, f)
+        # both ranks done before either tears its gloo threads down (as `pcntf train wm` does): without it a rank
+        # that tore down first once aborted the other ("terminate called without an active exception", CI)
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
