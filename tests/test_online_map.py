@@ -58,7 +58,8 @@ def test_no_return_marks_nothing_and_the_robot_disc_is_free(views):
     scene, poses, _ = views
     m = OnlineMap.like(scene.grid, config=OnlineMapConfig(robot_radius=0.2))
     cam = m.camera
-    assert m.integrate(poses[:1], np.zeros((1, cam.height, cam.width))) > 0
+    assert m.integrate(poses[:1], np.zeros((1, cam.height, cam.width))) > 0 and m.revision == 1
+    assert m.integrate(poses[:1], np.zeros((1, cam.height, cam.width))) == 0 and m.revision == 1  # nothing new
     ix, iy = scene.grid.cell_of(poses[0, :2])
     assert m.occupancy[iy, ix] == FREE
     assert (m.occupancy != UNKNOWN).sum() <= np.pi * (0.2 / scene.grid.resolution + 1) ** 2

@@ -75,6 +75,14 @@ class Regime:
 
         return robot_params(self.robot(base), friction_scale=self.friction_scale, rolling_scale=self.rolling_scale)
 
+    def speed_grid(self, grid, base) -> np.ndarray:
+        """``[ny, nx]`` the simulator's physics-speed envelope ``s*`` [m/s] of ``base`` on ``grid`` under this regime
+        (:func:`~pcntf_warp._src.sim.speed.effective_speed_grid`)."""
+        from ..sim.speed import effective_speed_grid
+
+        return effective_speed_grid(grid, self.robot(base), friction_scale=self.friction_scale,
+                                    rolling_scale=self.rolling_scale)
+
 
 @dataclass(frozen=True)
 class EnvConfig:

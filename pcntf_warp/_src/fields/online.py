@@ -75,6 +75,7 @@ class OnlineMap:
         self.ground_votes = np.zeros((max(1, len(self.materials)), ny, nx), np.int32)
         self.assumed = np.zeros((ny, nx), bool)  # the disc under the robot (no camera pass)
         self.frames = 0
+        self.revision = 0  # moves when a frame changes the occupancy or a ground class
 
     @classmethod
     def like(cls, grid: SceneGrid, camera=None, config=OnlineMapConfig()) -> "OnlineMap":
@@ -117,7 +118,7 @@ class OnlineMap:
             raise ArgumentError("OnlineMap.integrate: poses and depth must be finite and depth >= 0")
         if rgb is not None:
             rgb = np.asarray(rgb, dtype=np.float64).reshape(len(poses), 3, cam.height, cam.width)
-        before = self.occupancy != UNKNOWN
+        occ_before, material_before = self.occupancy, self.material
         origin, rays, axis_dot = self._rays(poses)  # [F, 3], [F, P, 3], [F, P]
         d = depth.reshape(len(poses), -1)
         ret = d > 0
@@ -154,7 +155,10 @@ class OnlineMap:
         if self.config.robot_radius > 0:
             self._mark_disc(poses[:, :2], self.config.robot_radius)
         self.frames += len(poses)
-        return int(((self.occupancy != UNKNOWN) & ~before).sum())
+        occ = self.occupancy
+        if not (np.array_equal(occ, occ_before) and np.array_equal(self.material, material_before)):
+            self.revision += 1
+        return int(((occ != UNKNOWN) & (occ_before == UNKNOWN)).sum())
 
     def to_grid(self) -> SceneGrid:
         """The map as a :class:`SceneGrid` (see the module docstring for how unknown space is filled)."""

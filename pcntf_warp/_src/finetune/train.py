@@ -101,7 +101,6 @@ def finetune(model, decoders, scenes, fields: dict, config: FinetuneConfig = Fin
     from ..env.vector import EnvConfig, NavVectorEnv, history_for
     from ..planning.predictors import History
     from ..sim.config import SimConfig
-    from ..sim.speed import effective_speed_grid
     from ..sim.worlds import WorldStack
     from .closed_loop import SoftPlanner, WarpStep, detached_parameters, drive_segment, segment_losses
 
@@ -136,8 +135,7 @@ def finetune(model, decoders, scenes, fields: dict, config: FinetuneConfig = Fin
         obs = env.reset([s for s, _, _, _ in eps], params, 0, goals, seed=int(rng.integers(2**31)),
                         max_steps=config.segments_per_episode * config.cycles + 1)
         meta = np.array([meta_vector(r.robot(scene.robot)) for _, _, r, _ in eps], np.float32)
-        s_star = np.stack([effective_speed_grid(scene.grid, r.robot(scene.robot), friction_scale=r.friction_scale,
-                                                rolling_scale=r.rolling_scale) for _, _, r, _ in eps])
+        s_star = np.stack([r.speed_grid(scene.grid, scene.robot) for _, _, r, _ in eps])
         planner = SoftPlanner(model, decoders, fld, scene, goals, meta, config.soft, dt=sim.dt)
         hist = History(model.cfg.history)
         hist.push(obs, env)

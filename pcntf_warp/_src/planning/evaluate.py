@@ -215,12 +215,10 @@ def optimal_time(scene, ep: NavEpisode) -> tuple[float, float]:
     from ..eikonal.query import geodesic_length, sample_time
     from ..eikonal.solver import EikonalConfig, solve_eikonal
     from ..eikonal.speed import footprint_blocked
-    from ..sim.speed import effective_speed_grid
 
     r = ep.regime
     g, fr = scene.grid, scene.robot.footprint_radius
-    s_star = effective_speed_grid(g, r.robot(scene.robot), friction_scale=r.friction_scale,
-                                  rolling_scale=r.rolling_scale)
+    s_star = r.speed_grid(g, scene.robot)
     sol = solve_eikonal(g, ep.goal, s_star, blocked=footprint_blocked(g, fr), config=EikonalConfig(order=2))
     t, _ = sample_time(sol, [ep.start[:2]])
     return float(t[0]), float(geodesic_length(g, ep.start[:2], ep.goal, footprint_radius=fr))
@@ -362,7 +360,6 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
     (``map_kind="known"``) or on maps built online from ``camera`` (a ``CameraConfig``, the environment's)."""
     from ..data.fields import meta_vector
     from ..fields.model import GeoSpeed
-    from ..sim.speed import effective_speed_grid
     from .maps import KnownMaps, OnlineMaps
     from .predictors import KinematicPredictor, SimulatorPredictor, WorldModelPredictor
     from .timefield import GridTimeToGo, NeuralTimeToGo
@@ -382,9 +379,7 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
     def speed_model(i, grid):
         """The fixed speed of the method on ``grid``: ``s_geo``, or the true envelope ``s*`` of episode ``i``."""
         if spec.speed == "true":
-            r = eps[i].regime
-            return effective_speed_grid(grid, r.robot(robot), friction_scale=r.friction_scale,
-                                        rolling_scale=r.rolling_scale)
+            return eps[i].regime.speed_grid(grid, robot)
         return geo.grid(grid).astype(np.float32)
 
     s_geo = geo.grid(g).astype(np.float32)

@@ -44,11 +44,11 @@ class KnownMaps:
         from ..eikonal.speed import footprint_blocked
         from .projection import unsafe_mask
 
-        self.grid, self.n = grid, len(goals)
+        self.grid = grid
         self._blocked = footprint_blocked(grid, robot.footprint_radius)
         self._plan = unsafe_mask(grid, robot.footprint_radius, cost_margin)
         self._exec = unsafe_mask(grid, robot.footprint_radius, projection_margin)
-        self.version = np.zeros(self.n, np.int64)
+        self.version = np.zeros(len(goals), np.int64)
 
     def observe(self, idx, poses, rgbd) -> None:
         """Nothing to learn: the map is known."""
@@ -97,9 +97,9 @@ class OnlineMaps:
         at ``poses [len(idx), 3]``."""
         for j, i in enumerate(idx):
             m = self.maps[i]
-            before = m.occupancy, m.material
+            revision = m.revision
             m.integrate(poses[j : j + 1], rgbd[j : j + 1, 3], rgbd[j : j + 1, :3])
-            if not (np.array_equal(before[0], m.occupancy) and np.array_equal(before[1], m.material)):
+            if m.revision != revision:
                 self._update(i)
 
     def _update(self, i: int) -> None:
@@ -120,9 +120,11 @@ class OnlineMaps:
         self.version[i] += 1
 
     def planning_grid(self, i: int):
+        """Robot ``i``'s map with unknown space free (see the module docstring)."""
         return self._derived[i]["plan"]
 
     def blocked(self, i: int) -> np.ndarray:
+        """``[ny, nx]``: the cells of that grid within the footprint of an observed obstacle, the goal's excepted."""
         return self._derived[i]["blocked"]
 
     def unsafe_plan(self, idx) -> np.ndarray:
@@ -130,6 +132,7 @@ class OnlineMaps:
         return np.stack([self._derived[i]["unsafe_plan"] for i in idx])
 
     def unsafe_exec(self, idx) -> np.ndarray:
+        """``[len(idx), ny, nx]``, one mask per robot."""
         return np.stack([self._derived[i]["unsafe_exec"] for i in idx])
 
     def known_fraction(self, i: int) -> float:
