@@ -35,6 +35,7 @@ from ._src.wm.benchmark import (
     evaluate_from_dirs,
     format_tables,
     probe_slow_latent,
+    regime_identifiability,
 )
 from ._src.wm.checkpoint import check_compatible, check_state_dict, load_checkpoint, read_checkpoint, save_checkpoint
 from ._src.wm.config import ELWMConfig, TrainConfig, default_config, quick_config
@@ -101,6 +102,7 @@ __all__ = [
     "evaluate_benchmark",
     "load_reference",
     "probe_slow_latent",
+    "regime_identifiability",
     "save_reference",
     "train_reference",
     "BatchWindows",

@@ -486,3 +486,12 @@ def test_stop_after_then_resume_through_the_cli(ws, tmp_path, capsys):
     # the stop is not an evaluation point (quick: eval_every 20), so the history is that of a 2-step run
     assert [h["step"] for h in json.loads((run / "history.json").read_text())] == [0, 2]
     assert _siblings(run) == []
+
+
+@pytest.mark.parametrize("field", ["lambda_pred", "lambda_sig", "lambda_dec", "lambda_slow", "lambda_phys",
+                                   "lambda_regime"])
+def test_a_negative_loss_weight_is_refused_by_name(field):
+    from pcntf_warp._src.wm.config import TrainConfig
+
+    with pytest.raises(Exception, match=field):
+        TrainConfig(**{field: -0.1}).validate()

@@ -121,12 +121,16 @@ def test_train_and_eval_world_models_quick(tmp_path, capsys):
     assert results["extrap"]["elwm"]["windows"] == sum(results[s]["elwm"]["windows"] for s in
                                                        ("extrap_actuation", "extrap_payload", "extrap_ground"))
     for split in results.values():
-        assert set(split) == {"elwm", "generic", "random_init"}
+        assert set(split) == {"elwm", "generic", "simulator", "random_init"}
+        assert split["simulator"]["nrmse_0p8s"] < 0.25 * split["elwm"]["nrmse_0p8s"]  # the ceiling
         for key in ("nrmse_0p8s", "nrmse_3p2s", "pose_error", "twist_error", "action_intervention", "params"):
             assert key in split["elwm"] and f"{key}_sd" in split["elwm"]
         assert split["elwm"]["energy_residual"] < 1e-6
         assert split["elwm"]["dissipation_nonneg_fraction"] == 1.0
         assert abs(split["elwm"]["params"] - split["generic"]["params"]) <= 0.1 * split["elwm"]["params"]
+    bare = run_json(capsys, "eval", "wm", "--elwm", str(tmp_path / "elwm"), "--generic", str(tmp_path / "generic"),
+                    "--data", str(data), "--splits", "val", "--no-simulator")
+    assert set(bare) == {"val"} and set(bare["val"]) == {"elwm", "generic", "random_init"}
 
 
 def test_nav_demo_runs_pcntf_on_the_shipped_checkpoints(tmp_path, capsys):

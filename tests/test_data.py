@@ -149,3 +149,38 @@ def test_regeneration_needs_force_and_swaps_the_folder_whole(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no temporaries beside it
     with pytest.raises(ArgumentError, match="seed"):
         DatasetConfig(seed=-1)
+
+
+def test_the_simulator_reference_replays_the_recorded_physics_and_needs_the_true_regime(dataset):
+    """Whole episodes replayed from their start reproduce the recordings (the dataset is the simulator's); the
+    simulator row, which must estimate the unrecorded wheel and servo state over the history, stays close, and
+    given the training regime in place of the true one it is further off on extrapolated actuation."""
+    from dataclasses import replace
+
+    import torch
+
+    from pcntf_warp._src.data.store import load_dataset_scenes
+    from pcntf_warp._src.env.vector import Regime
+    from pcntf_warp._src.sim.params import initial_state
+    from pcntf_warp._src.sim.rollout import simulate
+    from pcntf_warp._src.sim.worlds import WorldStack
+    from pcntf_warp._src.wm.decoders import motion_targets
+    from pcntf_warp._src.wm.evaluate import nrmse, observable
+    from pcntf_warp._src.wm.reference import SimulatorReference
+    from pcntf_warp._src.wm.windows import as_windows
+
+    ep, scenes = load_episodes(dataset, "extrap_actuation"), load_dataset_scenes(dataset)
+    params = np.stack([Regime.from_vector(r).params(scenes[s].robot) for r, s in zip(ep["regime"], ep["scene_id"])])
+    replay = simulate(WorldStack([s.grid for s in scenes]), ep["scene_id"].astype(np.int32), params, ep["actions"],
+                      prev_command=np.zeros((len(params), 3, 2), np.float32),
+                      state0=np.stack([initial_state(*p) for p in ep["pose"][:, 0]]))
+    np.testing.assert_allclose(replay.states[:, :-1, :3], ep["pose"], atol=1e-5)
+
+    ref = SimulatorReference(dataset)
+    windows = as_windows(load_split(dataset, "extrap_actuation", history=8, horizon=8, stride=4))
+    batch = windows.batch(np.arange(len(windows)), frames=False)
+    truth = observable(motion_targets(batch, 8))
+    err = nrmse(observable(ref.predict(batch, 8)), truth).mean().item()
+    trained = torch.tensor([Regime(r[0], 0.0, 0.1, r[3], r[4]).vector() for r in batch.regime.tolist()])
+    err_trained = nrmse(observable(ref.predict(replace(batch, regime=trained), 8)), truth).mean().item()
+    assert err < 0.1 and err_trained > 2 * err, (err, err_trained)

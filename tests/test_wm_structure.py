@@ -125,6 +125,47 @@ def test_control_port_sees_exactly_the_command_history():
     assert moved.tolist() == [True] + [False] * 5
 
 
+def test_the_port_reads_the_slow_context_only_when_configured():
+    """With ``port_sees_m`` u depends on M (constant over the rollout: every step moves); without it M is not read.
+    A configuration saved before the field existed loads with the port it was trained with (no M)."""
+    from pcntf_warp._src.wm.config import config_dict, config_from_dict
+    from pcntf_warp._src.wm.structure import ControlEncoder
+
+    torch.manual_seed(0)
+    past, acts = torch.randn(2, 3, 2), torch.randn(2, 5, 2)
+    obs, meta, M = torch.randn(2, 7), torch.randn(2, 8), torch.randn(2, 8)
+    for sees in (False, True):
+        enc = ControlEncoder(ELWMConfig(port_sees_m=sees))
+        moved = (enc(acts, past, obs, meta, M + 1.0) - enc(acts, past, obs, meta, M)).abs().amax((0, 2)) > 1e-6
+        assert moved.tolist() == [sees] * 5
+    old = {k: v for k, v in config_dict(ELWMConfig(port_sees_m=True)).items() if k != "port_sees_m"}
+    assert config_from_dict(ELWMConfig, old).port_sees_m is False
+    assert config_from_dict(ELWMConfig, config_dict(ELWMConfig(port_sees_m=True))).port_sees_m is True
+    with pytest.raises(Exception, match="port_sees_m"):
+        ELWMConfig(port_sees_m="false").validate()  # a JSON string is not a switch
+
+
+def test_regime_decodability_is_one_minus_the_batch_r2_of_a_linear_readout_of_m():
+    """0 when M holds the non-input regime values linearly, about 1 - m/N for an M independent of them, the
+    payload column ignored, 0 when nothing varies; the gradient reaches M."""
+    from pcntf_warp._src.wm.losses import REGIME_TARGETS, regime_decodability
+
+    g = torch.Generator().manual_seed(0)
+    N = 256
+    regime = torch.rand(N, 5, generator=g, dtype=torch.float64)
+    mix = torch.randn(len(REGIME_TARGETS), 8, generator=g, dtype=torch.float64)
+    M = regime[:, list(REGIME_TARGETS)] @ mix + 3.0
+    assert float(regime_decodability(M, regime, ridge=1e-8)) < 1e-6
+    noise = torch.randn(N, 8, generator=g, dtype=torch.float64, requires_grad=True)
+    loss = regime_decodability(noise, regime, ridge=1e-8)
+    assert 1 - 2 * 8 / N < float(loss) < 1.0
+    loss.backward()
+    assert noise.grad.abs().sum() > 0
+    only_payload = regime.clone()
+    only_payload[:, list(REGIME_TARGETS)] = 0.5
+    assert float(regime_decodability(noise.detach(), only_payload)) == 0.0
+
+
 def test_physical_energy_terms_vanish_when_the_latent_energy_matches_the_simulator():
     from types import SimpleNamespace
 

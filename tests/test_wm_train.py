@@ -81,7 +81,7 @@ def test_evaluation_is_keyed_by_split_model_and_metric(splits, trained):
                "dissipation_nonneg_fraction", "slow_m_drift", "kinetic_nrmse", "latent_nmse_3p2s",
                "shape_growth_3p2s", "kinetic_nrmse_fit")
     for split, models in res.items():
-        assert set(models) == set(BENCH_MODELS)
+        assert set(models) == set(BENCH_MODELS) - {"simulator"}  # added by evaluate_from_dirs (a dataset's scenes)
         for name, m in models.items():
             assert all(k in m and f"{k}_sd" in m for k in required), name
             assert m["nrmse_3p2s"] > 0 and m["seeds"] == 1
@@ -256,3 +256,29 @@ def test_lazy_windows_equal_the_materialised_ones_in_data_loss_and_metrics():
     lazy, eager = evaluate_model(model, ds, batch_size=4), evaluate_model(model, full, batch_size=4)
     assert lazy == eager  # same windows in the same chunks: identical metrics
     np.testing.assert_equal(ds.labels("scene_id"), full.scene_id.numpy())
+
+
+def test_the_probes_ceiling_reads_what_the_history_shows_and_nothing_from_shuffled_labels():
+    """A "delay" label that the history determines (whether odometry speed rose over the 8 steps, a non-linear
+    reading, noisy near its threshold) is read back by the network trained on the labels (R^2 > 0.6 on val); with
+    the labels shuffled across training windows there is nothing to read (R^2 < 0.1). Seeded: the same call gives
+    the same figures."""
+    from dataclasses import replace as dc_replace
+
+    from pcntf_warp._src.wm.benchmark import regime_identifiability
+    from pcntf_warp._src.wm.synthetic import synthetic_windows
+
+    def labelled(batch):
+        regime = batch.regime.clone()
+        regime[:, 1] = 0.1 * (batch.proprio[:, batch.history - 1, 3] > batch.proprio[:, 0, 3]).float()
+        return dc_replace(batch, regime=regime)
+
+    train, val = labelled(synthetic_windows(512, seed=0, split="train")), labelled(synthetic_windows(256, seed=0,
+                                                                                                     split="val"))
+    kw = dict(seed=0, steps=300, batch_size=128, hidden=64)
+    r = regime_identifiability(train, val, **kw)
+    assert r["probe_r2_delay"] > 0.6 and r["probe_r2_payload"] > 0.9  # payload: in the meta vector
+    assert r == regime_identifiability(train, val, **kw)
+    perm = torch.randperm(len(train), generator=torch.Generator().manual_seed(0))
+    r0 = regime_identifiability(dc_replace(train, regime=train.regime[perm]), val, **kw)
+    assert r0["probe_r2_delay"] < 0.1

@@ -6,9 +6,10 @@ Run: ``.venv/bin/python train/screen_elwm.py --out runs/screen/tie_on --steps 80
 
 Success looks like: ``OUT`` holds the training folder and ``screen.json`` with the run's overrides, its training
 time and, per split, ``nrmse_0p8s``, ``nrmse_3p2s``, ``latent_nmse``, ``latent_nmse_3p2s`` and
-``shape_growth_3p2s``. The README's screening table ("Why ELWM lost at 3.2 s") holds runs of this kind: 800 steps,
-seed 0, ``--threads 1``, scored on ``val``. One short run is a screen, not a result: ``pcntf bench wm`` is the
-benchmark.
+``shape_growth_3p2s``, and on ``val`` the linear probes of ``M`` (``probe_r2_payload``, ``probe_r2_delay``,
+``probe_r2_motor_tau``, as ``pcntf bench wm`` computes them). The README's screening tables ("Why ELWM lost at
+3.2 s", "What M can identify") hold runs of this kind: 800 steps, seed 0, ``--threads 1``, scored on ``val``. One
+short run is a screen, not a result: ``pcntf bench wm`` is the benchmark.
 """
 
 from __future__ import annotations
@@ -31,8 +32,10 @@ from pcntf_warp.wm import (
     TrainConfig,
     benchmark_windows,
     check_training_folder,
+    default_loader,
     evaluate_model,
     load_checkpoint,
+    probe_slow_latent,
     train_from_root,
     write_json,
 )
@@ -90,6 +93,9 @@ def main(argv=None) -> int:
         for split in splits:
             m = evaluate_model(model, benchmark_windows(args.data, split))
             report[split] = {k: m.get(k) for k in METRICS}
+            if split == "val":
+                report[split].update(probe_slow_latent(model, default_loader(args.data, "train"),
+                                                       benchmark_windows(args.data, split)))
     except PcntfError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

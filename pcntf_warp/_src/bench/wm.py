@@ -5,7 +5,9 @@
    steps), the proprioception-only MLP (floor) and the oracle MLP given the true regime (ceiling);
 3. :func:`~pcntf_warp._src.wm.benchmark.evaluate_benchmark` on every split, with a randomly initialised ELWM;
 4. the report: ``results`` (``{split: {model: {metric, metric_sd}}}``, the shape of ``pcntf eval wm --json``),
-   ``discrimination`` (can the splits tell models apart), ``targets``, per-stage times and the folders.
+   ``discrimination`` (can the splits tell models apart), ``identifiability`` (the probes' ceiling: the R^2 of a
+   network trained on the regime labels from the same history, one per seed,
+   :func:`~pcntf_warp._src.wm.benchmark.regime_identifiability`), ``targets``, per-stage times and the folders.
 
 Training folders live in ``--out`` (``elwm_seed0``, ``generic_seed0``, ``mlp_seed0``, ...); a folder that already
 holds a finished model is reused (so an interrupted benchmark continues where it stopped) if its stored
@@ -27,7 +29,8 @@ OUT_FOLDER = "bench.json"
 def stale_settings(folder: Path, model_cfg, train_cfg) -> list[str]:
     """The settings in which the world model stored in ``folder`` differs from ``model_cfg`` / ``train_cfg`` (the
     data-dependent sizes aside, and the training fields that do not alter the optimisation, those a resumed run may
-    change; a field the checkpoint predates counts as its default)."""
+    change; a field the checkpoint predates counts as the value it had before it existed, ``config.LEGACY_VALUES``,
+    or else as its default)."""
     from dataclasses import asdict
 
     from ..wm.checkpoint import CHECKPOINT_NAME, read_checkpoint, train_config_of
@@ -58,7 +61,7 @@ def add_arguments(b) -> None:
     b.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
     b.add_argument("--ablations", default="", help="comma-separated ELWM ablations to train and evaluate as rows "
                    "elwm:<name> (from: paper_objective, no_command_history, sig_all, no_slow, phys_tie, "
-                   "one_grad_iter; 'all' for every one); default none")
+                   "one_grad_iter, port_m, regime_id, regime_port_m; 'all' for every one); default none")
     b.add_argument("--ablation-seeds", type=positive_int, default=1,
                    help="seeds per ablation (the first N of --seeds; default 1)")
     add_force(b)
@@ -70,7 +73,15 @@ def run_benchmark(args) -> dict:
     from ..data.paths import DEFAULT_DATA, QUICK_DATA
     from ..data.store import ensure_dataset, load_split
     from ..errors import ArgumentError
-    from ..wm.benchmark import ABLATIONS, benchmark_targets, discrimination, evaluate_from_dirs
+    from ..wm.benchmark import (
+        ABLATIONS,
+        aggregate,
+        benchmark_targets,
+        benchmark_windows,
+        discrimination,
+        evaluate_from_dirs,
+        regime_identifiability,
+    )
     from ..wm.checkpoint import CHECKPOINT_NAME
     from ..wm.config import preset
     from ..wm.reference import REFERENCE_NAME, ReferenceConfig, save_reference, train_reference
@@ -133,9 +144,17 @@ def run_benchmark(args) -> dict:
         t0 = time.monotonic()
         results = evaluate_from_dirs(folders, root)
         times["eval_s"] = time.monotonic() - t0
+        t0 = time.monotonic()
+        probe_train = load_split(root, "train", history=8, horizon=8, stride=4)  # the windows the probes fit on
+        probe_val = benchmark_windows(root, "val")
+        identifiability = aggregate([regime_identifiability(probe_train, probe_val, seed=seed,
+                                                            steps=300 if args.quick else 3000)
+                                     for seed in range(args.seeds)])
+        times["identifiability_s"] = time.monotonic() - t0
     finally:
         torch.set_num_threads(previous)
     times["total_s"] = time.monotonic() - start
     return {"benchmark": "wm", "data": str(root), "seeds": args.seeds, "quick": bool(args.quick),
-            "results": results, "discrimination": discrimination(results), "targets": benchmark_targets(results),
+            "results": results, "discrimination": discrimination(results), "identifiability": identifiability,
+            "targets": benchmark_targets(results),
             "times": times, "folders": folders}

@@ -13,8 +13,10 @@ def register(sub) -> None:
     w = es.add_parser("wm", help="world models against the floor and ceiling rows on every split",
                       description="Evaluate trained ELWM and generic checkpoints (several folders each: seeds), the "
                       "reference MLPs (--mlp: proprioception only, the floor; --oracle: given the true regime, the "
-                      "ceiling) and a randomly initialised ELWM on the splits val, extrap_actuation, extrap_payload, "
-                      "extrap_ground, extrap (the three together) and heldout_scene: NRMSE at 0.8 s and 3.2 s (a "
+                      "ceiling), the Warp simulator under the true regime (the ceiling that extrapolates; "
+                      "--no-simulator leaves it out) and a randomly initialised ELWM on the splits val, "
+                      "extrap_actuation, extrap_payload, extrap_ground, extrap (the three together) and "
+                      "heldout_scene: NRMSE at 0.8 s and 3.2 s (a "
                       "32-step open-loop rollout), pose and twist errors, intervention ratios, latent MSE, energy "
                       "residual, dissipation sign, physical energy errors, slow-latent drift and probes, params; "
                       "mean and sd over seeds. Checkpoints are verified (readable, content hash, kind, shapes, "
@@ -26,6 +28,9 @@ def register(sub) -> None:
     w.add_argument("--mlp", nargs="+", default=(), metavar="DIR", help="proprioception-only reference MLP folders "
                    "(written by `pcntf bench wm`)")
     w.add_argument("--oracle", nargs="+", default=(), metavar="DIR", help="oracle reference MLP folders")
+    w.add_argument("--no-simulator", action="store_true",
+                   help="leave out the simulator row (the Warp simulator under the true regime; needs the dataset's "
+                        "scenes/)")
     w.add_argument("--splits", default=",".join(BENCH_SPLITS),
                    help=f"comma-separated splits (default: {','.join(BENCH_SPLITS)})")
     w.add_argument("--data", default=None, help="dataset folder (default data/wm)")
@@ -61,7 +66,7 @@ def run(args) -> int:
         claim_output(args.out, args.force, "results file")
     folders = {"elwm": args.elwm, "generic": args.generic, "mlp": list(args.mlp), "oracle": list(args.oracle)}
     results = evaluate_from_dirs(folders, args.data or DEFAULT_DATA, splits=splits, device=args.device,
-                                 seed=args.seed)
+                                 seed=args.seed, simulator=not args.no_simulator)
     for name in ("elwm", "generic"):
         m = next(iter(results.values()), {}).get(name, {})
         if m.get("truncated_by_time_limit"):

@@ -64,7 +64,7 @@ def _write_dataset(root: Path, config: DatasetConfig, progress: bool, workers=No
     (root / "scenes").mkdir(parents=True, exist_ok=True)
     scenes = []
     for suite, seed in tqdm(scene_specs(config), desc="scenes", disable=not progress):
-        path = root / "scenes" / f"{suite}_{seed}.usda"
+        path = scene_path(root, f"{suite}:{seed}")
         write_scene(generate(suite, seed), path)
         scenes.append(load_scene(path))
     plans = plan_episodes(config, scenes)
@@ -93,6 +93,20 @@ def ensure_dataset(root, quick: bool, progress: bool = True):
                                f"folder); run `pcntf data generate --out {root} --force` to replace it")
         generate_dataset(root, DatasetConfig.quick() if quick else DatasetConfig(), progress=progress)
     return root
+
+
+def scene_path(root, name: str) -> Path:
+    """The USD file of a dataset scene named ``suite:seed`` in the manifest (``root/scenes/<suite>_<seed>.usda``)."""
+    suite, _, seed = name.partition(":")
+    return Path(root) / "scenes" / f"{suite}_{seed}.usda"
+
+
+def load_dataset_scenes(root, manifest: dict | None = None) -> list:
+    """The scenes of a dataset, indexed as its ``scene_id`` (the manifest's ``config.scenes`` order)."""
+    from ..scenes.loader import load_scene
+
+    manifest = load_manifest(root) if manifest is None else manifest
+    return [load_scene(scene_path(root, name)) for name in manifest["config"]["scenes"]]
 
 
 def load_manifest(root) -> dict:

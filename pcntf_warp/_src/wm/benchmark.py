@@ -3,15 +3,19 @@
 Splits (windows of 8 history + 32 future steps, stride 4, so that 0.8 s and 3.2 s are measured on the same windows):
 ``val`` (in distribution), ``extrap_actuation``, ``extrap_payload``, ``extrap_ground``, ``extrap`` (the three
 together) and ``heldout_scene``. Models: ``elwm`` and ``generic`` (trained on 8-step windows; the 3.2 s figure is
-a 32-step open-loop rollout of the same model), ``mlp`` (the floor: proprioception only) and ``oracle`` (the
-ceiling: the same MLP given the true regime, :mod:`.reference`), and ``random_init`` (a freshly initialised ELWM
-with the first ELWM's normalisers). Every model kind may have several trained instances (seeds): each metric is
-their mean, with a ``<metric>_sd`` twin (sample standard deviation over seeds; 0 for one seed).
+a 32-step open-loop rollout of the same model), ``mlp`` (the floor: proprioception only), ``oracle`` (a ceiling:
+the same MLP given the true regime, :mod:`.reference`), ``simulator`` (the ceiling that extrapolates: the Warp
+simulator under the true regime in the true scene, :class:`~.reference.SimulatorReference`) and ``random_init`` (a
+freshly initialised ELWM with the first ELWM's normalisers). Every model kind may have several trained instances
+(seeds): each metric is their mean, with a ``<metric>_sd`` twin (sample standard deviation over seeds; 0 for one
+seed).
 
 Metrics: the world models' (:func:`~.evaluate.evaluate_model`) and, for the reference rows, the motion metrics
 they share. On ``val`` the world models also carry linear probes of ``M``: ridge regressions from the slow latent
 of training windows to each regime value, scored by R^2 on ``val`` (``probe_r2_delay``, ``probe_r2_motor_tau``,
 ``probe_r2_payload``; payload is also an input through the meta vector, delay and motor lag are not).
+The probes' ceiling, :func:`regime_identifiability`, is what a network trained *on the regime labels* reads
+from the same history: a probe of ``M`` cannot be expected above it.
 """
 
 from __future__ import annotations
@@ -26,13 +30,15 @@ from .decoders import motion_targets
 from .evaluate import COMPONENTS, LONG_HORIZON, nrmse, observable
 
 BENCH_SPLITS = ("val", "extrap_actuation", "extrap_payload", "extrap_ground", "extrap", "heldout_scene")
-BENCH_MODELS = ("elwm", "generic", "mlp", "oracle", "random_init")
+BENCH_MODELS = ("elwm", "generic", "mlp", "oracle", "simulator", "random_init")
 WORLD_MODELS = ("elwm", "generic")
-REFERENCES = ("mlp", "oracle")
+REFERENCES = ("mlp", "oracle")  # the trained reference rows (folders); the simulator row needs no training
 #: ELWM ablations ``pcntf bench wm --ablations`` trains on the same seeds, each switching one change of the
 #: benchmark issue away from the defaults: ``(ELWMConfig overrides, TrainConfig overrides)``. Rows are named
 #: ``elwm:<ablation>``. ``paper_objective`` switches every change off (one-command port, SIGReg on every latent,
-#: no slow-M loss, the truncated gradient of one iteration), ``phys_tie`` turns the energy tie on.
+#: no slow-M loss, the truncated gradient of one iteration), ``phys_tie`` turns the energy tie on, ``port_m`` lets the
+#: control port read ``M``, ``regime_id`` supervises ``M`` with the non-input regime values (``lambda_regime``) and
+#: ``regime_port_m`` does both.
 ABLATIONS = {
     "paper_objective": ({"command_history": 1, "fp_grad_iters": 1}, {"sig_on": "all", "lambda_slow": 0.0}),
     "no_command_history": ({"command_history": 1}, {}),
@@ -40,6 +46,9 @@ ABLATIONS = {
     "no_slow": ({}, {"lambda_slow": 0.0}),
     "phys_tie": ({}, {"lambda_phys": 0.1}),
     "one_grad_iter": ({"fp_grad_iters": 1}, {}),
+    "port_m": ({"port_sees_m": True}, {}),
+    "regime_id": ({}, {"lambda_regime": 1.0}),
+    "regime_port_m": ({"port_sees_m": True}, {"lambda_regime": 1.0}),
 }
 
 
@@ -130,6 +139,49 @@ def probe_slow_latent(model, train, val, max_train: int = 2048, ridge: float = 1
     return out
 
 
+def regime_identifiability(train, val, seed: int = 0, steps: int = 3000, batch_size: int = 512,
+                           hidden: int = 256, max_train: int | None = None) -> dict:
+    """How much of the regime an ``L``-step history reveals at all: the R^2 on ``val`` of a 2-layer MLP (SiLU,
+    ``hidden`` wide) trained with the labels, by standardised mean-square error over ``steps`` AdamW steps, from
+    the windows' proprioceptive history (``L x 7``, what the encoders see of the interaction) and the meta vector
+    to each regime value of ``PROBES`` (``None`` where a value does not vary on ``val``). Seeded and bounded by
+    steps. Measured on the default dataset: delay about 0.65, motor time constant about 0.3 after 3000 steps;
+    longer training overfits the 1,200 training episodes (10,000 steps: 0.52 / 0.0)."""
+    from .encoder import mlp
+    from .windows import as_windows
+
+    def inputs(data, n=None):
+        data = as_windows(data)
+        b = data.batch(np.arange(len(data) if n is None else min(n, len(data))), frames=False)
+        x = torch.cat([b.proprio[:, : b.history].flatten(1), b.meta], 1).double()
+        return x, b.regime.double()[:, [col for _, col in PROBES]]
+
+    x_tr, y_tr = inputs(train, max_train)
+    x_va, y_va = inputs(val)
+    x_mean, x_std = x_tr.mean(0), x_tr.std(0).clamp_min(1e-9)
+    y_mean, y_std = y_tr.mean(0), y_tr.std(0).clamp_min(1e-9)
+    x_tr, x_va = ((x_tr - x_mean) / x_std).float(), ((x_va - x_mean) / x_std).float()
+    y_n = ((y_tr - y_mean) / y_std).float()
+    gen = torch.Generator().manual_seed(seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        net = mlp([x_tr.shape[1], hidden, hidden, y_n.shape[1]])
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    for _ in range(steps):
+        idx = torch.randint(0, len(x_tr), (batch_size,), generator=gen)
+        loss = (net(x_tr[idx]) - y_n[idx]).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        pred = net(x_va).double() * y_std + y_mean
+    out = {}
+    for j, (name, _) in enumerate(PROBES):
+        ss = (y_va[:, j] - y_va[:, j].mean()).square().sum()
+        out[name] = None if ss <= 1e-12 else (1.0 - (pred[:, j] - y_va[:, j]).square().sum() / ss).item()
+    return out
+
+
 def aggregate(per_seed: list[dict]) -> dict:
     """Mean of each metric over seeds and its ``_sd`` twin (sample standard deviation; 0 for one seed).
     Non-numeric values are taken from the first seed; a metric that is ``None`` for any seed stays ``None``."""
@@ -170,7 +222,7 @@ def evaluate_benchmark(models: dict, splits: dict, probe_train=None, seed: int =
         for name in row_order(models):
             per_seed = []
             for model in models.get(name, ()):
-                if name in REFERENCES:
+                if name in REFERENCES or name == "simulator":
                     m = evaluate_reference(model, data)
                 else:
                     m = evaluate_model(model, data, seed=seed, device=device)
@@ -185,17 +237,21 @@ def evaluate_benchmark(models: dict, splits: dict, probe_train=None, seed: int =
 
 
 def evaluate_from_dirs(folders: dict, root, splits=BENCH_SPLITS, device="cpu", seed: int = 0,
-                       progress=None) -> dict:
+                       progress=None, simulator: bool = True) -> dict:
     """Load the trained models ``folders = {name: [folder or checkpoint, ...]}`` (every checkpoint verified:
     readable, content hash, kind, shapes, finite weights, fit to the dataset's windows; the same file twice is
-    refused) and run :func:`evaluate_benchmark` on ``splits`` of the dataset at ``root``. Each world model's
+    refused) and run :func:`evaluate_benchmark` on ``splits`` of the dataset at ``root``, with the ``simulator``
+    row unless told otherwise. Each world model's
     metrics carry ``truncated_by_time_limit`` (any of its seeds cut by ``--max-minutes``) and ``trained_steps``."""
     from .checkpoint import check_compatible, read_checkpoint, resolve_checkpoint
+    from .reference import SimulatorReference
     from .train import default_loader, torch_device
     from .windows import as_windows, first_windows
 
     dev = torch_device(device)
     models = load_models(folders, dev)
+    if simulator:
+        models["simulator"] = [SimulatorReference(root)]
     shards: dict = {}
     data = {s: as_windows(benchmark_windows(root, s, episodes=shards)) for s in splits}
     world = [n for n in folders if model_kind(n) in WORLD_MODELS]
@@ -222,19 +278,24 @@ def evaluate_from_dirs(folders: dict, root, splits=BENCH_SPLITS, device="cpu", s
 def discrimination(results: dict) -> dict:
     """Whether the splits can tell models apart (the benchmark's precondition): on each extrapolation split and
     on ``extrap``, the generic model's error over its in-distribution (``val``) error (>= 1.3 required on
-    ``extrap``) and the oracle's error over the generic model's (<= 0.85 required on ``extrap``), at 0.8 s."""
+    ``extrap``) and a ceiling's error over the generic model's (<= 0.85 required on ``extrap``), at 0.8 s.
+    ``discriminates`` takes the oracle MLP as the ceiling (the issue's rule); ``discriminates_simulator`` the
+    simulator row, the ceiling that extrapolates."""
     out = {}
     val_g = results.get("val", {}).get("generic", {}).get("nrmse_0p8s")
     for split in ("extrap_actuation", "extrap_payload", "extrap_ground", "extrap"):
         m = results.get(split, {})
-        g, o = m.get("generic", {}).get("nrmse_0p8s"), m.get("oracle", {}).get("nrmse_0p8s")
+        g = m.get("generic", {}).get("nrmse_0p8s")
+        o, sim = m.get("oracle", {}).get("nrmse_0p8s"), m.get("simulator", {}).get("nrmse_0p8s")
         out[split] = {
             "generic_over_val": None if g is None or not val_g else g / val_g,
             "oracle_over_generic": None if g is None or o is None else o / g,
+            "simulator_over_generic": None if g is None or sim is None else sim / g,
         }
     e = out["extrap"]
-    out["discriminates"] = bool(e["generic_over_val"] is not None and e["generic_over_val"] >= 1.3
-                                and e["oracle_over_generic"] is not None and e["oracle_over_generic"] <= 0.85)
+    shifted = e["generic_over_val"] is not None and e["generic_over_val"] >= 1.3
+    out["discriminates"] = bool(shifted and _at_most(e["oracle_over_generic"], 0.85))
+    out["discriminates_simulator"] = bool(shifted and _at_most(e["simulator_over_generic"], 0.85))
     return out
 
 

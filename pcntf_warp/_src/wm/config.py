@@ -41,6 +41,9 @@ class ELWMConfig:
     # commands before a_k the control port sees (a_{k-1} .. a_{k-D}): D dt = 0.3 s covers actuation delays up
     # to 0.3 s (a longer delay cannot be represented by the port; the dataset's longest is 0.3 s)
     command_history: int = 3
+    # the port also reads the slow context M: u_k = E_u(a_k .. a_{k-D}, o_t, mu_r, M). Which of the D + 1 commands
+    # drives the wheels now is the episode's actuation delay, which only M can know (mu_r does not hold it)
+    port_sees_m: bool = False
     # encoder
     conv_channels: tuple[int, ...] = (16, 32, 32)
     frame_features: int = 32  # per-frame image feature size
@@ -90,6 +93,8 @@ class ELWMConfig:
             raise ArgumentError(f"command_history must be in [1, history={self.history}], got {self.command_history}")
         if self.q_points < 1:
             raise ArgumentError(f"q_points must be >= 1, got {self.q_points}")
+        if not isinstance(self.port_sees_m, bool):
+            raise ArgumentError(f"port_sees_m must be True or False, got {self.port_sees_m!r}")
         return self
 
 
@@ -99,6 +104,7 @@ class TrainConfig:
 
     Loss = ``lambda_pred`` * prediction + ``lambda_sig`` * SIGReg + ``lambda_dec`` * decoder loss
     + ``lambda_slow`` * slow-M drift + ``lambda_phys`` * physical energy loss (ELWM only)
+    + ``lambda_regime`` * how badly ``M`` linearly encodes the non-input regime values
     (+ ``lambda_energy`` * target energy residual + ``lambda_momentum`` * target momentum residual, both 0 by
     default: putting them in the loss is the paper's ablation). See :mod:`.losses` for each term.
     """
@@ -124,6 +130,9 @@ class TrainConfig:
     # iterations) for a kinetic-energy NRMSE of 0.79 against 1.00 (target 0.1); the ``phys_tie`` ablation row of
     # ``pcntf bench wm`` turns it on
     lambda_phys: float = 0.0
+    # privileged supervision of M with the episode's delay, motor time constant, friction and rolling scales
+    # (losses.regime_decodability; beyond the paper)
+    lambda_regime: float = 0.0
     decoder_to_encoder: bool = True  # decoder-loss gradients reach the rollout and the encoder
     stop_grad_targets: bool = False  # LeWorldModel style: no stop-gradient on the same-encoder targets
     lambda_energy: float = 0.0
@@ -148,9 +157,11 @@ class TrainConfig:
             raise ArgumentError(f"select_on must be 'motion_nrmse' or 'loss', got {self.select_on!r}")
         if self.sig_on not in ("current", "all"):
             raise ArgumentError(f"sig_on must be 'current' or 'all', got {self.sig_on!r}")
-        if min(self.lambda_pred, self.lambda_sig, self.lambda_dec, self.lambda_slow, self.lambda_phys) < 0:
-            raise ArgumentError("the loss weights lambda_pred, lambda_sig, lambda_dec, lambda_slow and lambda_phys "
-                                "must be >= 0")
+        negative = [name for name in ("lambda_pred", "lambda_sig", "lambda_dec", "lambda_slow", "lambda_phys",
+                                      "lambda_regime") if getattr(self, name) < 0]
+        if negative:
+            got = ", ".join(f"{n}={getattr(self, n)!r}" for n in negative)
+            raise ArgumentError(f"loss weights must be >= 0, got {got}")
         if self.lr <= 0 or self.eval_every < 1 or self.val_windows < 2:
             raise ArgumentError("lr > 0, eval_every >= 1 and val_windows >= 2 are required")
         if self.max_minutes is not None and not (isinstance(self.max_minutes, (int, float))
@@ -190,11 +201,16 @@ def preset(quick: bool) -> tuple[ELWMConfig, TrainConfig]:
     return quick_config() if quick else default_config()
 
 
+#: fields added after checkpoints were shipped, with the value a configuration that lacks them was trained with
+LEGACY_VALUES = {ELWMConfig: {"port_sees_m": False}}
+
+
 def config_from_dict(cls, data: dict):
     """Rebuild a config dataclass from :func:`dataclasses.asdict` output, ignoring unknown keys (older or newer
-    checkpoints) and restoring tuples that JSON or pickling turned into lists."""
+    checkpoints) and restoring tuples that JSON or pickling turned into lists. A field of ``LEGACY_VALUES`` that
+    ``data`` lacks takes the value it had before the field existed, not today's default."""
     known = {f.name: f for f in fields(cls)}
-    kwargs = {}
+    kwargs = dict(LEGACY_VALUES.get(cls, {}))
     for k, v in data.items():
         if k in known:
             kwargs[k] = tuple(v) if isinstance(v, list) else v

@@ -1,7 +1,7 @@
 """Training objective of the world models (paper Eq. 7) plus the supervised decoder loss.
 
     L = lambda_pred (1/K) sum_k w_k |Zhat_{t+k} - Z+_{t+k}|^2 / (d_z var)  +  lambda_sig * SIGReg  +  lambda_dec * L_dec
-        + lambda_slow * L_slow  +  lambda_phys * L_phys (ELWM)
+        + lambda_slow * L_slow  +  lambda_phys * L_phys (ELWM)  +  lambda_regime * L_regime
         [+ lambda_energy * eps_energy + lambda_momentum * eps_momentum]   (ablation, 0 by default)
 
 - ``Z+_{t+k}`` are same-encoder encodings of the histories at ``t + k``; no stop-gradient by default
@@ -17,6 +17,11 @@
   the ``K + 1`` histories of a window, ``mean_k |M_{t+k} - M_t|^2`` (SIGReg keeps ``M`` near unit variance;
   dividing by the batch variance of ``M`` instead made the encoder shrink that variance and stalled training),
   so that ``M`` is trained to be an episode constant: a regime, not a state.
+- ``L_regime`` (beyond the paper; privileged supervision in the manner of rapid motor adaptation: the simulator's
+  regime is a training signal, never an input): how badly ``M`` *linearly* encodes the episode's actuation delay,
+  motor time constant, friction and rolling scales (:data:`REGIME_TARGETS`; not the payload, which ``mu_r``
+  holds), :func:`regime_decodability`. No parameters are added (the regression is solved on the batch), so the
+  capacity match with the generic model stands.
 - ``L_phys`` (ELWM; beyond the paper): the energy structure tied to the simulator's recorded energy flows. With
   a learned scale ``c`` [J per unit of H] (:attr:`~.models.ELWM.energy_scale`), over the rollout steps:
   ``c (H_{k+1} - H_k)`` against the body's kinetic-energy change, ``c h y^T u`` against the actuator work and
@@ -68,6 +73,30 @@ def slow_drift(M: torch.Tensor, M_targets: torch.Tensor, relative: bool = True) 
     if relative:
         err = err / M.detach().var(0).clamp_min(1e-8)
     return err.mean()
+
+
+#: columns of the ``regime`` array (``data.fields.REGIME_FIELDS``) that ``L_regime`` asks ``M`` to carry
+REGIME_TARGETS = (1, 2, 3, 4)
+
+
+def regime_decodability(M: torch.Tensor, regime: torch.Tensor, ridge: float = 1e-2) -> torch.Tensor:
+    """About ``1 - R^2`` (``(N - 1) / N`` of it: the targets are standardised with the sample deviation) of the
+    batch's own ridge regression from ``M [N, m]`` to each standardised regime value of :data:`REGIME_TARGETS`
+    (``regime [N, 5]``), averaged over the values that vary in the batch (0 when none does). The regression is
+    solved in closed form on the batch (``ridge`` times ``N`` on the diagonal, on ``M`` as it is: SIGReg keeps its
+    scale near 1), so its gradient makes ``M`` linearly decodable rather than fitting a head. In-sample: an ``M``
+    unrelated to the regime already scores about ``1 - m / N``."""
+    y = regime[:, list(REGIME_TARGETS)].to(M.dtype)
+    y = y - y.mean(0)
+    sd = y.std(0)
+    varies = sd > 1e-6
+    if not bool(varies.any()):
+        return M.sum() * 0.0
+    y = y[:, varies] / sd[varies]
+    x = M - M.mean(0)
+    eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
+    w = torch.linalg.solve(x.T @ x + ridge * len(x) * eye, x.T @ y)
+    return (y - x @ w).square().mean()
 
 
 def energy_targets(batch, horizon: int | None = None):
@@ -218,6 +247,10 @@ def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,
     slow = slow_drift(cur.M, enc.target_M, relative=False)  # SIGReg holds M near unit variance
     loss = tcfg.lambda_pred * pred + tcfg.lambda_sig * sig + tcfg.lambda_dec * dec + tcfg.lambda_slow * slow
     logs = {"pred": pred.item(), "sigreg": sig.item(), "decoder": dec.item(), "slow_drift": slow.item()}
+    if tcfg.lambda_regime > 0:
+        regime = regime_decodability(cur.M, batch.regime)
+        loss = loss + tcfg.lambda_regime * regime
+        logs["regime"] = regime.item()
     logs.update({f"dec_{k}": v.item() for k, v in dec_parts.items()})
     if roll.energy is not None:
         phys = physical_energy_terms(model.energy_scale, roll.energy, batch, model.norm)

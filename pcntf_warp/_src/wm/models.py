@@ -191,14 +191,14 @@ class WorldModel(nn.Module):
         return batch.actions[:, L - 1 : L - 1 + K]
 
     def control_input(self, state: LatentState, actions: torch.Tensor) -> torch.Tensor:
-        """``u_k = E_u(a_k, a_{k-1} .. a_{k-D}, o_t, mu_r)`` for commands ``actions [N, K', 2]`` (physical units).
+        """``u_k = E_u(a_k, a_{k-1} .. a_{k-D}, o_t, mu_r[, M])`` for commands ``actions [N, K', 2]`` (physical units).
 
         The commands before ``a_k`` are known when planning (planned ones, or the executed ones of
         ``state.past_actions`` before ``t``); the sensor readings after ``t`` are not, so ``o_t`` is held. This
         lets the port represent an actuation delay of up to ``D = command_history`` steps.
         """
         norm = lambda a: self.norm.normalize("action", a)  # noqa: E731
-        return self.control(norm(actions), norm(state.past_actions), state.obs_n, state.meta_n)
+        return self.control(norm(actions), norm(state.past_actions), state.obs_n, state.meta_n, state.M)
 
     def rollout(self, state_or_batch, actions: torch.Tensor | None = None) -> LatentRollout:
         """Roll the latent forward under ``actions [N, K', 2]`` (``K'`` any length; default: a batch's own

@@ -133,15 +133,10 @@ class SceneSpeeds:
     (scene, config, surface)."""
 
     def __init__(self, root, manifest: dict):
-        from pathlib import Path
-
-        from ..scenes.loader import load_scene
+        from ..data.store import load_dataset_scenes
 
         self.cfg = manifest["config"]
-        self.scenes = []
-        for name in self.cfg["scenes"]:
-            suite, seed = name.split(":")
-            self.scenes.append(load_scene(Path(root) / "scenes" / f"{suite}_{seed}.usda"))
+        self.scenes = load_dataset_scenes(root, manifest)
         self.n_materials = N_MATERIAL_CLASSES
         self._targets: dict = {}
         self._inputs: dict = {}

@@ -205,3 +205,102 @@ def load_reference(path, expect: str | None = None, label: str = "reference") ->
         raise CheckpointError(f"{label}: {str(p)!r} does not match its configuration ({str(exc).splitlines()[0]})"
                               ) from None
     return model.eval()
+
+
+@dataclass
+class SimulatorReferenceConfig:
+    """The simulator row's horizon [steps of ``dt``] (it predicts any horizon the windows hold)."""
+
+    horizon: int = 32
+
+
+class SimulatorReference:
+    """The ceiling that extrapolates: the Warp simulator itself, under each episode's true regime, in the episode's
+    scene, from the window's recorded pose and twist and the recorded commands before it (what the actuation delay
+    reaches back to), open loop under the window's future commands.
+
+    Privileged far beyond the oracle MLP: it knows the scene, the regime and the physics, so nothing it predicts
+    depends on having seen similar regimes in training. It is not exact: the dataset records pose and twist, not the
+    wheel speeds, the servo references or the lateral slip. These are estimated from the history: the simulator
+    starts ``L - 1 - D`` steps before ``t`` (``D`` the command history a delay needs) from the recorded pose and
+    twist with the wheels rolling at their servo references (:func:`~pcntf_warp._src.sim.params.initial_state`),
+    runs the recorded commands up to ``t``, and keeps that internal state under the recorded pose, forward speed and
+    yaw rate at ``t``. Replaying a whole episode from its start reproduces it to float32 round-off; from the
+    recorded state alone the yaw-rate error one step ahead is about 0.07 rad/s, after the 4-step warm-up about 0.01
+    (extrapolated actuation). No parameters, nothing trained; ``root`` is the dataset (manifest and ``scenes/``).
+    """
+
+    kind = "simulator"
+
+    def __init__(self, root, horizon: int = 32, threads: int | None = None):
+        from ..data.store import load_dataset_scenes, load_manifest
+        from ..env.vector import history_for
+        from ..sim.config import SimConfig
+        from ..sim.worlds import WorldStack
+
+        manifest = load_manifest(root)
+        self.cfg = SimulatorReferenceConfig(horizon=horizon)
+        self.scenes = load_dataset_scenes(root, manifest)
+        self.worlds = WorldStack([s.grid for s in self.scenes])
+        self.sim = SimConfig()
+        if abs(float(manifest["dt"]) - self.sim.dt) > 1e-9:
+            raise ArgumentError(f"the dataset at {str(root)!r} has dt {manifest['dt']}, the simulator's control "
+                                f"period is {self.sim.dt}")
+        self.history = history_for([c[1] for c in manifest["config"]["configs"]], self.sim.dt)
+        self.threads = threads
+
+    def to(self, device) -> "SimulatorReference":
+        return self  # the simulator runs on the CPU; its predictions are torch tensors on the CPU
+
+    def num_parameters(self) -> int:
+        return 0
+
+    def predict(self, batch, horizon: int | None = None) -> Motion:
+        """The simulated :class:`Motion` of the ``horizon`` (default: the windows') steps after each window's
+        history."""
+        from ..env.vector import Regime
+        from ..sim.params import initial_state
+        from ..sim.rollout import simulate
+        from .decoders import relative_pose
+
+        L = batch.history
+        H = batch.horizon if horizon is None else horizon
+        if L <= self.history or batch.horizon < H:
+            raise ArgumentError(f"the simulator reference needs windows with history > {self.history} and horizon "
+                                f">= {H}, got {L} and {batch.horizon}")
+        t, start = L - 1, self.history  # the warm-up starts where the window holds the commands a delay needs
+        world = batch.scene_id.numpy().astype(np.int32)
+        regimes = [Regime.from_vector(r) for r in batch.regime.numpy()]
+        robots = [r.robot(self.scenes[s].robot) for r, s in zip(regimes, world)]
+        params = np.stack([r.params(self.scenes[s].robot) for r, s in zip(regimes, world)])
+        pose, twist, actions = batch.pose.double().numpy(), batch.twist.numpy(), batch.actions.numpy()
+        run = lambda a, b, state0: simulate(self.worlds, world, params, actions[:, a:b],  # noqa: E731
+                                            prev_command=actions[:, a - self.history : a], state0=state0,
+                                            config=self.sim, threads=self.threads)
+        state = np.stack([initial_state(*p, v, w, robot=rb) for p, (v, w), rb in zip(pose[:, start],
+                                                                                      twist[:, start], robots)])
+        if start < t:
+            state = _with_recorded_motion(run(start, t, state).states[:, -1], pose[:, t], twist[:, t])
+        roll = run(t, t + H, state)
+        st = torch.as_tensor(roll.states)  # [N, H + 1, 10]
+        poses = st[..., :3].double()  # the heading continues the recorded (unwrapped) one of state0
+        psi = st[..., 2]
+        twist_sim = torch.stack([torch.cos(psi) * st[..., 3] + torch.sin(psi) * st[..., 4], st[..., 5]], -1)
+        path = torch.as_tensor(roll.per_step(np.linalg.norm(np.diff(roll.substates[..., :2], axis=1), axis=2)))
+        f32 = lambda a: a.to(torch.float32)  # noqa: E731
+        return Motion(twist=f32(twist_sim), increments=f32(relative_pose(poses[:, 1:], poses[:, :-1])),
+                      progress=f32(path), pose=f32(relative_pose(poses[:, 1:], poses[:, :1])))
+
+
+def _with_recorded_motion(state: np.ndarray, pose: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """Simulator states ``[N, 10]`` moved to the recorded ``pose [N, 3]`` with the recorded forward speed and yaw
+    rate ``twist [N, 2]``, keeping their lateral slip (in the body frame), wheel speeds and servo references."""
+    out = state.copy()
+    psi0 = state[:, 2]
+    lateral = -np.sin(psi0) * state[:, 3] + np.cos(psi0) * state[:, 4]
+    psi, v = pose[:, 2], twist[:, 0]
+    out[:, :3] = pose
+    out[:, 3] = np.cos(psi) * v - np.sin(psi) * lateral
+    out[:, 4] = np.sin(psi) * v + np.cos(psi) * lateral
+    out[:, 5] = twist[:, 1]
+    return out

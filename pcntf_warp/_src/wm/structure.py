@@ -183,8 +183,10 @@ class PortHamiltonian(nn.Module):
 
 
 class ControlEncoder(nn.Module):
-    """``u_k = E_u(a_k, a_{k-1} .. a_{k-D}, o, mu_r)``: latent control input from the command, the ``D``
-    commands before it (``ELWMConfig.command_history``), the observation and the meta-information.
+    """``u_k = E_u(a_k, a_{k-1} .. a_{k-D}, o, mu_r[, M])``: latent control input from the command, the ``D``
+    commands before it (``ELWMConfig.command_history``), the observation, the meta-information and, with
+    ``ELWMConfig.port_sees_m``, the slow context ``M`` (constant over a rollout, so ``u`` stays an input of the
+    port-Hamiltonian system, never a function of its state).
 
     The observation is the proprioceptive vector at the current time ``t`` (sensor readings after ``t`` are not
     available when planning), held over the rollout; the earlier commands *are* known at every step of a rollout
@@ -195,15 +197,18 @@ class ControlEncoder(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.command_history = cfg.command_history
+        self.sees_m = cfg.port_sees_m
         d_in = (1 + cfg.command_history) * cfg.action_dim + cfg.proprio_dim + cfg.meta_dim
+        d_in += cfg.slow_dim if cfg.port_sees_m else 0
         self.net = TanhMLP([d_in, cfg.control_hidden, cfg.control_dim])
 
-    def forward(self, actions, past_actions, obs, meta) -> torch.Tensor:
+    def forward(self, actions, past_actions, obs, meta, slow=None) -> torch.Tensor:
         """actions ``[N, K, a]``, the ``D`` commands before the first one ``past_actions [N, D, a]`` (oldest
-        first), obs ``[N, o]``, meta ``[N, mu]`` -> ``u [N, K, m]``."""
+        first), obs ``[N, o]``, meta ``[N, mu]``, ``slow`` = ``M [N, m]`` (read only with ``port_sees_m``)
+        -> ``u [N, K, m]``."""
         k, d = actions.shape[1], self.command_history
         seq = torch.cat([past_actions[:, -d:], actions], 1)  # [N, D + K, a]
         window = seq.unfold(1, d + 1, 1)[:, :k]  # [N, K, a, D + 1]: a_{k-D} .. a_k
         cmds = window.flip(-1).transpose(-1, -2).flatten(-2)  # a_k, a_{k-1}, .., a_{k-D}
-        ctx = torch.cat([obs, meta], -1).unsqueeze(1).expand(-1, k, -1)
+        ctx = torch.cat([obs, meta, slow] if self.sees_m else [obs, meta], -1).unsqueeze(1).expand(-1, k, -1)
         return self.net(torch.cat([cmds, ctx], -1))
