@@ -91,11 +91,11 @@ def main(argv=None) -> int:
         model = load_checkpoint(args.out)
         torch.set_num_threads(args.threads)  # training restores the thread count it found
         for split in splits:
-            m = evaluate_model(model, benchmark_windows(args.data, split))
+            windows = benchmark_windows(args.data, split)
+            m = evaluate_model(model, windows)
             report[split] = {k: m.get(k) for k in METRICS}
             if split == "val":
-                report[split].update(probe_slow_latent(model, default_loader(args.data, "train"),
-                                                       benchmark_windows(args.data, split)))
+                report[split].update(probe_slow_latent(model, default_loader(args.data, "train"), windows))
     except PcntfError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -85,7 +85,7 @@ def run_benchmark(args) -> dict:
     from ..wm.checkpoint import CHECKPOINT_NAME
     from ..wm.config import preset
     from ..wm.reference import REFERENCE_NAME, ReferenceConfig, save_reference, train_reference
-    from ..wm.train import train_from_root
+    from ..wm.train import default_loader, train_from_root
 
     if not args.out:
         raise ArgumentError("pcntf bench wm needs --out DIR (its training folders and report go there)")
@@ -145,8 +145,7 @@ def run_benchmark(args) -> dict:
         results = evaluate_from_dirs(folders, root)
         times["eval_s"] = time.monotonic() - t0
         t0 = time.monotonic()
-        probe_train = load_split(root, "train", history=8, horizon=8, stride=4)  # the windows the probes fit on
-        probe_val = benchmark_windows(root, "val")
+        probe_train, probe_val = default_loader(root, "train"), benchmark_windows(root, "val")  # the probes' windows
         identifiability = aggregate([regime_identifiability(probe_train, probe_val, seed=seed,
                                                             steps=300 if args.quick else 3000)
                                      for seed in range(args.seeds)])

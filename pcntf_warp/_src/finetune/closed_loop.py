@@ -463,21 +463,14 @@ def consistency_loss(planner: SoftPlanner, latent, commands, substates, energy, 
     horizon (the heads' own), the consequence heads against :func:`execution_consequences` of ``substates
     [W, K S + 1, 10]``, ``energy``, ``contact``."""
     from ..sim.result import Rollout
-    from ..wm.decoders import Motion, relative_pose
+    from ..wm.decoders import simulated_motion
     from ..wm.losses import decoder_loss, physical_energy_predictions
 
     model = planner.model
     roll = model.rollout(latent, commands)
     pred = model.decode(latent, roll)
     ctrl = substates[:, ::substeps]  # [W, K + 1, 10]
-    psi = ctrl[..., 2]
-    twist = torch.stack([torch.cos(psi) * ctrl[..., 3] + torch.sin(psi) * ctrl[..., 4], ctrl[..., 5]], -1)
-    poses = ctrl[..., :3]
-    step_len = torch.linalg.vector_norm(substates[:, 1:, :2] - substates[:, :-1, :2], dim=-1)
-    target = Motion(twist=twist, increments=relative_pose(poses[:, 1:], poses[:, :-1]),
-                    progress=step_len.reshape(len(substates), -1, substeps).sum(-1),
-                    pose=relative_pose(poses[:, 1:], poses[:, :1]))
-    parts = [decoder_loss(pred, target, model.norm)[0]]
+    parts = [decoder_loss(pred, simulated_motion(substates, substeps), model.norm)[0]]
     if roll.energy is not None:
         ke = Rollout(ctrl, None, None, 1, torch.as_tensor(params).to(planner.dtype)).kinetic_energy()
         step_e = energy.reshape(len(substates), -1, substeps, energy.shape[-1]).sum(2)

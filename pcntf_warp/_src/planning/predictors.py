@@ -219,9 +219,9 @@ def execution_consequences(commands, substates, energy, contact, substeps: int, 
     ``[B]``: the execution delay ``dT`` [s] (the commanded progress's extra time), RMS ``tracking`` error [m/s],
     ``slip`` fraction of the actuator work, ``contact`` (1 if the footprint touched an obstacle). The oracle's
     predictions and the fine-tuning loop's consistency targets alike."""
-    st = substates[:, ::substeps]
-    psi = st[..., 2]
-    speed = torch.cos(psi) * st[..., 3] + torch.sin(psi) * st[..., 4]
+    from ..wm.decoders import body_twist
+
+    speed = body_twist(substates[:, ::substeps])[..., 0]
     p_exec = torch.linalg.vector_norm(substates[:, 1:, :2] - substates[:, :-1, :2], dim=-1).sum(1)
     p_cmd = commands[..., 0].abs().sum(-1) * dt
     d_t = torch.where(p_cmd > 1e-3, commands.shape[1] * dt * (1.0 - p_exec / p_cmd.clamp_min(1e-3)).clamp_min(0.0),

@@ -145,8 +145,8 @@ def regime_identifiability(train, val, seed: int = 0, steps: int = 3000, batch_s
     ``hidden`` wide) trained with the labels, by standardised mean-square error over ``steps`` AdamW steps, from
     the windows' proprioceptive history (``L x 7``, what the encoders see of the interaction) and the meta vector
     to each regime value of ``PROBES`` (``None`` where a value does not vary on ``val``). Seeded and bounded by
-    steps. Measured on the default dataset: delay about 0.65, motor time constant about 0.3 after 3000 steps;
-    longer training overfits the 1,200 training episodes (10,000 steps: 0.52 / 0.0)."""
+    steps. Measured on the default dataset (3 seeds, 3000 steps): delay 0.69, motor time constant 0.35; longer
+    training overfits the 1,200 training episodes (10,000 steps: 0.52 / 0.0)."""
     from .encoder import mlp
     from .windows import as_windows
 

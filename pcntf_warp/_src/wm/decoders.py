@@ -76,6 +76,25 @@ def motion_targets(batch: WMBatch, horizon: int | None = None) -> Motion:
     )
 
 
+def body_twist(states: torch.Tensor) -> torch.Tensor:
+    """Simulator states ``[..., 10]`` (``STATE_FIELDS``: world-frame velocity) -> body forward speed [m/s] and yaw
+    rate [rad/s], ``[..., 2]``."""
+    psi = states[..., 2]
+    return torch.stack([torch.cos(psi) * states[..., 3] + torch.sin(psi) * states[..., 4], states[..., 5]], -1)
+
+
+def simulated_motion(substates: torch.Tensor, substeps: int) -> Motion:
+    """The :class:`Motion` of simulated rollouts, ``substates [N, K S + 1, 10]`` (the simulator's counterpart of
+    :func:`motion_targets`; differentiable): twist at the ``K + 1`` control steps, increments and poses relative to
+    the start, and the path length of each control step."""
+    ctrl = substates[:, ::substeps]
+    poses = ctrl[..., :3]
+    step_len = torch.linalg.vector_norm(substates[:, 1:, :2] - substates[:, :-1, :2], dim=-1)
+    return Motion(twist=body_twist(ctrl), increments=relative_pose(poses[:, 1:], poses[:, :-1]),
+                  progress=step_len.reshape(len(substates), -1, substeps).sum(-1),
+                  pose=relative_pose(poses[:, 1:], poses[:, :1]))
+
+
 class MotionDecoders(nn.Module):
     """Twist and step decoders (outputs in normalised units, denormalised with the model's :class:`Normalizer`)."""
 

@@ -261,7 +261,7 @@ class SimulatorReference:
         from ..env.vector import Regime
         from ..sim.params import initial_state
         from ..sim.rollout import simulate
-        from .decoders import relative_pose
+        from .decoders import simulated_motion
 
         L = batch.history
         H = batch.horizon if horizon is None else horizon
@@ -281,15 +281,8 @@ class SimulatorReference:
                                                                                       twist[:, start], robots)])
         if start < t:
             state = _with_recorded_motion(run(start, t, state).states[:, -1], pose[:, t], twist[:, t])
-        roll = run(t, t + H, state)
-        st = torch.as_tensor(roll.states)  # [N, H + 1, 10]
-        poses = st[..., :3].double()  # the heading continues the recorded (unwrapped) one of state0
-        psi = st[..., 2]
-        twist_sim = torch.stack([torch.cos(psi) * st[..., 3] + torch.sin(psi) * st[..., 4], st[..., 5]], -1)
-        path = torch.as_tensor(roll.per_step(np.linalg.norm(np.diff(roll.substates[..., :2], axis=1), axis=2)))
-        f32 = lambda a: a.to(torch.float32)  # noqa: E731
-        return Motion(twist=f32(twist_sim), increments=f32(relative_pose(poses[:, 1:], poses[:, :-1])),
-                      progress=f32(path), pose=f32(relative_pose(poses[:, 1:], poses[:, :1])))
+        # the heading continues the recorded (unwrapped) one of the start state, so relative headings need no wrap
+        return simulated_motion(torch.as_tensor(run(t, t + H, state).substates), self.sim.substeps)
 
 
 def _with_recorded_motion(state: np.ndarray, pose: np.ndarray, twist: np.ndarray) -> np.ndarray:
