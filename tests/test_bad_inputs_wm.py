@@ -156,6 +156,10 @@ def ws(tmp_path_factory):
     shutil.copy(root / "elwm" / "checkpoint.pt", rs / "nostate" / "last.pt")  # a checkpoint without resume state
     # a benchmark folder whose ELWM was trained with other settings (1 step, not the quick preset's)
     shutil.copytree(root / "elwm", root / "stale" / "elwm_seed0")
+    # a dataset whose scenes went missing (the simulator row needs them)
+    shutil.copytree(root / "q", root / "noscenes")
+    for usd in (root / "noscenes" / "scenes").glob("*.usda"):
+        usd.unlink()
     (root / "foreign").mkdir()
     (root / "foreign" / "notes.txt").write_text("not a dataset\n")
     (root / "afile").write_text("a file\n")
@@ -289,6 +293,8 @@ CASES = [
          ("--mlp", "oracle/reference.pt", "'oracle'", "'mlp'"), untouched=NO_EVAL_OUT),
     Case("eval_reference_truncated", _eval("{ws}/elwm", "{ws}/gen", "{ws}/q", "--oracle", "{ws}/ref_trunc"),
          ("--oracle", "ref_trunc/reference.pt", "cannot be read"), untouched=NO_EVAL_OUT),
+    Case("eval_dataset_without_scenes", _eval("{ws}/elwm", "{ws}/gen", "{ws}/noscenes"),
+         ("noscenes/scenes/rooms_0.usda", "2 more", "--no-simulator"), untouched=NO_EVAL_OUT),
     Case("bench_no_out", ("bench", "wm", "--quick", "--data", "{ws}/q"), ("--out",)),
     Case("bench_bad_ablation", ("bench", "wm", "--data", "{ws}/q", "--out", "{tmp}/bench", "--ablations", "nope"),
          ("--ablations", "nope"), untouched=("{tmp}/bench",)),

@@ -25,7 +25,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ..errors import ArgumentError, CheckpointError
+from ..errors import ArgumentError, CheckpointError, DatasetError
 from .decoders import Motion, compose_increments, motion_targets
 from .encoder import Normalizer, mlp
 
@@ -233,12 +233,17 @@ class SimulatorReference:
     kind = "simulator"
 
     def __init__(self, root, horizon: int = 32, threads: int | None = None):
-        from ..data.store import load_dataset_scenes, load_manifest
+        from ..data.store import load_dataset_scenes, load_manifest, scene_path
         from ..env.vector import history_for
         from ..sim.config import SimConfig
         from ..sim.worlds import WorldStack
 
         manifest = load_manifest(root)
+        missing = [str(scene_path(root, n)) for n in manifest["config"]["scenes"] if not scene_path(root, n).is_file()]
+        if missing:
+            raise DatasetError(f"the simulator row needs the dataset's scenes; {missing[0]!r} does not exist"
+                               f"{f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''}; regenerate the "
+                               "dataset, or leave the row out (pcntf eval wm --no-simulator)")
         self.cfg = SimulatorReferenceConfig(horizon=horizon)
         self.scenes = load_dataset_scenes(root, manifest)
         self.worlds = WorldStack([s.grid for s in self.scenes])
