@@ -153,7 +153,10 @@ def test_planning_rollout_takes_the_reference_for_the_samples_that_left(monkeypa
     monkeypatch.setattr(FastTransition, "rollout", two_fail)
     mixed = model.planning_rollout(state, cmd).z
     rows = torch.tensor([2, 5])
-    assert torch.equal(mixed[rows], model.rollout(state.index(rows), cmd[rows]).z)
+    # the reference integrator on those samples, from the same control inputs (the control encoder on a smaller batch
+    # may round differently)
+    u = model.control_input(state, cmd)
+    assert torch.equal(mixed[rows], model.transition(state.index(rows), u[rows])[0])
     keep = torch.tensor([0, 1, 3, 4, 6, 7])
     assert torch.equal(mixed[keep], fast[keep])
 
