@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 
 import numpy as np
 import pytest
@@ -135,7 +136,9 @@ def test_planner_query_matches_autograd(scene, encoding, dtype):
     # a goal of shape [2] and a single start give the rows of the batched query
     t1, g1, _ = m.time_and_grad(xs[3:4], xs[7], goal_grad=False)
     t, g, _ = m.time_and_grad(xs, xs[7:8], goal_grad=False)
-    assert torch.allclose(t1, t[3:4], rtol=1e-6, atol=0) and torch.allclose(g1, g[3:4], rtol=1e-5, atol=1e-6)
+    # (a batch of one and a batch of many take other BLAS kernels: float32 rounding differs, by 3e-6 on an AMD EPYC)
+    rtol = 1e-5 if dtype == torch.float32 else 1e-12
+    assert torch.allclose(t1, t[3:4], rtol=rtol, atol=0) and torch.allclose(g1, g[3:4], rtol=1e-5, atol=1e-6)
     # one start towards several goals broadcasts in forward; the query then stays autograd's ([1, 2] gradient)
     x = xs[:1].clone().requires_grad_(True)
     (g_many,) = torch.autograd.grad(m(x, xs[20:25]).sum(), x)
@@ -602,3 +605,46 @@ def test_landmarks_are_filled_together_as_each_alone(monkeypatch):
     out = solve_landmarks(SimpleNamespace(shape=shape), np.ones(shape, np.float32), np.zeros((5, 2)))
     for k, T in enumerate(grids):
         assert np.array_equal(out[k], fill_unreached(T)), k
+
+
+def test_training_conditions_teach_the_head_re_solved_landmark_times(scene, speed, trained):
+    """A landmark field trained under a second speed (here the clearance speed at a quarter of the top speed: every
+    arrival time quadruples) fits ``T`` under that speed once its landmarks are re-solved there better than the field
+    trained under the clearance speed alone, which misreads the longer times (measured: median relative error 0.099
+    against 0.155; under the clearance speed the shared budget costs it: 0.099 against 0.065); it is returned with
+    the training speed's landmark times, and its steps alternate between the speeds."""
+    from dataclasses import replace
+
+    from pcntf_warp._src.fields.train import solve_landmarks
+
+    torch.set_num_threads(1)
+    slow = replace(speed, max_speed=0.25 * speed.max_speed)
+    both = train_field(scene, FieldConfig.quick("landmarks"), FieldTrainConfig(**TINY_TRAIN), speed=speed,
+                       conditions=[slow])
+    assert both.conditions == [slow.to_dict()]
+    assert all(r["condition"] == r["step"] % 2 for r in both.history)
+    torch.testing.assert_close(both.model.landmark_times, trained.model.landmark_times, rtol=0, atol=0)
+    g = scene.grid
+    mask = reachable_mask(g, speed)
+    goals = eval_goals(g, mask, 3, seed=5)
+
+    def under_slow(model):
+        times = solve_landmarks(g, slow.grid(g), model.landmark_sources(g.free))
+        model.set_landmarks(times, g.origin, g.resolution, scale=float(model.landmark_scale))
+        return residual_stats(model, g, slow, goals, points=1500, seed=5, mask=mask)["time_rel_error_median"]
+
+    one = under_slow(copy.deepcopy(trained.model))
+    two = under_slow(copy.deepcopy(both.model))
+    assert two < 0.75 * one, (one, two)
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda scene, speed: train_field(scene, FieldConfig.quick("fourier"), FieldTrainConfig.quick(), speed=speed,
+                                      conditions=[speed]), "need the landmark encoding"),
+    (lambda scene, speed: train_field(scene, FieldConfig.quick("landmarks"), FieldTrainConfig.quick(), speed=speed,
+                                      conditions=[GeoSpeed(speed.footprint_radius, max_speed=2 * speed.max_speed)]),
+     "training condition 0: max_speed"),
+])
+def test_bad_training_conditions_are_named(scene, speed, make, message):
+    with pytest.raises(ArgumentError, match=message):
+        make(scene, speed)

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from pcntf_warp._src.scenes.grid import UNKNOWN
 from pcntf_warp.env import EnvConfig, NavVectorEnv, Regime
@@ -339,6 +340,38 @@ def test_field_cache_names_carry_the_landmark_count(flat_scene):
         NavConfig(quick=True, field_steps=50)
     assert NavConfig().field_train_steps == 300 and NavConfig(quick=True).field_train_steps is None
     assert field_cache_name(flat_scene, NavConfig()) == names[32]  # the default is the shipped 300-step field
+    assert field_cache_name(flat_scene, NavConfig(field_conditions=7)).endswith("_landmarks_s300_c7.pt")
+    for name in ("field_conditions", "condition_steps"):
+        with pytest.raises(ArgumentError, match=name):
+            NavConfig(**{name: -1})
+    assert NavConfig(condition_steps=0).planner_config().condition_steps == 0
+    assert NavConfig().planner_config().condition_steps == 8
+
+
+def test_field_conditions_are_seeded_regime_envelopes_apart_from_the_episodes(flat_scene):
+    """The regimes a scene's field trains under come from their own seed: the same every time, for any episode seed,
+    each the simulator's envelope of its regime for the scene's robot."""
+    from pcntf_warp._src.fields.model import EffSpeed
+    from pcntf_warp._src.planning.evaluate import field_conditions
+
+    a, b = field_conditions(flat_scene, 5), field_conditions(flat_scene, 5)
+    assert a == b and len(a) == 5 and all(isinstance(c, EffSpeed) for c in a)
+    assert len({(c.robot["payload_mass"], c.friction_scale, c.rolling_scale) for c in a}) > 1
+    assert field_conditions(flat_scene, 3) == a[:3]
+    assert all(c.max_speed == flat_scene.robot.max_speed for c in a)
+
+
+def test_a_field_trained_under_conditions_is_cached_apart_with_them(tmp_path, flat_scene):
+    from pcntf_warp._src.fields.checkpoint import load_field
+    from pcntf_warp._src.planning.evaluate import NavConfig, field_cache_name, field_conditions, scene_field
+
+    cfg = NavConfig(quick=True, field_conditions=2)
+    model = scene_field(flat_scene, tmp_path, cfg, log=lambda *a: None)
+    path = tmp_path / "fields" / field_cache_name(flat_scene, cfg)
+    assert path.name.endswith("_quick_c2.pt")
+    loaded, payload = load_field(path, grid=flat_scene.grid)
+    assert payload["meta"]["conditions"] == [c.to_dict() for c in field_conditions(flat_scene, 2)]
+    assert torch.equal(loaded.landmark_times, model.landmark_times)
 
 
 def test_a_cached_field_of_another_configuration_is_refused(tmp_path, flat_scene):

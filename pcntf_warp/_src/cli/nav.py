@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .args import add_force, add_workers, nonnegative_float, positive_float, positive_int, seed
+from .args import add_force, add_workers, nonnegative_float, nonnegative_int, positive_float, positive_int, seed
 
 
 def register_eval(es) -> None:
@@ -48,6 +48,13 @@ def register_eval(es) -> None:
     n.add_argument("--field-landmarks", type=positive_int, default=32,
                    help="landmarks of a scene's neural field when it is trained (default 32; the planner re-solves "
                    "them when the physics condition moves, see --resolve-change)")
+    n.add_argument("--field-conditions", type=nonnegative_int, default=0,
+                   help="regimes a scene's neural field is trained under besides the clearance speed, their "
+                   "physics-speed envelopes re-solving its landmarks in training, so that re-solving them under the "
+                   "decoded s_eff meets a head that has seen such times (default 0; cached apart)")
+    n.add_argument("--condition-steps", type=nonnegative_int, default=None,
+                   help="fine-tuning steps of a neural field at each update (default 8; 0: the landmark re-solve "
+                   "alone)")
     n.add_argument("--resolve-change", type=nonnegative_float, default=RESOLVE_CHANGE,
                    help="redo the grid solve of a robot's field (its grid, or its landmark times) at an update "
                    "(every 10 cycles) only when the decoded s_eff moved by this mean relative change since the last "
@@ -101,7 +108,8 @@ def run(args) -> int:
     cfg = NavConfig(episodes=episodes, seed=args.seed, methods=methods, scenes=1 if args.quick else args.scenes,
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
                     field_steps=args.field_steps, field_landmarks=args.field_landmarks,
-                    resolve_change=args.resolve_change, map=args.map,
+                    resolve_change=args.resolve_change, map=args.map, field_conditions=args.field_conditions,
+                    condition_steps=args.condition_steps,
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")

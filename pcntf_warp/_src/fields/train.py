@@ -10,6 +10,10 @@ Eikonal PINN loss (no expert paths).
    both (bilinear signed distance), and the NTFields loss ``Shat/S + S/Shat - 2`` with ``Shat = 1/|grad T|`` at
    both endpoints; the supervised term stays in with weight ``data_weight``. ``T(g, g) = 0`` holds by the
    factorisation.
+3. **Training conditions** (optional, landmark fields): further speed models, e.g. the simulator's envelopes ``s*``
+   of regimes the planner meets. Each has its own landmark times (the same sources), goals, grid-solver targets and
+   Eikonal speed, and the steps take the speeds in turn, so that the head has seen landmark times solved under
+   other speeds than the clearance speed: the planner re-solves them under the decoded ``s_eff``.
 
 Training is bounded by its step counts (never by the clock); the wall time is only recorded.
 """
@@ -18,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 import torch
@@ -235,6 +239,7 @@ class FieldTrainResult:
     history: list
     train_s: float
     steps_run: int
+    conditions: list = field(default_factory=list)  # the extra training speeds' ``to_dict()`` (see train_field)
 
 
 def ntf_speed_loss(grad: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
@@ -254,8 +259,17 @@ def initial_field(grid, config: FieldConfig, speed, mask: np.ndarray, landmark_s
 
 
 def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfig | None = None, *,
-                speed: GeoSpeed | None = None, device: str = "cpu", progress=None) -> FieldTrainResult:
+                speed: GeoSpeed | None = None, conditions=(), device: str = "cpu",
+                progress=None) -> FieldTrainResult:
     """Train a time field for ``scene`` (a loaded :class:`~pcntf_warp._src.scenes.loader.Scene`).
+
+    ``conditions``: further speed models (e.g. :class:`~.model.EffSpeed` of regimes drawn from the planner's
+    distribution) that a landmark field is trained under as well, so that its head has seen landmark times solved
+    under other speeds than ``speed`` and the planner can re-solve them under a decoded ``s_eff`` without
+    retraining. The goals are dealt out to ``speed`` and the conditions in turn; each step trains under one of
+    them (in turn), with that speed's landmark times (same sources, ``speed``'s time scale) and its grid-solver
+    targets and Eikonal speed. The field is returned with ``speed``'s landmark times. Without conditions the run is
+    what it was before the option, bit for bit.
 
     ``progress(step, record)`` is called with every logged record (about 20 per run) when given.
     """
@@ -270,20 +284,36 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
     if train.threads is not None:
         torch.set_num_threads(int(train.threads))
     start = time.perf_counter()
+    speeds = [speed, *conditions]
+    if len(speeds) > 1 and config.encoding != "landmarks":
+        raise ArgumentError(f"training conditions need the landmark encoding (its landmark times carry the speed), "
+                            f"got the {config.encoding!r} encoding")
+    for k, c in enumerate(speeds[1:]):
+        if float(c.max_speed) > float(speed.max_speed):
+            raise ArgumentError(f"training condition {k}: max_speed {c.max_speed} [m/s] exceeds the field's bound "
+                                f"{speed.max_speed} [m/s] (the speed model's)")
     rng = np.random.default_rng(train.seed)
     mask = reachable_mask(grid, speed)
     goals = sample_free(grid, mask, train.goals, rng)
     exclude = train.exclude_cells * grid.resolution
-    xs, xg, t, d = grid_targets(grid, speed, goals, train.points_per_goal, mask, rng, exclude)
+    model = initial_field(grid, config, speed, mask, landmark_seed=train.seed + 7).to(dev)
+    owner = np.arange(len(goals)) % len(speeds)  # the speed each goal's targets are solved under
+    targets = [grid_targets(grid, s, goals[owner == k], train.points_per_goal, mask, rng, exclude)
+               for k, s in enumerate(speeds)]
     pool = sample_free(grid, mask, train.pool, rng)
-    pool_s = speed.at(grid, pool)
 
     f32 = dict(dtype=torch.float32, device=dev)
-    xs_t, xg_t = torch.as_tensor(xs, **f32), torch.as_tensor(xg, **f32)
-    logt_t, d_t = torch.as_tensor(np.log(t), **f32), torch.as_tensor(d, **f32)
-    pool_t, pool_s_t = torch.as_tensor(pool, **f32), torch.as_tensor(pool_s, **f32)
+    as_t = lambda a: torch.as_tensor(a, **f32)  # noqa: E731
+    data_t = [(as_t(xs), as_t(xg), as_t(np.log(t)), as_t(d)) for xs, xg, t, d in targets]
+    pool_t = as_t(pool)
+    pool_s_t = [as_t(s.at(grid, pool)) for s in speeds]
 
-    model = initial_field(grid, config, speed, mask, landmark_seed=train.seed + 7).to(dev)
+    landmarks = None  # the normalised landmark times under each speed (the buffer's form)
+    if len(speeds) > 1:
+        sources, scale = model.landmark_sources(grid.free), float(model.landmark_scale)
+        landmarks = [model.landmark_times.detach().clone()]
+        landmarks += [torch.as_tensor(solve_landmarks(grid, s.grid(grid), sources) / scale, **f32)
+                      for s in speeds[1:]]
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     total = train.steps
     gen = torch.Generator(device="cpu").manual_seed(int(train.seed) + 1)
@@ -295,9 +325,16 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
         for group in opt.param_groups:
             group["lr"] = lr
         pinn = step >= train.sup_steps
+        k = step % len(speeds)
+        if landmarks is not None:
+            with torch.no_grad():
+                model.landmark_times.copy_(landmarks[k])
+        xs_t, xg_t, logt_t, d_t = data_t[k]
         idx = torch.randint(0, len(xs_t), (train.batch if not pinn else min(train.batch, train.pinn_batch),),
                             generator=gen).to(dev)
         rec = {"step": step, "lr": lr}
+        if landmarks is not None:
+            rec["condition"] = k
         # Random order of start and goal: the network is symmetric anyway, but the gradient term is per end.
         if train.grad_weight > 0 or pinn:
             tp, gs, _ = model.time_and_grad(xs_t[idx], xg_t[idx], create_graph=True)
@@ -316,7 +353,7 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
             a = torch.randint(0, len(pool_t), (n,), generator=gen).to(dev)
             b = torch.randint(0, len(pool_t), (n,), generator=gen).to(dev)
             _, ga, gb = model.time_and_grad(pool_t[a], pool_t[b], create_graph=True)
-            eik = 0.5 * (ntf_speed_loss(ga, pool_s_t[a]).mean() + ntf_speed_loss(gb, pool_s_t[b]).mean())
+            eik = 0.5 * (ntf_speed_loss(ga, pool_s_t[k][a]).mean() + ntf_speed_loss(gb, pool_s_t[k][b]).mean())
             loss = loss + train.pinn_weight * eik
             rec["eikonal"] = float(eik.detach())
         opt.zero_grad(set_to_none=True)
@@ -329,5 +366,9 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
             history.append(rec)
             if progress is not None:
                 progress(step, rec)
+    if landmarks is not None:
+        with torch.no_grad():
+            model.landmark_times.copy_(landmarks[0])
     model.eval()
-    return FieldTrainResult(model=model, history=history, train_s=time.perf_counter() - start, steps_run=total)
+    return FieldTrainResult(model=model, history=history, train_s=time.perf_counter() - start, steps_run=total,
+                            conditions=[c.to_dict() for c in speeds[1:]])

@@ -54,6 +54,8 @@ NAV_SCENE_SEED = 1000
 #: Training steps of a benchmark scene's neural field: what every navigation figure and the demo use (the field
 #: preset's 1,250 steps take about 10 min a scene on 2 cores, 300 about 2 min; ``field_steps=1250`` trains those).
 NAV_FIELD_STEPS = 300
+#: Seed of the regimes a scene's neural field is trained under (``NavConfig.field_conditions``).
+FIELD_CONDITION_SEED = 31337
 SUITES = ("rooms", "heldout", "terrain")
 #: (split, probability) of an episode's regime.
 REGIME_MIX = (("in_range", 0.4), ("extrap_actuation", 0.2), ("extrap_payload", 0.2), ("extrap_ground", 0.2))
@@ -84,6 +86,11 @@ class NavConfig:
     # PlannerConfig.resolve_change: the decoded s_eff's mean relative change since a field's last grid solve (its
     # grid, or its landmark times) that solves it again; 0: at every update
     resolve_change: float = RESOLVE_CHANGE
+    # regimes a scene's neural field is trained under besides the clearance speed (drawn from REGIME_MIX with
+    # FIELD_CONDITION_SEED; their s* envelopes re-solve its landmarks during training, see fields.train.train_field)
+    field_conditions: int = 0
+    # PlannerConfig.condition_steps: a neural field's fine-tuning steps per update (None: the planner's default)
+    condition_steps: int | None = None
     # "known": every method plans on the scene's grid; "online": each robot starts from an empty map built from its
     # depth camera (planning.maps), and the neural fields are the scene's box trained without its obstacles
     map: str = "known"
@@ -112,6 +119,13 @@ class NavConfig:
                                     "fields: leave field_steps unset")
             if not isinstance(self.field_steps, (int, np.integer)) or self.field_steps < 1:
                 raise ArgumentError(f"field_steps must be an integer >= 1, got {self.field_steps!r}")
+        for name in ("field_conditions", "condition_steps"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0):
+                raise ArgumentError(f"{name} must be an integer >= 0, got {v!r}")
+        if self.field_conditions and self.map == "online":
+            raise ArgumentError(f"field_conditions={self.field_conditions} with map='online', whose neural fields "
+                                "start untrained on the scene's empty box: nothing is trained under them")
         self.planner_config()  # checks resolve_change
 
     @property
@@ -122,7 +136,8 @@ class NavConfig:
 
     def planner_config(self) -> PlannerConfig:
         """The :class:`~.planner.PlannerConfig` every method plans with."""
-        return PlannerConfig(resolve_change=self.resolve_change)
+        steps = {} if self.condition_steps is None else {"condition_steps": int(self.condition_steps)}
+        return PlannerConfig(resolve_change=self.resolve_change, **steps)
 
     def field_config(self):
         """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields (``quick``: the small network of
@@ -300,7 +315,19 @@ def field_cache_name(scene, cfg: NavConfig) -> str:
     encoding = config.encoding
     if encoding == "landmarks" and config.landmarks != UNNAMED_LANDMARKS and not cfg.quick:
         encoding += str(config.landmarks)
-    return f"{scene_hash(scene.grid)[:16]}_{encoding}_{steps_tag}.pt"
+    conditions = f"_c{cfg.field_conditions}" if cfg.field_conditions else ""
+    return f"{scene_hash(scene.grid)[:16]}_{encoding}_{steps_tag}{conditions}.pt"
+
+
+def field_conditions(scene, count: int) -> list:
+    """The :class:`~..fields.model.EffSpeed` envelopes ``s*`` of ``count`` regimes drawn from :data:`REGIME_MIX`
+    (seeded by :data:`FIELD_CONDITION_SEED`, never an episode's stream) for ``scene``'s robot: what a scene's neural
+    field is trained under besides the clearance speed (``NavConfig.field_conditions``)."""
+    from ..fields.model import EffSpeed
+
+    regimes = draw_regimes(count, np.random.default_rng(FIELD_CONDITION_SEED))
+    return [EffSpeed.for_robot(r.robot(scene.robot), friction_scale=r.friction_scale, rolling_scale=r.rolling_scale)
+            for r, _ in regimes]
 
 
 def blank_scene(scene):
@@ -345,9 +372,10 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
         return model
     train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig().with_steps(cfg.field_train_steps)
     t0 = time.perf_counter()
-    res = train_field(scene, config, train)
+    res = train_field(scene, config, train, conditions=field_conditions(scene, cfg.field_conditions))
     speed = GeoSpeed.for_robot(scene.robot)
-    save_field(path, res.model, speed=speed, grid=scene.grid)
+    save_field(path, res.model, speed=speed, grid=scene.grid,
+               meta={"train_s": res.train_s, "steps": res.steps_run, "conditions": res.conditions})
     log(f"trained the time field of {scene.path or 'the scene'} in "
         f"{time.perf_counter() - t0:.0f} s ({train.steps} steps) -> {path}")
     return res.model.eval()
