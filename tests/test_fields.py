@@ -648,3 +648,11 @@ def test_training_conditions_teach_the_head_re_solved_landmark_times(scene, spee
 def test_bad_training_conditions_are_named(scene, speed, make, message):
     with pytest.raises(ArgumentError, match=message):
         make(scene, speed)
+
+
+def test_more_training_conditions_than_goals_are_refused(scene, speed):
+    with pytest.raises(ArgumentError, match="3 training conditions need at least 4 goals"):
+        train_field(scene, FieldConfig.quick("landmarks"), FieldTrainConfig.quick(goals=3), speed=speed,
+                    conditions=[speed] * 3)
+    with pytest.raises(ArgumentError, match="training condition 0 must be a speed model"):
+        train_field(scene, FieldConfig.quick("landmarks"), FieldTrainConfig.quick(), speed=speed, conditions=[1.0])

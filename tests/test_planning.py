@@ -344,6 +344,11 @@ def test_field_cache_names_carry_the_landmark_count(flat_scene):
     for name in ("field_conditions", "condition_steps"):
         with pytest.raises(ArgumentError, match=name):
             NavConfig(**{name: -1})
+    with pytest.raises(ArgumentError, match="field_conditions must be an integer"):
+        NavConfig(field_conditions=None)
+    with pytest.raises(ArgumentError, match="pcntf-noresolve"):
+        NavConfig(methods=("antf", "pcntf-noresolve"), condition_steps=0)
+    NavConfig(methods=("antf", "pcntf"), condition_steps=0)
     assert NavConfig(condition_steps=0).planner_config().condition_steps == 0
     assert NavConfig().planner_config().condition_steps == 8
 
@@ -363,6 +368,7 @@ def test_field_conditions_are_seeded_regime_envelopes_apart_from_the_episodes(fl
 
 def test_a_field_trained_under_conditions_is_cached_apart_with_them(tmp_path, flat_scene):
     from pcntf_warp._src.fields.checkpoint import load_field
+    from pcntf_warp._src.fields.model import GeoSpeed
     from pcntf_warp._src.planning.evaluate import NavConfig, field_cache_name, field_conditions, scene_field
 
     cfg = NavConfig(quick=True, field_conditions=2)
@@ -372,6 +378,14 @@ def test_a_field_trained_under_conditions_is_cached_apart_with_them(tmp_path, fl
     loaded, payload = load_field(path, grid=flat_scene.grid)
     assert payload["meta"]["conditions"] == [c.to_dict() for c in field_conditions(flat_scene, 2)]
     assert torch.equal(loaded.landmark_times, model.landmark_times)
+    # a cached field is checked against the regimes its name stands for
+    from pcntf_warp._src.fields.checkpoint import save_field
+    from pcntf_warp.errors import CheckpointError
+
+    save_field(path, loaded, speed=GeoSpeed.for_robot(flat_scene.robot), grid=flat_scene.grid,
+               meta={"conditions": payload["meta"]["conditions"][:1]})
+    with pytest.raises(CheckpointError, match="other regimes"):
+        scene_field(flat_scene, tmp_path, cfg, log=lambda *a: None)
 
 
 def test_a_cached_field_of_another_configuration_is_refused(tmp_path, flat_scene):

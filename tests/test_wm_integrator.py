@@ -23,16 +23,17 @@ def test_gauss_legendre_integrates_polynomials_exactly():
 
 @pytest.mark.parametrize("seed,scale", [(0, 1.0), (1, 1.0), (2, 1.25), (3, 1.25)])
 def test_discrete_energy_balance_on_random_parameters(seed, scale):
-    """H(z1) - H(z0) = h (y^T u - gbar^T R gbar) to float32 round-off, relative to |H|: on average within the
-    project's 1e-6 (the mean over windows of ``evaluate``'s ``energy_residual``), and on every sample within 16 float32
-    roundings of ``|H|`` (measured on two CPUs: worst sample 3.8-8.5 ulps, mean about 1 ulp)."""
+    """H(z1) - H(z0) = h (y^T u - gbar^T R gbar) to float32 round-off, relative to |H|: on average within 4 float32
+    roundings of ``|H|`` (4.8e-7, inside the project's 1e-6 for the mean over windows of ``evaluate``'s
+    ``energy_residual``), and on every sample within 16 (measured on two CPUs: worst sample 3.8-8.5, mean about 1)."""
     cfg, ph = random_structure(seed, scale)
     z0, ctx, u = random_inputs(cfg, 256, seed + 10)
     z1, st = discrete_gradient_step(ph, z0, u, ctx, 0.1, cfg)
     assert bool(st.converged.all())
     assert (z1 - z0).abs().max() > 1e-2  # a real step, not a trivial one
     rel = relative_residual(st)
-    assert rel.mean() <= 1e-6 and rel.max() <= 16 * torch.finfo(torch.float32).eps
+    eps = torch.finfo(torch.float32).eps
+    assert rel.mean() <= 4 * eps and rel.max() <= 16 * eps
     assert bool((st.dissipated >= 0).all())
     assert st.work.abs().max() > 1e-3 and st.dissipated.max() > 1e-3  # both terms of the balance are active
 

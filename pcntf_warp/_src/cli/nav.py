@@ -54,7 +54,7 @@ def register_eval(es) -> None:
                    "decoded s_eff meets a head that has seen such times (default 0; cached apart)")
     n.add_argument("--condition-steps", type=nonnegative_int, default=None,
                    help="fine-tuning steps of a neural field at each update (default 8; 0: the landmark re-solve "
-                   "alone)")
+                   "alone, refused for pcntf-noresolve, which has no re-solve)")
     n.add_argument("--resolve-change", type=nonnegative_float, default=RESOLVE_CHANGE,
                    help="redo the grid solve of a robot's field (its grid, or its landmark times) at an update "
                    "(every 10 cycles) only when the decoded s_eff moved by this mean relative change since the last "
@@ -104,6 +104,9 @@ def run(args) -> int:
     if args.quick and args.field_steps is not None:
         raise ArgumentError(f"--field-steps {args.field_steps} with --quick, which trains the quick preset's fields: "
                             "drop one of them")
+    if args.field_conditions and args.map == "online":
+        raise ArgumentError(f"--field-conditions {args.field_conditions} with --map online, whose neural fields start "
+                            "untrained on the scene's empty box: drop one of them")
     episodes = min(args.episodes, 4) if args.quick else args.episodes
     cfg = NavConfig(episodes=episodes, seed=args.seed, methods=methods, scenes=1 if args.quick else args.scenes,
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,

@@ -284,11 +284,17 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
     if train.threads is not None:
         torch.set_num_threads(int(train.threads))
     start = time.perf_counter()
-    speeds = [speed, *conditions]
+    speeds = [speed, *(conditions or ())]
+    if len(speeds) > train.goals:
+        raise ArgumentError(f"{len(speeds) - 1} training conditions need at least {len(speeds)} goals (one per speed, "
+                            f"the field's own included), got FieldTrainConfig.goals={train.goals}")
     if len(speeds) > 1 and config.encoding != "landmarks":
         raise ArgumentError(f"training conditions need the landmark encoding (its landmark times carry the speed), "
                             f"got the {config.encoding!r} encoding")
     for k, c in enumerate(speeds[1:]):
+        if not all(hasattr(c, a) for a in ("grid", "at", "max_speed", "to_dict")):
+            raise ArgumentError(f"training condition {k} must be a speed model (GeoSpeed or EffSpeed), got "
+                                f"{type(c).__name__}")
         if float(c.max_speed) > float(speed.max_speed):
             raise ArgumentError(f"training condition {k}: max_speed {c.max_speed} [m/s] exceeds the field's bound "
                                 f"{speed.max_speed} [m/s] (the speed model's)")

@@ -119,10 +119,16 @@ class NavConfig:
                                     "fields: leave field_steps unset")
             if not isinstance(self.field_steps, (int, np.integer)) or self.field_steps < 1:
                 raise ArgumentError(f"field_steps must be an integer >= 1, got {self.field_steps!r}")
-        for name in ("field_conditions", "condition_steps"):
-            v = getattr(self, name)
-            if v is not None and (not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0):
+        for name, v in (("field_conditions", self.field_conditions), ("condition_steps", self.condition_steps)):
+            if (v is not None or name == "field_conditions") and (
+                    not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0):
                 raise ArgumentError(f"{name} must be an integer >= 0, got {v!r}")
+        if self.condition_steps == 0:
+            tuned_only = [m for m in self.methods if METHODS[m].field == "neural" and not METHODS[m].resolve_landmarks
+                          and (METHODS[m].speed == "eff" or self.map == "online")]
+            if tuned_only:
+                raise ArgumentError(f"condition_steps=0 with {', '.join(tuned_only)}, whose neural field follows the "
+                                    "decoded speed by fine-tuning alone (no landmark re-solve): give it >= 1 step")
         if self.field_conditions and self.map == "online":
             raise ArgumentError(f"field_conditions={self.field_conditions} with map='online', whose neural fields "
                                 "start untrained on the scene's empty box: nothing is trained under them")
@@ -306,8 +312,9 @@ UNNAMED_LANDMARKS = 32
 
 
 def field_cache_name(scene, cfg: NavConfig) -> str:
-    """The file name of a scene's cached neural field under ``cache/fields``: scene hash, encoding, steps; the number
-    of landmarks follows the encoding unless it is :data:`UNNAMED_LANDMARKS`."""
+    """The file name of a scene's cached neural field under ``cache/fields``: scene hash, encoding, steps, and
+    ``_c{N}`` for ``N`` training conditions; the number of landmarks follows the encoding unless it is
+    :data:`UNNAMED_LANDMARKS`."""
     from ..fields.model import scene_hash
 
     config = cfg.field_config()
@@ -344,7 +351,8 @@ def blank_scene(scene):
 
 
 def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
-    """The scene's neural time field (clearance speed), trained once and cached in ``cache`` by scene hash.
+    """The scene's neural time field (clearance speed, and ``cfg.field_conditions`` more regimes' envelopes in
+    training: :func:`field_conditions`), trained once and cached in ``cache`` by scene hash.
 
     With ``cfg.map == "online"``: the untrained network of ``cfg.field_config()`` on the scene's
     :func:`blank_scene`, its landmarks spread over the whole box. Its head starts at zero, so ``T`` is the landmark
@@ -363,12 +371,16 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
         return initial_field(blank, config, speed, reachable_mask(blank, speed), landmark_seed=seed + 7).eval()
     path = cache / "fields" / field_cache_name(scene, cfg)
     if path.exists():
-        model = load_field(path, grid=scene.grid)[0]
-        if model.config != config:
-            from ..errors import CheckpointError
+        model, payload = load_field(path, grid=scene.grid)
+        from ..errors import CheckpointError
 
+        if model.config != config:
             raise CheckpointError(f"cached time field {str(path)!r} was trained with another configuration than its "
                                   f"name says ({model.config} != {config}); delete it to retrain")
+        recorded = payload.get("meta", {}).get("conditions")
+        if recorded is not None and recorded != [c.to_dict() for c in field_conditions(scene, cfg.field_conditions)]:
+            raise CheckpointError(f"cached time field {str(path)!r} was trained under other regimes than "
+                                  f"field_conditions={cfg.field_conditions} draws now; delete it to retrain")
         return model
     train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig().with_steps(cfg.field_train_steps)
     t0 = time.perf_counter()
