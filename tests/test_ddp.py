@@ -67,11 +67,16 @@ def _worker(rank: int, rdzv: str, out: str, kind: str):
                 pickle.dump({"losses": losses, "sigreg": sig, "grads": grads, "history": result.history,
                              "state": {k: v.clone() for k, v in result.model.state_dict().items()},
                              "steps_run": result.steps_run}, f)
-        # both ranks done before either tears its gloo threads down (as `pcntf train wm` does): without it a rank
-        # that tore down first once aborted the other ("terminate called without an active exception", CI)
+        # both ranks done before either leaves (as `pcntf train wm` does): without it a rank that tore down first
+        # once aborted the other ("terminate called without an active exception", CI)
         dist.barrier()
-    finally:
+    except BaseException:
         dist.destroy_process_group()
+        raise
+    # Done, results written: leave without tearing gloo's threads and the interpreter down. With the barrier, the
+    # teardown still aborted a rank once in three CI runs (2026-12-23, the same message) after the work was done;
+    # what this test compares is the work.
+    os._exit(0)
 
 
 def _run_ddp(tmp_path, kind):
