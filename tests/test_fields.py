@@ -615,7 +615,7 @@ def test_training_conditions_teach_the_head_re_solved_landmark_times(scene, spee
     the training speed's landmark times, and its steps alternate between the speeds."""
     from dataclasses import replace
 
-    from pcntf_warp._src.fields.train import solve_landmarks
+    from pcntf_warp._src.fields.train import resolve_landmark_times
 
     torch.set_num_threads(1)
     slow = replace(speed, max_speed=0.25 * speed.max_speed)
@@ -629,8 +629,7 @@ def test_training_conditions_teach_the_head_re_solved_landmark_times(scene, spee
     goals = eval_goals(g, mask, 3, seed=5)
 
     def under_slow(model):
-        times = solve_landmarks(g, slow.grid(g), model.landmark_sources(g.free))
-        model.set_landmarks(times, g.origin, g.resolution, scale=float(model.landmark_scale))
+        resolve_landmark_times(model, g, slow.grid(g), model.landmark_sources(g.free))
         return residual_stats(model, g, slow, goals, points=1500, seed=5, mask=mask)["time_rel_error_median"]
 
     one = under_slow(copy.deepcopy(trained.model))

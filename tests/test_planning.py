@@ -367,9 +367,10 @@ def test_field_conditions_are_seeded_regime_envelopes_apart_from_the_episodes(fl
 
 
 def test_a_field_trained_under_conditions_is_cached_apart_with_them(tmp_path, flat_scene):
-    from pcntf_warp._src.fields.checkpoint import load_field
+    from pcntf_warp._src.fields.checkpoint import load_field, save_field
     from pcntf_warp._src.fields.model import GeoSpeed
     from pcntf_warp._src.planning.evaluate import NavConfig, field_cache_name, field_conditions, scene_field
+    from pcntf_warp.errors import CheckpointError
 
     cfg = NavConfig(quick=True, field_conditions=2)
     model = scene_field(flat_scene, tmp_path, cfg, log=lambda *a: None)
@@ -379,9 +380,6 @@ def test_a_field_trained_under_conditions_is_cached_apart_with_them(tmp_path, fl
     assert payload["meta"]["conditions"] == [c.to_dict() for c in field_conditions(flat_scene, 2)]
     assert torch.equal(loaded.landmark_times, model.landmark_times)
     # a cached field is checked against the regimes its name stands for
-    from pcntf_warp._src.fields.checkpoint import save_field
-    from pcntf_warp.errors import CheckpointError
-
     save_field(path, loaded, speed=GeoSpeed.for_robot(flat_scene.robot), grid=flat_scene.grid,
                meta={"conditions": payload["meta"]["conditions"][:1]})
     with pytest.raises(CheckpointError, match="other regimes"):

@@ -211,6 +211,15 @@ def solve_landmarks(grid, speed_grid: np.ndarray, points: np.ndarray) -> np.ndar
     return out
 
 
+def resolve_landmark_times(model: TimeField, grid, speed_grid: np.ndarray, sources: np.ndarray) -> None:
+    """Re-solve ``model``'s landmark times from ``sources [K, 2]`` [m] under ``speed_grid [ny, nx]`` [m/s] on ``grid``
+    (:func:`solve_landmarks`), read in the field's own time unit (``landmark_scale``), so that its network reads
+    slower ground as longer times: how a trained field is moved to another speed (the planner's conditioning, the
+    training conditions of :func:`train_field`)."""
+    model.set_landmarks(solve_landmarks(grid, speed_grid, sources), grid.origin, grid.resolution,
+                        scale=float(model.landmark_scale))
+
+
 def grid_targets(grid, speed: GeoSpeed, goals: np.ndarray, points_per_goal: int, mask, rng, exclude: float,
                  device: str = "cpu"):
     """Supervision from the grid solver: ``(xs [K, 2], xg [K, 2], T [K], grad_xs T [K, 2])`` at
@@ -314,12 +323,13 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
     pool_t = as_t(pool)
     pool_s_t = [as_t(s.at(grid, pool)) for s in speeds]
 
-    landmarks = None  # the normalised landmark times under each speed (the buffer's form)
+    landmarks = None  # the landmark-time buffer under each speed, swapped in at its steps
     if len(speeds) > 1:
-        sources, scale = model.landmark_sources(grid.free), float(model.landmark_scale)
+        sources = model.landmark_sources(grid.free)
         landmarks = [model.landmark_times.detach().clone()]
-        landmarks += [torch.as_tensor(solve_landmarks(grid, s.grid(grid), sources) / scale, **f32)
-                      for s in speeds[1:]]
+        for s in speeds[1:]:
+            resolve_landmark_times(model, grid, s.grid(grid), sources)
+            landmarks.append(model.landmark_times.detach().clone())
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     total = train.steps
     gen = torch.Generator(device="cpu").manual_seed(int(train.seed) + 1)

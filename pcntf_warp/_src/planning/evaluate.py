@@ -119,10 +119,13 @@ class NavConfig:
                                     "fields: leave field_steps unset")
             if not isinstance(self.field_steps, (int, np.integer)) or self.field_steps < 1:
                 raise ArgumentError(f"field_steps must be an integer >= 1, got {self.field_steps!r}")
-        for name, v in (("field_conditions", self.field_conditions), ("condition_steps", self.condition_steps)):
-            if (v is not None or name == "field_conditions") and (
-                    not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0):
-                raise ArgumentError(f"{name} must be an integer >= 0, got {v!r}")
+        def count(v) -> bool:
+            return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0
+
+        if not count(self.field_conditions):
+            raise ArgumentError(f"field_conditions must be an integer >= 0, got {self.field_conditions!r}")
+        if self.condition_steps is not None and not count(self.condition_steps):
+            raise ArgumentError(f"condition_steps must be an integer >= 0 (or None), got {self.condition_steps!r}")
         if self.condition_steps == 0:
             tuned_only = [m for m in self.methods if METHODS[m].field == "neural" and not METHODS[m].resolve_landmarks
                           and (METHODS[m].speed == "eff" or self.map == "online")]
@@ -359,6 +362,7 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
     bound ``U``; the planner re-solves the landmark times on each robot's map and fine-tunes the network there.
     Why not a network trained on the obstacle-free box: it learned to pull the bound down to the straight-line
     time, which walls then contradict, and its robots stalled more (README, "Planning on a map built online")."""
+    from ..errors import CheckpointError
     from ..fields.checkpoint import load_field, save_field
     from ..fields.model import GeoSpeed
     from ..fields.train import FieldTrainConfig, initial_field, reachable_mask, train_field
@@ -372,8 +376,6 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
     path = cache / "fields" / field_cache_name(scene, cfg)
     if path.exists():
         model, payload = load_field(path, grid=scene.grid)
-        from ..errors import CheckpointError
-
         if model.config != config:
             raise CheckpointError(f"cached time field {str(path)!r} was trained with another configuration than its "
                                   f"name says ({model.config} != {config}); delete it to retrain")

@@ -149,7 +149,7 @@ class NeuralTimeToGo:
         (``landmarks``: how many were re-solved)."""
         from ..eikonal.query import sample_time
         from ..eikonal.solver import EikonalConfig, solve_eikonal
-        from ..fields.train import ntf_speed_loss, solve_landmarks
+        from ..fields.train import ntf_speed_loss, resolve_landmark_times
 
         speed = np.asarray(speed, np.float32)
         resolve = self.sources is not None and solve
@@ -161,9 +161,7 @@ class NeuralTimeToGo:
             self.models[i] = copy.deepcopy(self.base)
         model = self.models[i]
         if resolve:
-            times = solve_landmarks(self.grids[i], speed, sources_on(self.grids[i], self.sources))
-            model.set_landmarks(times, self.grids[i].origin, self.grids[i].resolution,
-                                scale=float(model.landmark_scale))
+            resolve_landmark_times(model, self.grids[i], speed, sources_on(self.grids[i], self.sources))
             rec["landmarks"] = len(self.sources)
         if steps <= 0:
             return rec
