@@ -15,6 +15,13 @@ Active NTF (an empty map, built from the depth camera; the field updated every c
     active = ActiveField(model, speed, OnlineMap.like(scene.grid), ActiveConfig(steps_per_cycle=20))
     active.observe(poses, depth, rgb)      # frames of this cycle
     record = active.update(goal)           # {'steps': ..., 'seconds': ..., 'eikonal': ...}
+
+Routes (the field's own bidirectional route, followed from the start: the landmark field's ``-grad T`` stalls at its
+landmarks)::
+
+    from pcntf_warp.fields import RouteConfig, follow_route, route_time
+    route = follow_route(model, scene.grid, speed_grid, blocked, start, goal, RouteConfig())
+    t, grad = route_time(route, points, scene.grid, speed_grid, blocked, RouteConfig())
 """
 
 from ._src.fields import (
@@ -27,12 +34,17 @@ from ._src.fields import (
     GeoSpeed,
     OnlineMap,
     OnlineMapConfig,
+    Route,
+    RouteConfig,
     TimeField,
+    descend_routes,
     evaluate_field,
     follow_paths,
+    follow_route,
     load_field,
     ntf_speed_loss,
     optimistic_grid,
+    route_time,
     save_field,
     save_plots,
     scene_box,
@@ -47,5 +59,5 @@ __all__ = [
     "ActiveConfig", "ActiveField", "OnlineMap", "OnlineMapConfig", "optimistic_grid", "tour_poses", "train_online",
     "truncated_sdf", "CHECKPOINT_NAME", "FieldConfig", "FieldTrainConfig", "FieldTrainResult", "GeoSpeed", "TimeField",
     "evaluate_field", "follow_paths", "load_field", "ntf_speed_loss", "save_field", "save_plots", "scene_box",
-    "scene_hash", "train_field",
+    "scene_hash", "train_field", "Route", "RouteConfig", "descend_routes", "follow_route", "route_time",
 ]

@@ -10,9 +10,10 @@ field load from the small checkpoints shipped in ``checkpoints/`` (a field for a
 and cached in the output folder, the time it takes said).
 
 Success looks like: the oracle and ``pcntf-grid`` reach the goals and keep off the grass field that ``antf-grid``
-crosses (``trajectories.png``); the decoded ``s_eff`` in ``fields.png`` resembles the oracle's true envelope. The
-methods on the neural field stall where its gradient is wrong (the field is short of its targets, see the README);
-``fields.png`` shows the geometric field ANTF plans on beside the field conditioned on the decoded ``s_eff``;
+crosses (``trajectories.png``); the decoded ``s_eff`` in ``fields.png`` resembles the oracle's true envelope;
+PC-NTF, following its neural field's route (README, "Route following in the closed loop"), reaches all three goals
+as well, and ANTF, on the geometric field, crosses the grass like ``antf-grid`` or misses a goal. ``fields.png``
+shows the geometric field ANTF plans on beside the field conditioned on the decoded ``s_eff``;
 ``trajectories.usda`` animates every run over the scene in any USD viewer; ``summary.json`` holds the figures.
 """
 
@@ -129,7 +130,7 @@ def _plot_fields(scene, ep, planners: dict, dest: Path) -> None:
               g.origin[1] + g.shape[0] * g.resolution)
     for j, name in enumerate(names):
         p = planners[name]
-        t, _ = p.field.query_subset([0], pts[None], grad=False)
+        t, _ = p.field.query_subset([0], pts[None], grad=False, along_route=False)  # the field, not a route
         t = t.reshape(g.shape)
         t[~np.isfinite(t)] = np.nan
         im = axes[0, j].imshow(t, origin="lower", extent=extent, cmap="viridis")

@@ -12,7 +12,7 @@ FIELD_MARKERS = ("field.pt",)
 SUMMARY_NAME = "train.json"
 EVAL_NAME = "eval.json"
 EVAL_KEYS = ("residual", "residual_median", "grid_residual", "grid_residual_median", "time_rel_error_median",
-             "path_success", "train_s", "query_ms")
+             "path_success", "path_success_forward", "path_success_route", "train_s", "query_ms")
 
 
 def register_train(ts) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 from .args import add_force, add_workers, nonnegative_float, nonnegative_int, positive_float, positive_int, seed
 
 
@@ -60,6 +62,11 @@ def register_eval(es) -> None:
                    "(every 10 cycles) only when the decoded s_eff moved by this mean relative change since the last "
                    f"(default {RESOLVE_CHANGE}; 0: at every update; a neural field is fine-tuned at every update "
                    "either way, which solves the grid once for the robot's goal)")
+    n.add_argument("--route", action=argparse.BooleanOptionalAction, default=True,
+                   help="methods on a neural field rank their candidates by the time to go along the field's "
+                   "bidirectional route (NTFields' planning rule) instead of T(x, g), whose descent from the robot "
+                   "stalls at the field's landmarks (default on; --no-route: T(x, g), as every figure before "
+                   "2026-12-23)")
     n.add_argument("--latency-cycles", type=positive_int, default=40, help="cycles of the single-robot latency run")
     n.add_argument("--out", default="out/nav", help="output folder (default out/nav)")
     n.add_argument("--quick", action="store_true", help="a few episodes, small fields (seconds to minutes)")
@@ -112,7 +119,7 @@ def run(args) -> int:
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
                     field_steps=args.field_steps, field_landmarks=args.field_landmarks,
                     resolve_change=args.resolve_change, map=args.map, field_conditions=args.field_conditions,
-                    condition_steps=args.condition_steps,
+                    condition_steps=args.condition_steps, route=args.route,
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")

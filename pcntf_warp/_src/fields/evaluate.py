@@ -9,7 +9,8 @@
 - **Relative time error**: median of ``|T - T_grid| / T_grid`` over the first 1,000 points of each goal.
 - **Path success**: random pairs (starts per goal with a geodesic >= 2 m); both ends follow ``-grad T``
   (bidirectional, steps of half a cell) until they meet, never entering a non-free cell; the from-the-start
-  variant (goal fixed) is reported too.
+  variant (goal fixed) is reported too, and the route variant the planner's ``--route`` follows
+  (:func:`follow_route_paths`: from the start along the time to go on the field's bidirectional route).
 - **Query time**: one query of 32 x 9 starts towards one goal with gradients (median of repeats) [ms].
 """
 
@@ -92,6 +93,49 @@ def follow_paths(model: TimeField, grid, starts, goals, *, bidirectional: bool =
         reached[idx[met & ~hit]] = True
         active[idx[hit | met]] = False
     return reached, collided, steps
+
+
+def follow_route_paths(model: TimeField, grid, speed_grid: np.ndarray, blocked: np.ndarray, starts, goals, *,
+                       config=None, step: float | None = None, max_steps: int = 2000):
+    """Follow ``-grad T_route`` from ``starts [N, 2]`` to the fixed ``goals [N, 2]`` [m] (the planner's route
+    following: :func:`~.route.follow_route` and :func:`~.route.route_time`, routes kept out of ``blocked [ny, nx]``,
+    times under ``speed_grid [ny, nx]`` [m/s]) in steps of ``step`` [m] (half a cell) until within a step of the
+    goal. Unlike the planner, an unmet route is followed as it is (no fallback to ``T(x, g)``), and ``blocked`` is
+    what the evaluation keeps paths out of (the cells outside the reachable free space), not the footprint's band.
+    Returns ``(reached [N] bool, collided [N] bool (a non-free cell entered), steps [N], descents [N])``."""
+    from .route import RouteConfig, follow_route, route_time
+
+    config = RouteConfig() if config is None else config
+    step = 0.5 * grid.resolution if step is None else float(step)
+    p = np.array(starts, np.float64).reshape(-1, 2)
+    goals = np.asarray(goals, np.float64).reshape(-1, 2)
+    n = len(p)
+    reached, collided = np.zeros(n, bool), np.zeros(n, bool)
+    steps, descents = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    ny, nx = grid.shape
+    free = grid.free
+    for i in range(n):
+        route = None
+        for k in range(max_steps):
+            new = follow_route(model, grid, speed_grid, blocked, p[i], goals[i], config, route)
+            descents[i] += new is not route
+            route = new
+            if np.linalg.norm(p[i] - goals[i]) <= step:
+                reached[i] = True
+                break
+            _, g = route_time(route, p[i][None], grid, speed_grid, blocked, config)
+            norm = float(np.linalg.norm(g[0]))
+            if norm == 0.0:  # nowhere to go: the route's every waypoint is out of reach
+                break
+            p[i] = p[i] - step * g[0] / norm
+            steps[i] = k + 1
+            c = grid.cell_of(p[i][None])[0]
+            if not (0 <= c[0] < nx and 0 <= c[1] < ny and free[c[1], c[0]]):
+                collided[i] = True
+                break
+        else:
+            reached[i] = np.linalg.norm(p[i] - goals[i]) <= step
+    return reached, collided, steps, descents
 
 
 def query_ms(model: TimeField, grid, mask, repeats: int = 50, seed: int = EVAL_SEED) -> float:
@@ -177,12 +221,17 @@ def evaluate_field(model: TimeField, scene, speed: GeoSpeed, *, goals: int = EVA
     max_steps = int(math.ceil(3.0 * float(geo.max()) / (0.5 * h))) + 50
     ok_b, col_b, _ = follow_paths(model, grid, starts, ends, bidirectional=True, max_steps=max_steps)
     ok_f, col_f, _ = follow_paths(model, grid, starts, ends, bidirectional=False, max_steps=max_steps)
+    ok_r, col_r, _, desc_r = follow_route_paths(model, grid, speed.grid(grid), ~mask, starts, ends,
+                                                max_steps=max_steps)
 
     maps = stats.pop("_maps")
     out = {
         **stats,
         "path_success": float(ok_b.mean()),
         "path_success_forward": float(ok_f.mean()),
+        "path_success_route": float(ok_r.mean()),
+        "path_collisions_route": float(col_r.mean()),
+        "route_descents_mean": float(desc_r.mean()),
         "path_collisions": float(col_b.mean()),
         "path_pairs": int(len(starts)),
         "query_ms": query_ms(model, grid, mask, seed=seed),

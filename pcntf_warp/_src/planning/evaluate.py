@@ -30,6 +30,8 @@ no method starts from the scene's geometry.
 - ``resolves_mean``: how many times per episode the grid solve of a robot's field (its grid, or its landmark times)
   was redone under the decoded ``s_eff`` or, online, on new geometry (0 for a method on a fixed speed on the known
   map; see ``resolve_change``);
+- ``route_descents_mean``: how many times per episode a robot's route was descended (``--route``; 0 without), and
+  ``route_unmet_mean`` how many of them did not meet (the robot then planned on ``T(x, g)`` until the next);
 - ``map_known_mean``: the fraction of the map's cells the robot had observed at the end (1 on the known map);
 - ``latency_ms_median`` / ``latency_ms_p95``: the replanning cycle of one robot (a dedicated single-robot run of
   ``latency_cycles`` cycles of the first episode), with the per-stage medians and means (``stages_ms_median``,
@@ -94,6 +96,10 @@ class NavConfig:
     # "known": every method plans on the scene's grid; "online": each robot starts from an empty map built from its
     # depth camera (planning.maps), and the neural fields are the scene's box trained without its obstacles
     map: str = "known"
+    # the methods on a neural field rank by the time to go along the field's bidirectional route (fields.route;
+    # PlannerConfig.route) instead of T(x, g), whose forward descent stalls at the landmarks (README, "Route
+    # following in the closed loop"); False: T(x, g), every figure before 2026-12-23
+    route: bool = True
     quick: bool = False
 
     def __post_init__(self):
@@ -132,6 +138,8 @@ class NavConfig:
             if tuned_only:
                 raise ArgumentError(f"condition_steps=0 with {', '.join(tuned_only)}, whose neural field follows the "
                                     "decoded speed by fine-tuning alone (no landmark re-solve): give it >= 1 step")
+        if not isinstance(self.route, (bool, np.bool_)):
+            raise ArgumentError(f"route must be True or False, got {self.route!r}")
         if self.field_conditions and self.map == "online":
             raise ArgumentError(f"field_conditions={self.field_conditions} with map='online', whose neural fields "
                                 "start untrained on the scene's empty box: nothing is trained under them")
@@ -145,8 +153,10 @@ class NavConfig:
 
     def planner_config(self) -> PlannerConfig:
         """The :class:`~.planner.PlannerConfig` every method plans with."""
+        from ..fields.route import RouteConfig
+
         steps = {} if self.condition_steps is None else {"condition_steps": int(self.condition_steps)}
-        return PlannerConfig(resolve_change=self.resolve_change, **steps)
+        return PlannerConfig(resolve_change=self.resolve_change, route=RouteConfig() if self.route else None, **steps)
 
     def field_config(self):
         """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields (``quick``: the small network of
@@ -436,7 +446,7 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
         # online, every neural field re-solves its landmarks on the robot's map (pcntf-noresolve excepted)
         resolve = spec.resolves_landmarks or (maps.online and spec.resolve_landmarks)
         field_ = NeuralTimeToGo(tuned if tuned is not None else models.fields[si], g, blocked, goals, s_geo,
-                                resolve_landmarks=resolve)
+                                resolve_landmarks=resolve, route=plan_cfg.route)
     if spec.predictor == "kinematic":
         pred = KinematicPredictor()
     elif spec.predictor == "simulator":
@@ -489,12 +499,13 @@ def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int,
 
 
 def episode_residual(planner, i: int, goal, n: int = 2000, seed: int = 0) -> float:
-    """Mean ``|S |grad T| - 1|`` of robot ``i``'s field against its planning speed at ``n`` free points."""
+    """Mean ``|S |grad T| - 1|`` of robot ``i``'s field against its planning speed at ``n`` free points (the
+    field's own ``T(x, g)``, also under route following)."""
     from ..eikonal.residual import residual_points
 
     g = planner.field.grids[i]  # the map the field was last solved on (the scene's, or the robot's online map)
     pts = residual_points(g, n, goal=np.asarray(goal)[None], blocked=planner.field.blockeds[i], seed=seed)
-    _, grad = planner.field.query_subset([i], pts[None])
+    _, grad = planner.field.query_subset([i], pts[None], along_route=False)
     s = g.sample(planner.speed_grids[i], pts)
     ok = s > 1e-3
     return float(np.abs(s[ok] * np.linalg.norm(grad[0][ok], axis=1) - 1.0).mean())
@@ -528,7 +539,10 @@ def episode_rows(res: dict, eps, seeds) -> list[dict]:
                         np.array([e.geodesic for e in eps]))
     return [dict(success=bool(res["success"][j]), collision=bool(res["collision"][j]), time=float(res["time"][j]),
                  length=float(res["length"][j]), spl=float(sc["spl"][j]), time_spl=float(sc["time_spl"][j]),
-                 resolves=int(res["planner"].resolves[j]), map_known=res["planner"].maps.known_fraction(j),
+                 resolves=int(res["planner"].resolves[j]),
+                 route_descents=int(getattr(res["planner"].field, "descents", np.zeros(len(eps), np.int64))[j]),
+                 route_unmet=int(getattr(res["planner"].field, "unmet", np.zeros(len(eps), np.int64))[j]),
+                 map_known=res["planner"].maps.known_fraction(j),
                  residual=episode_residual(res["planner"], j, e.goal, seed=int(seed)))
             for j, (e, seed) in enumerate(zip(eps, seeds))]
 
@@ -541,7 +555,9 @@ def summarise(rows: list[dict]) -> dict:
     mean = lambda k: float(np.mean([r[k] for r in rows])) if n else float("nan")  # noqa: E731
     return {"episodes": n, "success_rate": s / n if n else float("nan"), "spl": mean("spl"),
             "time_spl": mean("time_spl"), "collision_rate": mean("collision"), "eikonal_residual": mean("residual"),
-            "resolves_mean": mean("resolves"), "map_known_mean": mean("map_known"),
+            "resolves_mean": mean("resolves"), "route_descents_mean": mean("route_descents"),
+            "route_unmet_mean": mean("route_unmet"),
+            "map_known_mean": mean("map_known"),
             "success_ci": wilson_interval(s, n)}
 
 

@@ -5,7 +5,10 @@ In the paper's order, every cycle (:meth:`Planner.act`):
 1. query the time field at the current pose: the nominal descent direction ``-grad T``;
 2. the shared candidate set (:mod:`.candidates`);
 3. the method's predictor rolls every candidate out from the same history (:mod:`.predictors`);
-4. each candidate costs ``T(x_hat_{t+H}, g) + dT_phys`` plus penalties (:func:`candidate_costs`);
+4. each candidate costs ``T(x_hat_{t+H}, g) + dT_phys`` plus penalties (:func:`candidate_costs`); with route
+   following (``PlannerConfig.route``, a neural field only) ``T`` is the time to go along the field's own
+   bidirectional route (:mod:`pcntf_warp._src.fields.route`, descended in its own latency stage, ``route``), in
+   steps 1 and 4 alike;
 5. the first command of the cheapest feasible candidate passes the projection ``Pi_C`` (:mod:`.projection`).
 
 The time field changes only with the decoded physics condition and, on an online map (:mod:`.maps`), with the
@@ -28,6 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import ArgumentError
+from ..fields.route import RouteConfig
 from .candidates import CandidateConfig, CommandLimits, candidate_commands
 from .maps import KnownMaps
 from .predictors import History, Prediction
@@ -39,7 +43,8 @@ from .projection import ProjectionConfig, cells_hit, project
 RESOLVE_CHANGE = 0.05
 
 #: Latency stages of a cycle, in order.
-STAGES = ("map", "field_update", "field_query", "candidates", "encode", "rollout", "decode", "cost", "projection")
+STAGES = ("map", "field_update", "route", "field_query", "candidates", "encode", "rollout", "decode", "cost",
+          "projection")
 
 
 @dataclass(frozen=True)
@@ -68,6 +73,9 @@ class PlannerConfig:
     # field's landmark times) that solves it again (0: every update; the first update of an episode always solves).
     # Fine-tuning runs at every update: gating it too stalled robots (README, "Re-solving only when s_eff moved")
     resolve_change: float = RESOLVE_CHANGE
+    # a neural field's route following (pcntf_warp._src.fields.route): rank by the time to go along the field's
+    # bidirectional route instead of T(x, g), whose forward descent stalls at the landmarks; None: T(x, g)
+    route: RouteConfig | None = None
     cem_iterations: int = 2
     cem_elites: int = 4
     seed: int = 0
@@ -75,6 +83,8 @@ class PlannerConfig:
     def __post_init__(self):
         if self.condition_every < 1:
             raise ArgumentError(f"PlannerConfig.condition_every must be >= 1 cycle, got {self.condition_every}")
+        if self.route is not None and not isinstance(self.route, RouteConfig):
+            raise ArgumentError(f"PlannerConfig.route must be a RouteConfig or None, got {type(self.route).__name__}")
         if not (np.isfinite(self.resolve_change) and self.resolve_change >= 0):
             raise ArgumentError(f"PlannerConfig.resolve_change must be a finite relative change >= 0, got "
                                 f"{self.resolve_change}")
@@ -153,6 +163,9 @@ class Planner:
         if self.maps.online and not condition and speed_model is None:
             raise ArgumentError(f"method {name!r} plans on a fixed speed on an online map: give speed_model(i, grid)")
         self.speed_model = speed_model
+        if field.kind == "neural" and field.route != config.route:
+            raise ArgumentError(f"method {name!r}: PlannerConfig.route ({config.route}) and the neural field's route "
+                                f"({field.route}) differ: build the NeuralTimeToGo with route=config.route")
         self.updates = condition or self.maps.online  # whether the field changes during an episode
         if self.updates and field.kind == "neural" and field.sources is None and config.condition_steps < 1:
             raise ArgumentError(f"method {name!r}: its neural field is conditioned on the decoded speed by fine-tuning "
@@ -194,8 +207,12 @@ class Planner:
             t0 = time.perf_counter()
             self._update_condition(state, idx)
             times["field_update"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
         pose = sub.pose
+        if getattr(self.field, "route", None) is not None:
+            t0 = time.perf_counter()
+            self.field.follow(idx, pose)
+            times["route"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         _, grad = self.field.query_subset(idx, pose[:, None, :2])
         nominal = descent_headings(grad[:, 0], pose, self.field.goals[idx])
         times["field_query"] = time.perf_counter() - t0

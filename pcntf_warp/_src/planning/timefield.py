@@ -10,7 +10,10 @@
   With ``resolve_landmarks`` (the planner's default) a landmark field's landmark arrival times are first re-solved
   under that speed, so that its bound ``U`` and its inputs describe the new speed. The fine-tuning stays needed:
   the re-solve alone leaves the bound's local minima at the landmarks, which the network learned to correct under
-  the clearance speed only, and robots stalled there (README, "Navigation").
+  the clearance speed only, and robots stalled there (README, "Navigation"). With ``route`` (a
+  :class:`~pcntf_warp._src.fields.route.RouteConfig`; ``--route``) it returns the time to go along the field's
+  bidirectional route instead of ``T(x, g)`` (:mod:`pcntf_warp._src.fields.route`): :meth:`NeuralTimeToGo.follow`
+  keeps each robot's route, descended anew when its field, map or speed changed or the robot strayed from it.
 
 Both return ``T [E, M]`` [s] (``inf`` where unreachable) and ``grad T [E, M, 2]`` [s/m] at points ``[E, M, 2]``.
 """
@@ -59,9 +62,11 @@ class GridTimeToGo:
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.query_subset(np.arange(len(self.goals)), points)
 
-    def query_subset(self, idx, points: np.ndarray, grad: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def query_subset(self, idx, points: np.ndarray, grad: bool = True,
+                     along_route: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """``T, grad T`` of robots ``idx`` at their points ``[len(idx), M, 2]`` (the bilinear sample gives both;
-        ``grad`` is accepted for the interface of :meth:`NeuralTimeToGo.query_subset`)."""
+        ``grad`` and ``along_route`` are accepted for the interface of :meth:`NeuralTimeToGo.query_subset`: a grid
+        field is descended directly)."""
         from ..eikonal.query import sample_time
 
         e, m = points.shape[:2]
@@ -87,7 +92,7 @@ class NeuralTimeToGo:
     kind = "neural"
 
     def __init__(self, model, grid, blocked: np.ndarray, goals: np.ndarray, speed=None,
-                 resolve_landmarks: bool = False):
+                 resolve_landmarks: bool = False, route=None):
         if resolve_landmarks and not model.uses_landmarks:
             raise ArgumentError(f"resolve_landmarks needs a landmark field, got the {model.config.encoding!r} "
                                 "encoding")
@@ -98,24 +103,69 @@ class NeuralTimeToGo:
         # the landmarks re-solved under each new speed (None: the network's own, solved under the training speed)
         self.sources = model.landmark_sources(grid.free) if resolve_landmarks else None
         self.speeds = [None if speed is None else np.asarray(speed, np.float32)] * len(self.goals)
+        # route following (a RouteConfig, or None: T(x, g) itself): each robot's route, descended when first needed
+        # and again once its field changed or the robot strayed from it
+        from ..fields.route import RouteConfig
+
+        if route is not None and not isinstance(route, RouteConfig):
+            raise ArgumentError(f"route must be a RouteConfig or None, got {type(route).__name__}")
+        if route is not None and speed is None:
+            raise ArgumentError("route following needs the field's speed grid: give NeuralTimeToGo(speed=...)")
+        self.route = route
+        self.routes = [None] * len(self.goals)
+        self.descents = np.zeros(len(self.goals), np.int64)
+        self.unmet = np.zeros(len(self.goals), np.int64)  # descents whose two ends did not meet
+
+    def follow(self, idx, poses: np.ndarray) -> None:
+        """Advance robots ``idx``'s routes to their ``poses [len(idx), >=2]`` [m]; descend a route anew
+        (:func:`~pcntf_warp._src.fields.route.follow_route`, from the pose to the goal) where there is none yet,
+        the field has changed since, or the robot is more than ``RouteConfig.stray`` from it."""
+        from ..fields.route import follow_route
+
+        if len(idx) != len(poses):
+            raise ArgumentError(f"follow needs one pose per robot, got {len(poses)} poses for {len(idx)} robots")
+        for j, i in enumerate(idx):
+            old = self.routes[i]
+            self.routes[i] = follow_route(self.models[i], self.grids[i], self.speeds[i], self.blockeds[i], poses[j],
+                                          self.goals[i], self.route, old)
+            if self.routes[i] is not old:
+                self.descents[i] += 1
+                self.unmet[i] += not self.routes[i].met
 
     def set_geometry(self, i: int, grid, blocked: np.ndarray) -> None:
         """Robot ``i``'s field describes ``grid`` (its free cells are where :meth:`condition` trains, its landmarks
-        are solved on it) with the centre kept out of ``blocked``, from the next query on."""
+        are solved on it) with the centre kept out of ``blocked``, from the next query on (its route is descended
+        again)."""
         self.grids[i], self.blockeds[i] = grid, blocked
+        self.routes[i] = None
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.query_subset(np.arange(len(self.goals)), points)
 
-    def query_subset(self, idx, points: np.ndarray, grad: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def query_subset(self, idx, points: np.ndarray, grad: bool = True,
+                     along_route: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """``T, grad T`` of robots ``idx`` at their points ``[len(idx), M, 2]`` (one network call per distinct
-        network); ``grad=False``: ``T`` alone, without autograd (the candidates' terminal costs), and ``None``."""
+        network); ``grad=False``: ``T`` alone, without autograd (the candidates' terminal costs), and ``None``. With
+        route following, the time to go along each robot's route, unless ``along_route`` is false: then the field's
+        own ``T(x, g)`` (what the episode's Eikonal residual measures); a robot whose route's two ends did not meet
+        (joined by a straight segment that may cross a wall) gets the field's own ``T(x, g)`` too."""
         e, m = points.shape[:2]
         t = np.empty((e, m))
         g = np.empty((e, m, 2)) if grad else None
+        plain = np.ones(e, bool)
+        if self.route is not None and along_route:
+            for j, i in enumerate(idx):
+                if self.routes[i] is None:
+                    raise ArgumentError(f"robot {i} has no route yet: call follow() with its pose first")
+                if self.routes[i].met:
+                    plain[j] = False
+                    t[j], gj = self._route_query(i, points[j], grad)
+                    if grad:
+                        g[j] = gj
         groups: dict[int, list[int]] = {}
         for j, i in enumerate(idx):
-            groups.setdefault(id(self.models[i]), []).append(j)
+            if plain[j]:
+                groups.setdefault(id(self.models[i]), []).append(j)
         for rows in groups.values():
             rows = np.asarray(rows)
             model = self.models[idx[rows[0]]]
@@ -130,10 +180,21 @@ class NeuralTimeToGo:
                 with torch.no_grad():
                     tt = model(xs, xg)
             t[rows] = tt.detach().numpy().reshape(len(rows), m)
-        # the network has no notion of walls: points the robot's centre cannot occupy are unreachable
+        return self._walls(idx, points, t), g
+
+    def _walls(self, idx, points: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """``t`` with the points robots ``idx``'s centres cannot occupy unreachable (the network has no notion of
+        walls)."""
         for j, i in enumerate(idx):
             t[j, cells_hit(self.blockeds[i], self.grids[i], points[j])] = np.inf
-        return t, g
+        return t
+
+    def _route_query(self, i: int, points: np.ndarray, grad: bool):
+        """``T_route [M]`` [s] and its gradient ``[M, 2]`` [s/m] (or None) of robot ``i`` at ``points [M, 2]``
+        (:func:`~pcntf_warp._src.fields.route.route_time`)."""
+        from ..fields.route import route_time
+
+        return route_time(self.routes[i], points, self.grids[i], self.speeds[i], self.blockeds[i], self.route, grad)
 
     def set_speed_subset(self, idx, speeds, steps: int, seed: int = 0, solve=None) -> list[dict]:
         """:meth:`condition` robots ``idx`` on their new speeds; ``solve`` (one bool per robot, default all):
@@ -157,6 +218,7 @@ class NeuralTimeToGo:
         if steps <= 0 and not resolve:  # nothing moves the field: it keeps describing its speed
             return rec
         self.speeds[i] = speed
+        self.routes[i] = None  # the field changes: its route is descended again
         if self.models[i] is self.base:
             self.models[i] = copy.deepcopy(self.base)
         model = self.models[i]
