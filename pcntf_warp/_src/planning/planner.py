@@ -163,7 +163,7 @@ class Planner:
         if self.maps.online and not condition and speed_model is None:
             raise ArgumentError(f"method {name!r} plans on a fixed speed on an online map: give speed_model(i, grid)")
         self.speed_model = speed_model
-        if field.kind == "neural" and field.route != config.route:
+        if field.kind == "neural" and getattr(field, "route", None) != config.route:
             raise ArgumentError(f"method {name!r}: PlannerConfig.route ({config.route}) and the neural field's route "
                                 f"({field.route}) differ: build the NeuralTimeToGo with route=config.route")
         self.updates = condition or self.maps.online  # whether the field changes during an episode
