@@ -49,6 +49,16 @@ def _pairs(grid, mask, blocked, n, seed):
     return a[keep], b[keep]
 
 
+def _setup(scene, bound_field, n, seed):
+    """``(model, mask, grid, blocked, s_geo, starts, goals)``: the bound field on ``scene``, its footprint band, its
+    clearance speed and ``n`` seeded pairs outside the band (:func:`_pairs`)."""
+    model, speed, mask = bound_field
+    grid = scene.grid
+    blocked = footprint_blocked(grid, scene.robot.footprint_radius)
+    starts, goals = _pairs(grid, mask, blocked, n, seed=seed)
+    return model, mask, grid, blocked, speed.grid(grid).astype(np.float32), starts, goals
+
+
 def test_remove_loops_cuts_an_oscillation_and_keeps_a_straight_line():
     line = np.stack([np.linspace(0, 2, 21), np.zeros(21)], 1)
     np.testing.assert_array_equal(remove_loops(line, 0.05), line)
@@ -153,11 +163,7 @@ def test_descend_routes_join_start_and_goal_outside_blocked_space(flat_scene, bo
 def test_route_following_reaches_goals_where_the_field_descent_stalls(flat_scene, bound_field):
     """The landmark bound's minima stop descent from the start; the route through the same field does not."""
     torch.set_num_threads(1)
-    model, speed, mask = bound_field
-    grid = flat_scene.grid
-    blocked = footprint_blocked(grid, flat_scene.robot.footprint_radius)
-    starts, goals = _pairs(grid, mask, blocked, 8, seed=5)
-    s_geo = speed.grid(grid).astype(np.float32)
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 8, 5)
     reached = {}
     for mode in ("field", "route"):
         f = NeuralTimeToGo(model, grid, blocked, goals, s_geo, route=RouteConfig() if mode == "route" else None)
@@ -178,11 +184,7 @@ def test_route_following_reaches_goals_where_the_field_descent_stalls(flat_scene
 
 
 def test_a_changed_field_is_descended_again(flat_scene, bound_field):
-    model, speed, mask = bound_field
-    grid = flat_scene.grid
-    blocked = footprint_blocked(grid, flat_scene.robot.footprint_radius)
-    starts, goals = _pairs(grid, mask, blocked, 1, seed=6)
-    s_geo = speed.grid(grid).astype(np.float32)
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 1, 6)
     f = NeuralTimeToGo(model, grid, blocked, goals, s_geo, route=RouteConfig())
     with pytest.raises(ArgumentError, match="no route yet"):
         f.query_subset([0], starts[:, None])
@@ -248,11 +250,7 @@ def test_eval_field_route_paths_reach_where_forward_descent_stalls(flat_scene, b
 
 def test_the_field_itself_stays_queryable_under_route_following(flat_scene, bound_field):
     """The episode's Eikonal residual measures the field, not the route's time to go."""
-    model, speed, mask = bound_field
-    grid = flat_scene.grid
-    blocked = footprint_blocked(grid, flat_scene.robot.footprint_radius)
-    starts, goals = _pairs(grid, mask, blocked, 2, seed=7)
-    s_geo = speed.grid(grid).astype(np.float32)
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 2, 7)
     routed = NeuralTimeToGo(model, grid, blocked, goals, s_geo, route=RouteConfig())
     plain = NeuralTimeToGo(model, grid, blocked, goals, s_geo)
     routed.follow([0, 1], starts)
@@ -280,11 +278,7 @@ def test_the_benchmark_follows_routes_by_default_and_says_so():
 
 def test_a_route_whose_ends_did_not_meet_falls_back_to_the_field(flat_scene, bound_field):
     """Its ends are joined by a straight segment that may cross a wall: the robot plans on T(x, g) instead."""
-    model, speed, mask = bound_field
-    grid = flat_scene.grid
-    blocked = footprint_blocked(grid, flat_scene.robot.footprint_radius)
-    starts, goals = _pairs(grid, mask, blocked, 1, seed=8)
-    s_geo = speed.grid(grid).astype(np.float32)
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 1, 8)
     routed = NeuralTimeToGo(model, grid, blocked, goals, s_geo, route=RouteConfig())
     routed.follow([0], starts)
     assert routed.routes[0].met and routed.unmet[0] == 0
@@ -328,11 +322,7 @@ def test_descend_routes_without_steps_do_not_meet(bound_field):
 
 def test_a_route_out_of_reach_from_the_pose_is_descended_again(flat_scene, bound_field):
     """If every waypoint is out of reach from the robot (the robot would stop), the route is descended anew."""
-    model, speed, mask = bound_field
-    grid = flat_scene.grid
-    blocked = footprint_blocked(grid, flat_scene.robot.footprint_radius)
-    starts, goals = _pairs(grid, mask, blocked, 1, seed=6)
-    s_geo = speed.grid(grid).astype(np.float32)
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 1, 6)
     f = NeuralTimeToGo(model, grid, blocked, goals, s_geo, route=RouteConfig())
     f.follow([0], starts)
     route = f.routes[0]
@@ -343,11 +333,7 @@ def test_a_route_out_of_reach_from_the_pose_is_descended_again(flat_scene, bound
 
 
 def test_an_unmet_route_is_retried(flat_scene, bound_field):
-    model, speed, mask = bound_field
-    grid = flat_scene.grid
-    blocked = footprint_blocked(grid, flat_scene.robot.footprint_radius)
-    starts, goals = _pairs(grid, mask, blocked, 1, seed=6)
-    s_geo = speed.grid(grid).astype(np.float32)
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 1, 6)
     f = NeuralTimeToGo(model, grid, blocked, goals, s_geo, route=RouteConfig(retry=3))
     f.follow([0], starts)
     f.routes[0].met = False
