@@ -195,3 +195,22 @@ def test_optional_robot_attributes_take_their_defaults(tmp_path, flat_descriptio
         load_scene(path)
     monkeypatch.setattr(RobotSpec, "REQUIRED", tuple(f for f in RobotSpec.REQUIRED if f != "actuation_delay"))
     assert load_scene(path).robot.actuation_delay == RobotSpec().actuation_delay
+
+
+def test_cell_value_reads_the_containing_cell_and_marks_points_off_the_grid(flat_scene):
+    grid = flat_scene.grid
+    ny, nx = grid.shape
+    h, (ox, oy) = grid.resolution, grid.origin
+    index = np.arange(ny * nx, dtype=np.float64).reshape(ny, nx)
+    # a cell's interior, its lower-left corner (the cell's own: [ix, ix + 1)), the last cell, and four points just
+    # off each side of the grid
+    pts = np.array([[ox + 2.5 * h, oy + 3.5 * h], [ox + 2 * h, oy + 3 * h], [ox + (nx - 0.5) * h, oy + (ny - 0.5) * h],
+                    [ox - 1e-6, oy + h], [ox + nx * h, oy + h], [ox + h, oy - 1e-6], [ox + h, oy + ny * h]])
+    got = grid.cell_value(index, pts, outside=-1.0)
+    np.testing.assert_array_equal(got, [3 * nx + 2, 3 * nx + 2, ny * nx - 1, -1, -1, -1, -1])
+    assert grid.cell_value(index, pts.reshape(7, 1, 2), outside=-1.0).shape == (7, 1)
+    mask = np.zeros(grid.shape, bool)
+    mask[3, 2] = True
+    np.testing.assert_array_equal(grid.cell_value(mask, pts, outside=True), [1, 1, 0, 1, 1, 1, 1])
+    with pytest.raises(ArgumentError, match=r"cell_value: array of shape \(2, 2\)"):
+        grid.cell_value(np.zeros((2, 2)), pts, outside=0.0)

@@ -86,12 +86,7 @@ def speed_at(grid: SceneGrid, speed, points) -> np.ndarray:
     if speed.shape != grid.shape:
         raise ArgumentError(f"speed grid has shape {speed.shape}, expected {grid.shape}")
     pts = as_points(points)
-    c = grid.cell_of(pts)
-    ny, nx = grid.shape
-    inside = (c[:, 0] >= 0) & (c[:, 0] < nx) & (c[:, 1] >= 0) & (c[:, 1] < ny)
-    out = np.full(len(pts), np.nan)
-    out[inside] = speed[c[inside, 1], c[inside, 0]]
-    return out
+    return grid.cell_value(np.asarray(speed, np.float64), pts, outside=np.nan)
 
 
 def grid_residual(solution: EikonalSolution, points=None, *, n: int = 10000, seed: int = 0) -> float:

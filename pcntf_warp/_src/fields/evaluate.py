@@ -63,15 +63,10 @@ def follow_paths(model: TimeField, grid, starts, goals, *, bidirectional: bool =
     reached = np.zeros(n, bool)
     collided = np.zeros(n, bool)
     steps = np.zeros(n, np.int64)
-    free = grid.free
-    ny, nx = grid.shape
+    wall = ~grid.free
 
     def blocked(p: np.ndarray) -> np.ndarray:
-        c = grid.cell_of(p)
-        inside = (c[:, 0] >= 0) & (c[:, 0] < nx) & (c[:, 1] >= 0) & (c[:, 1] < ny)
-        out = ~inside
-        out[inside] = ~free[c[inside, 1], c[inside, 0]]
-        return out
+        return grid.cell_value(wall, p, outside=True)
 
     for k in range(max_steps):
         idx = np.nonzero(active)[0]
@@ -112,8 +107,7 @@ def follow_route_paths(model: TimeField, grid, speed_grid: np.ndarray, blocked: 
     n = len(p)
     reached, collided = np.zeros(n, bool), np.zeros(n, bool)
     steps, descents = np.zeros(n, np.int64), np.zeros(n, np.int64)
-    ny, nx = grid.shape
-    free = grid.free
+    wall = ~grid.free
     for i in range(n):
         route = None
         for k in range(max_steps):
@@ -129,8 +123,7 @@ def follow_route_paths(model: TimeField, grid, speed_grid: np.ndarray, blocked: 
                 break
             p[i] = p[i] - step * g[0] / norm
             steps[i] = k + 1
-            c = grid.cell_of(p[i][None])[0]
-            if not (0 <= c[0] < nx and 0 <= c[1] < ny and free[c[1], c[0]]):
+            if grid.cell_value(wall, p[i], outside=True):
                 collided[i] = True
                 break
         else:

@@ -273,23 +273,10 @@ def follow_route(model, grid, speed: np.ndarray, blocked: np.ndarray, start, goa
         if (route.met or route.age < config.retry) and np.isfinite(
                 route_time(route, start[None], grid, speed, blocked, config, grad=False)[0][0]):
             return route
-    blocked = np.asarray(blocked, bool)
-    ny, nx = blocked.shape
-    free = grid.free
-
-    def cells(p):
-        c = grid.cell_of(p)
-        off = (c[:, 0] < 0) | (c[:, 0] >= nx) | (c[:, 1] < 0) | (c[:, 1] >= ny)
-        return off, np.clip(c[:, 1], 0, ny - 1), np.clip(c[:, 0], 0, nx - 1)
-
-    def wall(p):
-        off, iy, ix = cells(p)
-        return off | ~free[iy, ix]
-
-    def hit(p):
-        off, iy, ix = cells(p)
-        return off | ~free[iy, ix] | blocked[iy, ix]
-
+    walls = ~grid.free
+    kept_out = walls | np.asarray(blocked, bool)
     lines, met = descend_routes(model, start[None], np.asarray(goal, np.float64)[None], config.step,
-                                config.max_steps(start, goal), blocked=hit, walls=wall)
+                                config.max_steps(start, goal),
+                                blocked=lambda p: grid.cell_value(kept_out, p, outside=True),
+                                walls=lambda p: grid.cell_value(walls, p, outside=True))
     return route_along(lines[0], grid, speed, config.spacing, met[0])

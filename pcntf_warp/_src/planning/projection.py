@@ -48,13 +48,12 @@ def unsafe_mask(grid, footprint_radius: float, margin: float) -> np.ndarray:
 def cells_hit(unsafe: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
     """Whether the world points ``xy [..., 2]`` [m] lie outside ``grid`` or in a cell of the ``[ny, nx]`` mask
     ``unsafe``; a mask per robot, ``[E, ny, nx]`` (each robot's own map), takes points ``[E, ..., 2]``."""
+    if unsafe.ndim == 2:
+        return grid.cell_value(unsafe, xy, outside=True)
     c = grid.cell_of(xy)
     ny, nx = grid.shape
-    inside = (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
-    hit = ~inside
+    hit = ~grid.contains(xy)
     ix, iy = np.clip(c[..., 0], 0, nx - 1), np.clip(c[..., 1], 0, ny - 1)
-    if unsafe.ndim == 2:
-        return hit | unsafe[iy, ix]
     if len(unsafe) != len(ix):
         raise ValueError(f"cells_hit: {len(unsafe)} masks for points of {len(ix)} robots")
     robot = np.arange(len(unsafe)).reshape((-1,) + (1,) * (ix.ndim - 1))

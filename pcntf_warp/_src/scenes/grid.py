@@ -108,6 +108,17 @@ class SceneGrid:
         """Integer ``(ix, iy)`` of the cell containing each world point ``xy[..., 2]`` (may be out of range)."""
         return np.floor(self.world_to_cell(xy)).astype(np.int64)
 
+    def cell_value(self, array, xy, outside) -> np.ndarray:
+        """``array [ny, nx]`` (on this grid) in the cell containing each world point ``xy [..., 2]``; ``outside`` for
+        points off the grid (not the border cell's value: off the grid is not free)."""
+        a = np.asarray(array)
+        if a.shape != self.shape:
+            raise ArgumentError(f"SceneGrid.cell_value: array of shape {a.shape} is not on this {self.shape} grid")
+        c = self.cell_of(xy)
+        ny, nx = self.shape
+        inside = (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
+        return np.where(inside, a[np.clip(c[..., 1], 0, ny - 1), np.clip(c[..., 0], 0, nx - 1)], outside)
+
     def contains(self, xy) -> np.ndarray:
         """Whether world points ``xy[..., 2]`` lie inside the grid's extent."""
         c = self.cell_of(xy)
