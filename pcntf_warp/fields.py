@@ -37,6 +37,7 @@ from ._src.fields import (
     Route,
     RouteConfig,
     TimeField,
+    choose_route,
     descend_routes,
     evaluate_field,
     follow_paths,
@@ -59,5 +60,5 @@ __all__ = [
     "ActiveConfig", "ActiveField", "OnlineMap", "OnlineMapConfig", "optimistic_grid", "tour_poses", "train_online",
     "truncated_sdf", "CHECKPOINT_NAME", "FieldConfig", "FieldTrainConfig", "FieldTrainResult", "GeoSpeed", "TimeField",
     "evaluate_field", "follow_paths", "load_field", "ntf_speed_loss", "save_field", "save_plots", "scene_box",
-    "scene_hash", "train_field", "Route", "RouteConfig", "descend_routes", "follow_route", "route_time",
+    "scene_hash", "train_field", "Route", "RouteConfig", "choose_route", "descend_routes", "follow_route", "route_time",
 ]

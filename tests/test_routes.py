@@ -13,6 +13,7 @@ from pcntf_warp._src.fields.route import (
     Route,
     RouteConfig,
     advance,
+    choose_route,
     descend_routes,
     remove_loops,
     resample_polyline,
@@ -193,9 +194,11 @@ def test_a_changed_field_is_descended_again(flat_scene, bound_field):
     assert f.descents[0] == 1
     t0, _ = f.query_subset([0], starts[:, None], grad=False)
     f.condition(0, 0.5 * s_geo, steps=1)  # the field moves: its route with it
-    assert f.routes[0] is None
+    with pytest.raises(ArgumentError, match="no route yet on its new speed"):
+        f.query_subset([0], starts[:, None])
     f.follow([0], starts)
     assert f.descents[0] == 2
+    assert f.kept[0] == 1  # the same corridor, so the robot keeps its route, timed under the new speed
     # the route's times are under the new speed: about twice as long (one fine-tuning step moved the route a little)
     t1, _ = f.query_subset([0], starts[:, None], grad=False)
     assert 1.8 < float(t1[0, 0] / t0[0, 0]) < 2.2
@@ -208,6 +211,8 @@ def test_a_changed_field_is_descended_again(flat_scene, bound_field):
     (dict(stride=0), "stride"), (dict(stride=1.5), "stride"), (dict(stray=0), "stray"),
     (dict(end_allowance=float("inf")), "end_allowance"), (dict(max_length=0), "max_length"),
     (dict(step=True), "step"), (dict(retry=0), "retry"), (dict(retry=2.0), "retry"),
+    (dict(keep_margin=-0.1), "keep_margin"), (dict(keep_margin=float("nan")), "keep_margin"),
+    (dict(keep_margin="0.1"), "keep_margin"),
 ])
 def test_bad_route_configs_are_named(kw, message):
     with pytest.raises(ArgumentError, match=message):
@@ -379,3 +384,57 @@ def test_eval_nav_on_a_neural_field_follows_routes(tmp_path, capsys, flat_scene_
     assert m["route_descents_mean"] >= 1 and m["route_unmet_mean"] <= m["route_descents_mean"]
     assert "route" in m["stages_ms_median"]
     assert m["eikonal_residual"] < 1.0  # the field's own residual, not the route's
+
+
+def _line(*corners, met=True, grid=None, speed=None):
+    return route_along(np.array(corners, np.float64), grid, speed, 0.1, met=met)
+
+
+@pytest.mark.parametrize("current, descended, kw, keeps", [
+    # the robot's straight route against a detour through (5, 5): kept, whatever the margin
+    ("straight", "detour", {}, True), ("straight", "detour", dict(keep_margin=0.0), True),
+    # a detour against the straight route: 41% slower, so the new one
+    ("detour", "straight", {}, False),
+    # a bump 4% longer than the straight route: kept within the margin of 10%, not within 0
+    ("bump", "straight", {}, True), ("bump", "straight", dict(keep_margin=0.0), False),
+    # no hysteresis: the new route even where the robot's own is quicker
+    ("straight", "detour", dict(keep_margin=None), False),
+    # a route whose ends did not meet never stays; a new one that did not meet never replaces a met one
+    ("straight_unmet", "detour", {}, False), ("detour", "straight_unmet", {}, True),
+])
+def test_after_a_speed_change_the_robot_keeps_its_route_unless_the_new_one_is_quicker(open_grid, current, descended,
+                                                                                      kw, keeps):
+    old_speed, slow = np.full(open_grid.shape, 0.5), np.full(open_grid.shape, 0.25)
+    routes = dict(straight=[(2.0, 2.0), (8.0, 2.0)], detour=[(2.0, 2.0), (5.0, 5.0), (8.0, 2.0)],
+                  bump=[(2.0, 2.0), (5.0, 2.85), (8.0, 2.0)], straight_unmet=[(2.0, 2.0), (8.0, 2.0)])
+    def make(name, speed):
+        return _line(*routes[name], met=not name.endswith("unmet"), grid=open_grid, speed=speed)
+
+    # the robot's route was timed under the old speed (choose_route times it again), the new one under the new
+    cur, new = make(current, old_speed), make(descended, slow)
+    blocked = np.zeros(open_grid.shape, bool)
+    got = choose_route(cur, new, np.array([2.0, 2.0]), open_grid, slow, blocked, RouteConfig(**kw))
+    if not keeps:
+        assert got is new
+        return
+    assert got is not cur and got is not new
+    np.testing.assert_array_equal(got.points, cur.points)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(cur.points, axis=0), axis=1))])
+    np.testing.assert_allclose(got.remaining, (arc[-1] - arc) / 0.25, rtol=1e-12, atol=1e-12)  # at the new speed
+
+
+def test_a_route_left_behind_or_blocked_is_not_kept(open_grid):
+    speed = np.full(open_grid.shape, 0.5)
+    blocked = np.zeros(open_grid.shape, bool)
+    straight = _line((2.0, 2.0), (8.0, 2.0), grid=open_grid, speed=speed)
+    detour = _line((2.0, 2.0), (5.0, 5.0), (8.0, 2.0), grid=open_grid, speed=speed)
+    config = RouteConfig()
+    assert choose_route(None, detour, np.array([2.0, 2.0]), open_grid, speed, blocked, config) is detour
+    # the robot strayed 1 m from its route
+    assert choose_route(straight, detour, np.array([2.0, 3.0]), open_grid, speed, blocked, config) is detour
+    # 0.7 m beside its route (within config.stray) with a band of blocked space between: no waypoint in reach
+    blocked[open_grid.cell_of(np.array([0.0, 2.15]))[1]:open_grid.cell_of(np.array([0.0, 2.55]))[1] + 1] = True
+    beside = np.array([2.0, 2.7])
+    assert choose_route(straight, detour, beside, open_grid, speed, blocked, config) is detour
+    blocked[:] = False
+    assert choose_route(straight, detour, beside, open_grid, speed, blocked, config).points is straight.points

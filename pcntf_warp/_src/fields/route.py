@@ -123,11 +123,16 @@ def route_along(polyline: np.ndarray, grid, speed: np.ndarray, spacing: float, m
     ``spacing`` [m], its remaining times summed from the goal
     over the segments at ``speed [ny, nx]`` [m/s] (bilinear, at each segment's midpoint; floored at 1e-3 m/s)."""
     pts = resample_polyline(remove_loops(polyline, spacing), spacing)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    mid = 0.5 * (pts[1:] + pts[:-1])
+    return Route(points=pts, remaining=remaining_times(pts, grid, speed), met=bool(met))
+
+
+def remaining_times(points: np.ndarray, grid, speed: np.ndarray) -> np.ndarray:
+    """``[J]`` [s]: the time along the polyline ``points [J, 2]`` [m] from each point to the last, over its segments
+    at ``speed [ny, nx]`` [m/s] (bilinear, at each segment's midpoint; floored at 1e-3 m/s)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    mid = 0.5 * (points[1:] + points[:-1])
     s = np.maximum(grid.sample(np.asarray(speed, np.float64), mid), 1e-3) if len(mid) else np.zeros(0)
-    remaining = np.concatenate([np.cumsum((seg / s)[::-1])[::-1], [0.0]])
-    return Route(points=pts, remaining=remaining, met=bool(met))
+    return np.concatenate([np.cumsum((seg / s)[::-1])[::-1], [0.0]])
 
 
 @dataclass(frozen=True)
@@ -145,6 +150,9 @@ class RouteConfig:
         end_allowance: how far a segment may run through blocked space from either end [m] (the planner's robot
             beside a wall, a goal in the footprint's band: :func:`segment_times`).
         retry: follows after which a route whose ends did not meet is descended again [-].
+        keep_margin: after a change of the field's speed, the route a robot follows is kept, timed under the new
+            speed, unless the route descended on the new field is quicker from the robot by more than this fraction
+            of its time [-] (:func:`choose_route`; 0 takes the quicker one, None always the new one).
     """
 
     step: float = 0.1
@@ -155,6 +163,7 @@ class RouteConfig:
     stray: float = 0.75
     end_allowance: float = 0.3
     retry: int = 10
+    keep_margin: float | None = 0.1
 
     def __post_init__(self):
         for name in ("step", "max_length", "spacing", "window", "stray", "end_allowance"):
@@ -162,6 +171,10 @@ class RouteConfig:
             if not (isinstance(v, (int, float, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
                     and v > 0):
                 raise ArgumentError(f"RouteConfig.{name} must be a finite number > 0, got {v!r}")
+        v = self.keep_margin
+        if v is not None and not (isinstance(v, (int, float, np.floating)) and not isinstance(v, bool)
+                                  and math.isfinite(v) and v >= 0):
+            raise ArgumentError(f"RouteConfig.keep_margin must be a finite number >= 0 or None, got {v!r}")
         for name in ("stride", "retry"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
@@ -280,3 +293,28 @@ def follow_route(model, grid, speed: np.ndarray, blocked: np.ndarray, start, goa
                                 blocked=lambda p: grid.cell_value(kept_out, p, outside=True),
                                 walls=lambda p: grid.cell_value(walls, p, outside=True))
     return route_along(lines[0], grid, speed, config.spacing, met[0])
+
+
+def choose_route(current: Route | None, descended: Route, position, grid, speed: np.ndarray, blocked: np.ndarray,
+                 config: RouteConfig) -> Route:
+    """The route a robot at ``position [2]`` [m] follows after its field moved to ``speed [ny, nx]`` [m/s]:
+    ``current`` (its points as they were, their remaining times under ``speed``, advanced to ``position``) where its
+    ends met, the robot is within ``config.stray`` of it, its time to go from ``position`` is finite, and either
+    ``descended`` (the route descended on the new field) did not meet or ``current``'s time to go is at most ``1 +
+    config.keep_margin`` times ``descended``'s; ``descended`` in every other case (and always where
+    ``config.keep_margin`` is None). Why: from one update of the field to the next, the descent lands in one
+    corridor or another, and a robot that turned with each stayed where it was (README, "Route hysteresis")."""
+    if current is None or not current.met or config.keep_margin is None:
+        return descended
+    kept = Route(points=current.points, remaining=remaining_times(current.points, grid, speed), met=True,
+                 progress=current.progress)
+    position = np.asarray(position, np.float64)[:2]
+    if advance(kept, position, config) > config.stray:
+        return descended
+    t_kept = route_time(kept, position[None], grid, speed, blocked, config, grad=False)[0][0]
+    if not np.isfinite(t_kept):
+        return descended
+    if not descended.met:
+        return kept
+    t_new = route_time(descended, position[None], grid, speed, blocked, config, grad=False)[0][0]
+    return kept if t_kept <= (1.0 + config.keep_margin) * t_new else descended

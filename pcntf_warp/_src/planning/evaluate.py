@@ -31,7 +31,8 @@ no method starts from the scene's geometry.
   was redone under the decoded ``s_eff`` or, online, on new geometry (0 for a method on a fixed speed on the known
   map; see ``resolve_change``);
 - ``route_descents_mean``: how many times per episode a robot's route was descended (``--route``; 0 without), and
-  ``route_unmet_mean`` how many of them did not meet (the robot then planned on ``T(x, g)`` until the next);
+  ``route_unmet_mean`` how many of them did not meet (the robot then planned on ``T(x, g)`` until the next), and
+  ``route_kept_mean`` how many, after a change of the field's speed, left the robot on its route (``choose_route``);
 - ``map_known_mean``: the fraction of the map's cells the robot had observed at the end (1 on the known map);
 - ``latency_ms_median`` / ``latency_ms_p95``: the replanning cycle of one robot (a dedicated single-robot run of
   ``latency_cycles`` cycles of the first episode), with the per-stage medians and means (``stages_ms_median``,
@@ -542,6 +543,7 @@ def episode_rows(res: dict, eps, seeds) -> list[dict]:
                  resolves=int(res["planner"].resolves[j]),
                  route_descents=int(getattr(res["planner"].field, "descents", np.zeros(len(eps), np.int64))[j]),
                  route_unmet=int(getattr(res["planner"].field, "unmet", np.zeros(len(eps), np.int64))[j]),
+                 route_kept=int(getattr(res["planner"].field, "kept", np.zeros(len(eps), np.int64))[j]),
                  map_known=res["planner"].maps.known_fraction(j),
                  residual=episode_residual(res["planner"], j, e.goal, seed=int(seed)))
             for j, (e, seed) in enumerate(zip(eps, seeds))]
@@ -556,7 +558,7 @@ def summarise(rows: list[dict]) -> dict:
     return {"episodes": n, "success_rate": s / n if n else float("nan"), "spl": mean("spl"),
             "time_spl": mean("time_spl"), "collision_rate": mean("collision"), "eikonal_residual": mean("residual"),
             "resolves_mean": mean("resolves"), "route_descents_mean": mean("route_descents"),
-            "route_unmet_mean": mean("route_unmet"),
+            "route_unmet_mean": mean("route_unmet"), "route_kept_mean": mean("route_kept"),
             "map_known_mean": mean("map_known"),
             "success_ci": wilson_interval(s, n)}
 

@@ -115,22 +115,32 @@ class NeuralTimeToGo:
         self.routes = [None] * len(self.goals)
         self.descents = np.zeros(len(self.goals), np.int64)
         self.unmet = np.zeros(len(self.goals), np.int64)  # descents whose two ends did not meet
+        self.kept = np.zeros(len(self.goals), np.int64)  # descents after a speed change that left the route as it was
+        self.speed_changed = np.zeros(len(self.goals), bool)  # since the route was chosen
 
     def follow(self, idx, poses: np.ndarray) -> None:
         """Advance robots ``idx``'s routes to their ``poses [len(idx), >=2]`` [m]; descend a route anew
         (:func:`~pcntf_warp._src.fields.route.follow_route`, from the pose to the goal) where there is none yet,
-        the field has changed since, or the robot is more than ``RouteConfig.stray`` from it."""
-        from ..fields.route import follow_route
+        the field has changed since, or the robot is more than ``RouteConfig.stray`` from it. After a change of the
+        field's speed (:meth:`condition`) the robot keeps its route unless the new one is quicker
+        (:func:`~pcntf_warp._src.fields.route.choose_route`)."""
+        from ..fields.route import choose_route, follow_route
 
         if len(idx) != len(poses):
             raise ArgumentError(f"follow needs one pose per robot, got {len(poses)} poses for {len(idx)} robots")
         for j, i in enumerate(idx):
             old = self.routes[i]
-            self.routes[i] = follow_route(self.models[i], self.grids[i], self.speeds[i], self.blockeds[i], poses[j],
-                                          self.goals[i], self.route, old)
-            if self.routes[i] is not old:
+            args = (self.grids[i], self.speeds[i], self.blockeds[i])
+            if self.speed_changed[i]:
+                new = follow_route(self.models[i], *args, poses[j], self.goals[i], self.route)
+                self.routes[i] = choose_route(old, new, poses[j], *args, self.route)
+                self.kept[i] += self.routes[i] is not new
+                self.speed_changed[i] = False
+            else:
+                new = self.routes[i] = follow_route(self.models[i], *args, poses[j], self.goals[i], self.route, old)
+            if new is not old:
                 self.descents[i] += 1
-                self.unmet[i] += not self.routes[i].met
+                self.unmet[i] += not new.met
 
     def set_geometry(self, i: int, grid, blocked: np.ndarray) -> None:
         """Robot ``i``'s field describes ``grid`` (its free cells are where :meth:`condition` trains, its landmarks
@@ -138,6 +148,7 @@ class NeuralTimeToGo:
         again)."""
         self.grids[i], self.blockeds[i] = grid, blocked
         self.routes[i] = None
+        self.speed_changed[i] = False
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.query_subset(np.arange(len(self.goals)), points)
@@ -155,8 +166,9 @@ class NeuralTimeToGo:
         plain = np.ones(e, bool)
         if self.route is not None and along_route:
             for j, i in enumerate(idx):
-                if self.routes[i] is None:
-                    raise ArgumentError(f"robot {i} has no route yet: call follow() with its pose first")
+                if self.routes[i] is None or self.speed_changed[i]:
+                    what = " on its new speed" if self.speed_changed[i] else ""
+                    raise ArgumentError(f"robot {i} has no route yet{what}: call follow() with its pose first")
                 if self.routes[i].met:
                     plain[j] = False
                     t[j], gj = self._route_query(i, points[j], grad)
@@ -218,7 +230,7 @@ class NeuralTimeToGo:
         if steps <= 0 and not resolve:  # nothing moves the field: it keeps describing its speed
             return rec
         self.speeds[i] = speed
-        self.routes[i] = None  # the field changes: its route is descended again
+        self.speed_changed[i] = self.routes[i] is not None  # the field changes: its route is descended again
         if self.models[i] is self.base:
             self.models[i] = copy.deepcopy(self.base)
         model = self.models[i]
