@@ -414,3 +414,16 @@ def test_eval_nav_results_do_not_depend_on_the_workers(flat_scene, tmp_path):
     assert [r["episode"] for r in serial["oracle"]] == [0, 1, 2, 3]  # scene 0: episodes 0 and 1, scene 1: 2 and 3
     assert serial == sharded
     assert runs[0]["methods"]["oracle"]["success_rate"] == runs[1]["methods"]["oracle"]["success_rate"]
+
+
+@pytest.mark.parametrize("masks, points, error, message", [
+    (np.zeros((2, 3, 3), bool), np.zeros((2, 4, 2)), ArgumentError, r"masks of shape \(3, 3\) are not on this"),
+    ("grid", np.zeros((3, 4, 2)), ValueError, "2 masks for points of 3 robots"),
+])
+def test_cells_hit_names_masks_that_do_not_fit(flat_scene, masks, points, error, message):
+    from pcntf_warp._src.planning.projection import cells_hit
+
+    grid = flat_scene.grid
+    masks = np.zeros((2, *grid.shape), bool) if isinstance(masks, str) else masks
+    with pytest.raises(error, match=message):
+        cells_hit(masks, grid, points)

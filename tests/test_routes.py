@@ -196,14 +196,36 @@ def test_a_changed_field_is_descended_again(flat_scene, bound_field):
     f.condition(0, 0.5 * s_geo, steps=1)  # the field moves: its route with it
     with pytest.raises(ArgumentError, match="no route yet on its new speed"):
         f.query_subset([0], starts[:, None])
+    points = f.routes[0].points
     f.follow([0], starts)
     assert f.descents[0] == 2
-    assert f.kept[0] == 1  # the same corridor, so the robot keeps its route, timed under the new speed
-    # the route's times are under the new speed: about twice as long (one fine-tuning step moved the route a little)
+    # the same corridor, so the robot keeps its route, timed under the new speed: twice as long
+    assert f.kept[0] == 1 and f.routes[0].points is points
     t1, _ = f.query_subset([0], starts[:, None], grad=False)
-    assert 1.8 < float(t1[0, 0] / t0[0, 0]) < 2.2
+    np.testing.assert_allclose(t1, 2.0 * t0, rtol=1e-6)
     f.follow([0], starts + np.array([[0.0, 2.0]]))  # strayed: descended again from the new pose
-    assert f.descents[0] == 3
+    assert f.descents[0] == 3 and f.kept[0] == 1
+    # a new map after a change of speed: the route is descended on it, nothing kept
+    f.condition(0, s_geo, steps=1)
+    f.set_geometry(0, grid, blocked)
+    f.follow([0], starts)
+    assert f.descents[0] == 4 and f.kept[0] == 1 and f.routes[0].points is not points
+
+
+def test_a_quicker_route_on_the_changed_field_replaces_the_robot_s(flat_scene, bound_field):
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 1, 6)
+    f = NeuralTimeToGo(model, grid, blocked, goals, s_geo, route=RouteConfig())
+    f.follow([0], starts)
+    # the robot's route replaced by one through the free point farthest from the start and the goal
+    far = sample_free(grid, mask & ~blocked, 2000, np.random.default_rng(0))
+    via = far[np.argmax(np.linalg.norm(far - starts[0], axis=1) + np.linalg.norm(far - goals[0], axis=1))]
+    f.routes[0] = route_along(np.array([starts[0], via, goals[0]]), grid, s_geo, 0.1, met=True)
+    slow = f.routes[0].remaining[0]
+    assert slow > 1.5 * f.query_subset([0], starts[:, None], grad=False, along_route=False)[0][0, 0]
+    f.condition(0, s_geo, steps=1)
+    f.follow([0], starts)
+    assert f.kept[0] == 0 and f.descents[0] == 2
+    assert f.routes[0].remaining[0] < slow
 
 
 @pytest.mark.parametrize("kw, message", [
@@ -382,6 +404,7 @@ def test_eval_nav_on_a_neural_field_follows_routes(tmp_path, capsys, flat_scene_
     assert code == 0
     m = json.loads(capsys.readouterr().out)["methods"]["antf"]
     assert m["route_descents_mean"] >= 1 and m["route_unmet_mean"] <= m["route_descents_mean"]
+    assert 0 <= m["route_kept_mean"] <= m["route_descents_mean"]
     assert "route" in m["stages_ms_median"]
     assert m["eikonal_residual"] < 1.0  # the field's own residual, not the route's
 
@@ -432,9 +455,22 @@ def test_a_route_left_behind_or_blocked_is_not_kept(open_grid):
     assert choose_route(None, detour, np.array([2.0, 2.0]), open_grid, speed, blocked, config) is detour
     # the robot strayed 1 m from its route
     assert choose_route(straight, detour, np.array([2.0, 3.0]), open_grid, speed, blocked, config) is detour
-    # 0.7 m beside its route (within config.stray) with a band of blocked space between: no waypoint in reach
+    # 0.7 m beside its route (within config.stray) with a band of blocked space between: no waypoint in reach, so
+    # even a new route that did not meet (which never replaces one in reach) replaces it
+    unmet = _line((2.0, 2.0), (5.0, 5.0), (8.0, 2.0), met=False, grid=open_grid, speed=speed)
     blocked[open_grid.cell_of(np.array([0.0, 2.15]))[1]:open_grid.cell_of(np.array([0.0, 2.55]))[1] + 1] = True
     beside = np.array([2.0, 2.7])
-    assert choose_route(straight, detour, beside, open_grid, speed, blocked, config) is detour
+    assert choose_route(straight, unmet, beside, open_grid, speed, blocked, config) is unmet
     blocked[:] = False
-    assert choose_route(straight, detour, beside, open_grid, speed, blocked, config).points is straight.points
+    assert choose_route(straight, unmet, beside, open_grid, speed, blocked, config).points is straight.points
+
+
+def test_a_route_is_kept_from_where_the_robot_is_along_it(open_grid):
+    """Part-way along its route, beyond the window from its start: the kept route keeps the robot's progress."""
+    speed = np.full(open_grid.shape, 0.5)
+    blocked = np.zeros(open_grid.shape, bool)
+    straight = _line((2.0, 2.0), (8.0, 2.0), grid=open_grid, speed=speed)
+    straight.progress = 40  # at (6, 2)
+    detour = _line((6.0, 2.0), (7.0, 3.0), (8.0, 2.0), grid=open_grid, speed=speed)
+    got = choose_route(straight, detour, np.array([6.0, 2.0]), open_grid, speed, blocked, RouteConfig())
+    assert got.points is straight.points and got.progress == 40

@@ -150,9 +150,10 @@ class RouteConfig:
         end_allowance: how far a segment may run through blocked space from either end [m] (the planner's robot
             beside a wall, a goal in the footprint's band: :func:`segment_times`).
         retry: follows after which a route whose ends did not meet is descended again [-].
-        keep_margin: after a change of the field's speed, the route a robot follows is kept, timed under the new
-            speed, unless the route descended on the new field is quicker from the robot by more than this fraction
-            of its time [-] (:func:`choose_route`; 0 takes the quicker one, None always the new one).
+        keep_margin: ``m`` [-]: after a change of the field's speed, a robot keeps the route it follows (timed
+            under the new speed) while its time to go ``t_kept <= (1 + m) t_new``, ``t_new`` that of the route
+            descended on the new field (:func:`choose_route`, which has the other conditions; 0: the quicker of the
+            two; None: always the new one).
     """
 
     step: float = 0.1

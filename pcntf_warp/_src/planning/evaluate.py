@@ -31,8 +31,9 @@ no method starts from the scene's geometry.
   was redone under the decoded ``s_eff`` or, online, on new geometry (0 for a method on a fixed speed on the known
   map; see ``resolve_change``);
 - ``route_descents_mean``: how many times per episode a robot's route was descended (``--route``; 0 without), and
-  ``route_unmet_mean`` how many of them did not meet (the robot then planned on ``T(x, g)`` until the next), and
-  ``route_kept_mean`` how many, after a change of the field's speed, left the robot on its route (``choose_route``);
+  ``route_unmet_mean`` how many of them did not meet (a robot given such a route planned on ``T(x, g)`` until the
+  next), and ``route_kept_mean`` how many, after a change of the field's speed, left the robot on its route
+  (``choose_route``: a descent that did not meet never replaces a route that did);
 - ``map_known_mean``: the fraction of the map's cells the robot had observed at the end (1 on the known map);
 - ``latency_ms_median`` / ``latency_ms_p95``: the replanning cycle of one robot (a dedicated single-robot run of
   ``latency_cycles`` cycles of the first episode), with the per-stage medians and means (``stages_ms_median``,

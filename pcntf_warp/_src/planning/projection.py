@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import ArgumentError
 from ..scenes.grid import UNKNOWN
 from .candidates import CommandLimits
 
@@ -50,14 +51,16 @@ def cells_hit(unsafe: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
     ``unsafe``; a mask per robot, ``[E, ny, nx]`` (each robot's own map), takes points ``[E, ..., 2]``."""
     if unsafe.ndim == 2:
         return grid.cell_value(unsafe, xy, outside=True)
+    if unsafe.shape[1:] != tuple(grid.shape):
+        raise ArgumentError(f"cells_hit: masks of shape {unsafe.shape[1:]} are not on this {grid.shape} grid")
     c = grid.cell_of(xy)
     ny, nx = grid.shape
-    hit = ~grid.contains(xy)
+    inside = (c[..., 0] >= 0) & (c[..., 0] < nx) & (c[..., 1] >= 0) & (c[..., 1] < ny)
     ix, iy = np.clip(c[..., 0], 0, nx - 1), np.clip(c[..., 1], 0, ny - 1)
     if len(unsafe) != len(ix):
         raise ValueError(f"cells_hit: {len(unsafe)} masks for points of {len(ix)} robots")
     robot = np.arange(len(unsafe)).reshape((-1,) + (1,) * (ix.ndim - 1))
-    return hit | unsafe[robot, iy, ix]
+    return ~inside | unsafe[robot, iy, ix]
 
 
 def arc_is_safe(unsafe: np.ndarray, grid, pose: np.ndarray, cmd: np.ndarray, config: ProjectionConfig,

@@ -13,7 +13,10 @@
   the clearance speed only, and robots stalled there (README, "Navigation"). With ``route`` (a
   :class:`~pcntf_warp._src.fields.route.RouteConfig`; ``--route``) it returns the time to go along the field's
   bidirectional route instead of ``T(x, g)`` (:mod:`pcntf_warp._src.fields.route`): :meth:`NeuralTimeToGo.follow`
-  keeps each robot's route, descended anew when its field, map or speed changed or the robot strayed from it.
+  keeps each robot's route, descended anew when its field or map changed or the robot strayed from it. After a
+  change of the field's speed the robot keeps the route it has (timed under the new speed) unless the new descent
+  is quicker by more than ``RouteConfig.keep_margin`` or the old route no longer serves
+  (:func:`~pcntf_warp._src.fields.route.choose_route`).
 
 Both return ``T [E, M]`` [s] (``inf`` where unreachable) and ``grad T [E, M, 2]`` [s/m] at points ``[E, M, 2]``.
 """
@@ -121,9 +124,11 @@ class NeuralTimeToGo:
     def follow(self, idx, poses: np.ndarray) -> None:
         """Advance robots ``idx``'s routes to their ``poses [len(idx), >=2]`` [m]; descend a route anew
         (:func:`~pcntf_warp._src.fields.route.follow_route`, from the pose to the goal) where there is none yet,
-        the field has changed since, or the robot is more than ``RouteConfig.stray`` from it. After a change of the
-        field's speed (:meth:`condition`) the robot keeps its route unless the new one is quicker
-        (:func:`~pcntf_warp._src.fields.route.choose_route`)."""
+        its map changed (:meth:`set_geometry`), the robot is more than ``RouteConfig.stray`` from it, or no
+        waypoint is in reach. After a change of the field's speed (:meth:`condition`) a route is descended on the
+        new field and the robot keeps the one it has, timed under the new speed, unless
+        :func:`~pcntf_warp._src.fields.route.choose_route` takes the new one. ``descents`` counts every descent,
+        ``unmet`` those whose ends did not meet (kept or not), ``kept`` those that left the robot on its route."""
         from ..fields.route import choose_route, follow_route
 
         if len(idx) != len(poses):
@@ -230,7 +235,7 @@ class NeuralTimeToGo:
         if steps <= 0 and not resolve:  # nothing moves the field: it keeps describing its speed
             return rec
         self.speeds[i] = speed
-        self.speed_changed[i] = self.routes[i] is not None  # the field changes: its route is descended again
+        self.speed_changed[i] = self.routes[i] is not None  # the field changes: follow() descends a route on it
         if self.models[i] is self.base:
             self.models[i] = copy.deepcopy(self.base)
         model = self.models[i]
