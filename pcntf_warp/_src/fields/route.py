@@ -186,11 +186,15 @@ class RouteConfig:
         return int(math.ceil((self.max_length * dist + 10.0) / self.step))
 
 
+def window_end(route: Route, config: RouteConfig) -> int:
+    """The index after the last route point within ``config.window`` [m] ahead of the robot's progress."""
+    return min(len(route.points), route.progress + int(math.ceil(config.window / config.spacing)) + 1)
+
+
 def advance(route: Route, position: np.ndarray, config: RouteConfig) -> float:
     """Move ``route.progress`` to the route point nearest ``position [2]`` [m] within the window ahead (never back);
     returns the distance [m] from ``position`` to the route's points from the old progress to the window's end."""
-    j0 = route.progress
-    j1 = min(len(route.points), j0 + int(math.ceil(config.window / config.spacing)) + 1)
+    j0, j1 = route.progress, window_end(route, config)
     d = np.linalg.norm(route.points[j0:j1] - np.asarray(position, np.float64)[:2], axis=1)
     route.progress = j0 + int(np.argmin(d))
     return float(d.min())
@@ -241,8 +245,7 @@ def segment_times(starts: np.ndarray, ends: np.ndarray, grid, speed: np.ndarray,
 def waypoints(route: Route, config: RouteConfig) -> tuple[np.ndarray, np.ndarray]:
     """``(points [W, 2] [m], remaining [W] [s])``: the route points a window ahead of its progress, every
     ``stride``-th, the route's last point (the goal) among them when it lies in the window."""
-    j0 = route.progress
-    j1 = min(len(route.points), j0 + int(math.ceil(config.window / config.spacing)) + 1)
+    j0, j1 = route.progress, window_end(route, config)
     idx = np.arange(j0 + config.stride, j1, config.stride)
     if j1 == len(route.points) and (idx.size == 0 or idx[-1] != j1 - 1):
         idx = np.append(idx, j1 - 1)

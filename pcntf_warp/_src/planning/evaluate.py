@@ -539,12 +539,12 @@ def episode_rows(res: dict, eps, seeds) -> list[dict]:
     residual points' seed of each)."""
     sc = episode_scores(res["success"], res["time"], res["length"], np.array([e.t_star for e in eps]),
                         np.array([e.geodesic for e in eps]))
+    field = res["planner"].field
+    none = np.zeros(len(eps), np.int64)  # a field that follows no route (a grid field) counts nothing
+    routes = {f"route_{k}": getattr(field, k, none) for k in ("descents", "unmet", "kept")}
     return [dict(success=bool(res["success"][j]), collision=bool(res["collision"][j]), time=float(res["time"][j]),
                  length=float(res["length"][j]), spl=float(sc["spl"][j]), time_spl=float(sc["time_spl"][j]),
-                 resolves=int(res["planner"].resolves[j]),
-                 route_descents=int(getattr(res["planner"].field, "descents", np.zeros(len(eps), np.int64))[j]),
-                 route_unmet=int(getattr(res["planner"].field, "unmet", np.zeros(len(eps), np.int64))[j]),
-                 route_kept=int(getattr(res["planner"].field, "kept", np.zeros(len(eps), np.int64))[j]),
+                 resolves=int(res["planner"].resolves[j]), **{k: int(v[j]) for k, v in routes.items()},
                  map_known=res["planner"].maps.known_fraction(j),
                  residual=episode_residual(res["planner"], j, e.goal, seed=int(seed)))
             for j, (e, seed) in enumerate(zip(eps, seeds))]
