@@ -42,6 +42,7 @@ from ._src.planning.planner import (
     candidate_costs,
     latency_summary,
     speed_change,
+    terminal_turn_time,
 )
 from ._src.planning.predictors import (
     History,
@@ -72,5 +73,5 @@ __all__ = [
     "WorldModelPredictor", "arc_is_safe", "blank_scene", "candidate_commands", "candidate_costs", "cells_hit",
     "draw_regimes", "episode_scores", "evaluate_nav", "latency_summary", "load_world_models", "nav_workers",
     "optimal_time", "plan_episodes", "project", "run_episodes", "scene_field", "speed_change", "suite_scenes",
-    "summarise", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
+    "summarise", "terminal_turn_time", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
 ]

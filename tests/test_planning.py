@@ -119,14 +119,79 @@ class SlipPredictor(KinematicPredictor):
         return pred
 
 
-def _planner(scene, predictor, goal=(5.5, 0.8)):
+def _planner(scene, predictor, goal=(5.5, 0.8), config=PlannerConfig()):
     from pcntf_warp.eikonal import footprint_blocked
     from pcntf_warp.fields import GeoSpeed
 
     g = scene.grid
     s = GeoSpeed.for_robot(scene.robot).grid(g).astype(np.float32)
     field = GridTimeToGo(g, footprint_blocked(g, scene.robot.footprint_radius), np.array([goal]), s)
-    return Planner("test", g, scene.robot, field, predictor, [s], condition=False)
+    return Planner("test", g, scene.robot, field, predictor, [s], condition=False, config=config)
+
+
+@pytest.mark.parametrize("heading, grad, turn", [
+    (0.0, (-1.0, 0.0), 0.0),  # facing down the field
+    (np.pi / 2, (-1.0, 0.0), np.pi / 4),  # a quarter turn at 2 rad/s
+    (np.pi, (-2.0, 0.0), np.pi / 2),  # facing away; the gradient's size does not matter
+    (3.0, (1.0, 0.0), (np.pi - 3.0) / 2),  # descent towards -x: the short way round, across +-pi
+    (-3.0, (1.0, 0.0), (np.pi - 3.0) / 2),
+    (1.0, (0.0, 0.0), 0.0),  # a flat field (the goal): no direction to face
+    (1.0, (np.nan, 0.0), 0.0),
+])
+def test_terminal_turn_time_is_the_turn_on_the_spot_to_the_descent_direction(heading, grad, turn):
+    from pcntf_warp.planning import terminal_turn_time
+
+    got = terminal_turn_time(np.array([heading]), np.array([grad]), 2.0)
+    np.testing.assert_allclose(got, [turn], atol=1e-12)
+    h = torch.tensor([heading], dtype=torch.float64, requires_grad=True)
+    t = terminal_turn_time(h, torch.tensor([grad], dtype=torch.float64), 2.0)
+    np.testing.assert_allclose(t.detach().numpy(), [turn], atol=1e-12)
+    t.sum().backward()  # differentiable in the heading (the fine-tuning loop ranks through it)
+    assert torch.isfinite(h.grad).all()
+
+
+class DeadbandPredictor(KinematicPredictor):
+    """A constructed world model of a heavily loaded robot: no translation within the horizon, and a yaw deadband
+    (the wheels' torque does not overcome the rolling resistance below 0.6 rad/s; above it the robot turns at the
+    excess)."""
+
+    def predict(self, hist, commands):
+        pred = super().predict(hist, commands)
+        w = commands[..., 1]
+        turned = np.sign(w) * np.maximum(np.abs(w) - 0.6, 0.0) * 0.1
+        heading = hist.pose[:, None, None, 2] + np.concatenate([np.zeros(w.shape[:-1] + (1,)), np.cumsum(turned, -1)],
+                                                                -1)
+        pred.poses = np.concatenate([np.broadcast_to(hist.pose[:, None, None, :2], heading.shape + (2,)),
+                                     heading[..., None]], -1)
+        pred.speed = np.zeros_like(pred.speed)
+        return pred
+
+
+def test_the_terminal_cost_counts_the_turn_to_the_descent_direction(flat_scene):
+    """A loaded robot at rest facing away from its goal: no candidate moves it within the horizon, so by position
+    alone they all cost the same whichever way they turn, and the smallest change of command decides, not where
+    the robot would end up facing (on terrain, heavy-payload robots spun past the direction they wanted, or kept a
+    yaw rate that did not turn them, for the rest of their episodes). With the turn in the terminal cost the robot
+    starts the short way round, mirrored with the pose, by the largest step its yaw acceleration allows."""
+    from pcntf_warp.planning import CostConfig
+
+    prev = np.zeros((1, 2), np.float32)
+    dw = CommandLimits.for_robot(flat_scene.robot).yaw_accel * 0.1
+    picked = {}
+    g = _planner(flat_scene, KinematicPredictor()).field.query_subset([0], np.array([[[1.0, 0.8]]]))[1][0, 0]
+    down = np.arctan2(-g[1], -g[0])  # the field's descent direction at the robot
+    for heading in (down + np.pi - 0.3, down - np.pi + 0.3):  # the short way: clockwise, then anticlockwise
+        hist = History(8)
+        hist.pose = np.array([[1.0, 0.8, heading]])
+        blind = _planner(flat_scene, DeadbandPredictor())  # the default: the terminal cost sees the position
+        aware = _planner(flat_scene, DeadbandPredictor(), config=PlannerConfig(cost=CostConfig(heading=1.0)))
+        picked[heading] = blind.act(hist, prev)[0, 1], aware.act(hist, prev)[0, 1]
+        change = np.square(blind.last_candidates[0, :, 0] - prev[0]).sum(-1)
+        c = blind.last_costs[0] - CostConfig().smoothness * change
+        np.testing.assert_allclose(c, c[0], atol=1e-9)  # position-blind: one cost whichever way they turn
+        assert blind.last_costs[0].argmin() == change.argmin()  # so the smallest change of command decides
+    (_, aware_cw), (_, aware_ccw) = picked.values()
+    assert aware_cw == pytest.approx(-dw, abs=1e-5) and aware_ccw == pytest.approx(dw, abs=1e-5)
 
 
 def test_planner_prefers_the_slower_candidate_when_slip_is_predicted(flat_scene):
@@ -217,12 +282,17 @@ def test_speed_change_is_the_mean_relative_change_over_the_free_cells():
     (dict(resolve_change=-0.1), "resolve_change must be a finite relative change >= 0, got -0.1"),
     (dict(resolve_change=float("nan")), "resolve_change must be a finite"),
     (dict(condition_every=0), "condition_every must be >= 1 cycle, got 0"),
+    (dict(heading=-1.0), "CostConfig.heading must be a finite weight >= 0, got -1.0"),
+    (dict(smoothness=float("inf")), "CostConfig.smoothness must be a finite weight >= 0, got inf"),
+    (dict(margin=float("nan")), "CostConfig.margin must be a finite weight >= 0, got nan"),
 ])
 def test_planner_config_refuses_bad_condition_settings(bad, message):
     from pcntf_warp._src.planning.evaluate import NavConfig
 
+    from pcntf_warp.planning import CostConfig
+
     with pytest.raises(ArgumentError, match=message):
-        PlannerConfig(**bad)
+        CostConfig(**bad) if message.startswith("CostConfig") else PlannerConfig(**bad)
     if "resolve_change" in bad:  # the benchmark's configuration passes it on, checked the same way
         with pytest.raises(ArgumentError, match=message):
             NavConfig(resolve_change=bad["resolve_change"])

@@ -14,7 +14,9 @@ from pcntf_warp._src.fields.route import (
     RouteConfig,
     advance,
     choose_route,
+    descend_cells,
     descend_routes,
+    landmark_route,
     remove_loops,
     resample_polyline,
     route_along,
@@ -234,6 +236,8 @@ def test_a_quicker_route_on_the_changed_field_replaces_the_robot_s(flat_scene, b
     (dict(end_allowance=float("inf")), "end_allowance"), (dict(max_length=0), "max_length"),
     (dict(step=True), "step"), (dict(retry=0), "retry"), (dict(retry=2.0), "retry"),
     (dict(keep_margin=-0.1), "keep_margin"), (dict(keep_margin=float("nan")), "keep_margin"),
+    (dict(landmark_fallback="yes"), "landmark_fallback must be True or False"),
+    (dict(landmark_fallback=1), "landmark_fallback must be True or False"),
     (dict(keep_margin="0.1"), "keep_margin"),
 ])
 def test_bad_route_configs_are_named(kw, message):
@@ -315,6 +319,69 @@ def test_a_route_whose_ends_did_not_meet_falls_back_to_the_field(flat_scene, bou
     t_plain, g_plain = NeuralTimeToGo(model, grid, blocked, goals, s_geo).query_subset([0], pts)
     np.testing.assert_array_equal(t, t_plain)
     np.testing.assert_array_equal(g, g_plain)
+
+
+def test_descend_cells_walks_a_grid_solution_down_to_its_source(flat_scene, bound_field):
+    """Every step goes to a lower time through passable cells, a diagonal one only between two passable cells, and
+    the walk ends at the landmark's source, from every start tried."""
+    model, speed, mask = bound_field
+    grid = flat_scene.grid
+    times = landmark_times(grid, speed, 2, mask, 3)[1]
+    passable = grid.free & ~footprint_blocked(grid, flat_scene.robot.footprint_radius)
+    source = np.unravel_index(np.argmin(np.where(passable, times, np.inf)), times.shape)
+    starts = np.argwhere(passable)[np.random.default_rng(0).choice(int(passable.sum()), 12, replace=False)]
+    for cell in starts:
+        path = descend_cells(times, cell, passable)
+        assert path[0] == tuple(cell) and path[-1] == tuple(source)
+        steps = np.diff(np.array(path), axis=0)
+        assert (np.abs(steps).max(1) == 1).all()
+        assert (np.diff([times[c] for c in path]) < 0).all()
+        assert all(passable[c] for c in path)
+        for (y, x), (dy, dx) in zip(path[:-1], steps):
+            if dy and dx:
+                assert passable[y + dy, x] and passable[y, x + dx]
+
+
+def _unmet_descent(model, starts, goals, *args, **kwargs):
+    """A descent whose two ends never meet (a straight segment joins them), as :func:`descend_routes` returns it."""
+    return [np.stack([starts[0], goals[0]])], np.array([False])
+
+
+@pytest.mark.parametrize("fallback", [True, False])
+def test_an_unmet_descent_is_replaced_by_a_landmark_route(flat_scene, bound_field, monkeypatch, fallback):
+    """With the fallback the robot follows the route through the landmark of least ``L_k(x) + L_k(g)``: met, from
+    its pose to its goal, outside walls and the footprint's band, and no quicker than the grid solver's way nor
+    slower than the landmark bound allows (both under the field's speed); without it, the unmet descent."""
+    import pcntf_warp._src.fields.route as route_module
+    from pcntf_warp._src.eikonal.query import sample_time
+    from pcntf_warp._src.eikonal.solver import EikonalConfig, solve_eikonal
+
+    monkeypatch.setattr(route_module, "descend_routes", _unmet_descent)
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 4, 11)
+    f = NeuralTimeToGo(model, grid, blocked, goals, s_geo, route=RouteConfig(landmark_fallback=fallback))
+    f.follow(np.arange(len(goals)), starts)
+    assert (f.unmet == 1).all() and (f.landmark_routes == int(fallback)).all()
+    for i, r in enumerate(f.routes):
+        if not fallback:
+            assert not r.met and r.via is None
+            continue
+        assert r.met and r.via is not None
+        np.testing.assert_allclose(r.points[0], starts[i], atol=1e-9)
+        np.testing.assert_allclose(r.points[-1], goals[i], atol=1e-9)
+        assert not cells_hit(~grid.free, grid, r.points).any()
+        assert not cells_hit(blocked, grid, r.points[2:-2]).any()  # its ends may lie in the band, not its way
+        exact = sample_time(solve_eikonal(grid, tuple(goals[i]), s_geo, config=EikonalConfig(order=2)),
+                            starts[i][None])[0][0]
+        times = (model.landmark_times * model.landmark_scale).numpy()[r.via]
+        bound = grid.sample(times, starts[i][None])[0] + grid.sample(times, goals[i][None])[0]
+        assert 0.95 * exact <= r.remaining[0] <= 1.25 * bound
+
+
+def test_a_field_without_landmarks_has_no_landmark_route(flat_scene):
+    grid = flat_scene.grid
+    m = TimeField(FieldConfig.quick("fourier"), *scene_box(grid), max_speed=1.0).eval()
+    speed = np.ones(grid.shape, np.float32)
+    assert landmark_route(m, grid, speed, np.zeros(grid.shape, bool), (1.0, 1.0), (4.0, 3.0), RouteConfig()) is None
 
 
 def test_route_time_and_its_gradient_on_constant_speed(open_grid):

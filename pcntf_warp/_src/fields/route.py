@@ -109,13 +109,79 @@ def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
 class Route:
     """One robot's route: ``points [J, 2]`` [m] from near the robot to its goal, ``remaining [J]`` [s] the route's
     time from each point to the goal under the field's speed, ``progress`` the index of the point the robot has
-    reached, ``met`` whether the descent's two ends met, ``age`` how many times :func:`follow_route` has kept it."""
+    reached, ``met`` whether the descent's two ends met (a landmark route's always do), ``age`` how many times
+    :func:`follow_route` has kept it, ``via`` the landmark of a :func:`landmark_route`."""
 
     points: np.ndarray
     remaining: np.ndarray
     met: bool
     progress: int = 0
     age: int = 0  # follows since it was descended
+    via: int | None = None  # the landmark of a landmark route (landmark_route), None for a descended one
+
+
+_NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))  # (dy, dx)
+
+
+def descend_cells(times: np.ndarray, cell, passable: np.ndarray) -> list[tuple[int, int]]:
+    """Steepest descent of ``times [ny, nx]`` over 8-connected ``passable`` cells from ``cell`` ``(iy, ix)`` (which
+    may itself be impassable: a robot beside a wall) until no neighbour is lower: the cells ``[(iy, ix), ...]``. A
+    diagonal step needs both cells beside it passable (no corner is cut). On a grid solver's arrival times it ends at
+    the source, each step to a lower time."""
+    ny, nx = times.shape
+    path = [(int(cell[0]), int(cell[1]))]
+    for _ in range(ny * nx):
+        y, x = path[-1]
+        best, here = None, times[y, x]
+        for dy, dx in _NEIGHBOURS:
+            v, u = y + dy, x + dx
+            if not (0 <= v < ny and 0 <= u < nx and passable[v, u]):
+                continue
+            if dy and dx and not (passable[y + dy, x] and passable[y, x + dx]):
+                continue
+            if times[v, u] < here:
+                best, here = (v, u), times[v, u]
+        if best is None:
+            return path
+        path.append(best)
+    return path
+
+
+def landmark_route(model, grid, speed: np.ndarray, blocked: np.ndarray, start, goal, config: "RouteConfig",
+                   tries: int = 4) -> Route | None:
+    """A route from ``start`` to ``goal`` [m] through one of a landmark field's landmarks: the steepest descent
+    (:func:`descend_cells`, kept out of the walls and ``blocked``) of the landmark's stored arrival times from both
+    ends, which meet at its source, the start's half then the goal's reversed. The landmark is the one of least
+    ``L_k(start) + L_k(goal)`` (the field's own bound ``U``) whose two descents end in the same cell, of the ``tries``
+    least; None if none does, or the field has no landmarks. Its remaining times are under ``speed``.
+
+    Why: where the bidirectional descent's ends do not meet (a goal behind a wall whose door the network does not
+    show), a robot planning on ``T(x, g)`` stood at the wall until its time ran out (terrain, 48-64 kg: README,
+    "Landmark routes"); the landmark times are grid solutions under the field's speed (re-solved under ``s_eff``),
+    so their descents always lead somewhere, and the route is an upper bound of the way, a detour at worst."""
+    if not getattr(model, "uses_landmarks", False):
+        return None
+    times = (model.landmark_times * model.landmark_scale).detach().cpu().numpy().astype(np.float64)
+    if times.shape[1:] != grid.shape:
+        return None
+    passable = grid.free & ~np.asarray(blocked, bool)
+    ends = np.stack([np.asarray(start, np.float64)[:2], np.asarray(goal, np.float64)[:2]])
+    cells = grid.cell_of(ends)[:, ::-1]  # (iy, ix)
+    if ((cells < 0) | (cells >= np.array(grid.shape))).any():
+        return None
+    bound = times[:, cells[0, 0], cells[0, 1]] + times[:, cells[1, 0], cells[1, 1]]
+    xs, ys = grid.cell_centers()
+    for k in np.argsort(bound, kind="stable")[:tries]:
+        half_a, half_b = (descend_cells(times[k], c, passable) for c in cells)
+        if half_a[-1] != half_b[-1]:
+            continue
+        path = half_a + half_b[::-1][1:]
+        centres = np.array([(xs[x], ys[y]) for y, x in path])
+        polyline = np.concatenate([ends[:1], centres, ends[1:]])
+        route = route_along(polyline, grid, speed, config.spacing, met=True)
+        route.via = int(k)
+        return route
+    return None
 
 
 def route_along(polyline: np.ndarray, grid, speed: np.ndarray, spacing: float, met: bool) -> Route:
@@ -154,6 +220,8 @@ class RouteConfig:
             under the new speed) while its time to go ``t_kept <= (1 + m) t_new``, ``t_new`` that of the route
             descended on the new field (:func:`choose_route`, which has the other conditions; 0: the quicker of the
             two; None: always the new one).
+        landmark_fallback: where the descent's ends do not meet, follow a landmark field's :func:`landmark_route`
+            instead of the unmet descent (and ``T(x, g)``).
     """
 
     step: float = 0.1
@@ -165,6 +233,7 @@ class RouteConfig:
     end_allowance: float = 0.3
     retry: int = 10
     keep_margin: float | None = 0.1
+    landmark_fallback: bool = True
 
     def __post_init__(self):
         for name in ("step", "max_length", "spacing", "window", "stray", "end_allowance"):
@@ -176,6 +245,8 @@ class RouteConfig:
         if v is not None and not (isinstance(v, (int, float, np.floating)) and not isinstance(v, bool)
                                   and math.isfinite(v) and v >= 0):
             raise ArgumentError(f"RouteConfig.keep_margin must be a finite number >= 0 or None, got {v!r}")
+        if not isinstance(self.landmark_fallback, (bool, np.bool_)):
+            raise ArgumentError(f"RouteConfig.landmark_fallback must be True or False, got {self.landmark_fallback!r}")
         for name in ("stride", "retry"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
@@ -296,6 +367,10 @@ def follow_route(model, grid, speed: np.ndarray, blocked: np.ndarray, start, goa
                                 config.max_steps(start, goal),
                                 blocked=lambda p: grid.cell_value(kept_out, p, outside=True),
                                 walls=lambda p: grid.cell_value(walls, p, outside=True))
+    if not met[0] and config.landmark_fallback:
+        fallback = landmark_route(model, grid, speed, blocked, start, goal, config)
+        if fallback is not None:
+            return fallback
     return route_along(lines[0], grid, speed, config.spacing, met[0])
 
 

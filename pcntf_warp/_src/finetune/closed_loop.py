@@ -42,7 +42,7 @@ import torch
 
 from ..errors import ArgumentError
 from ..planning.candidates import CandidateConfig, CommandLimits, candidate_commands
-from ..planning.planner import CostConfig, candidate_costs, descent_headings
+from ..planning.planner import CostConfig, candidate_costs, descent_headings, terminal_turn_time
 from ..planning.predictors import Prediction, decoded_speed_grid, execution_consequences, to_world
 from ..planning.projection import ProjectionConfig, cells_hit, project_decisions, unsafe_mask
 from ..sim.reference import _Ops, ground_sample
@@ -276,8 +276,13 @@ class SoftPlanner:
         xy_np = xy.detach().double().numpy()
         bad = cells_hit(self.unsafe_plan, self.grid, xy_np).reshape(e, n, h1)[:, :, 1:].any(-1)
         end_blocked = cells_hit(self.blocked, self.grid, xy_np).reshape(e, n, h1)[:, :, -1]
+        turn = None
+        if self.config.cost.heading > 0:  # the field's direction at the end, differentiable in the end and the field
+            g_end = torch.autograd.grad(t_end.sum(), end, create_graph=True)[0] if end.requires_grad else \
+                self.field.time_and_grad(end, self.goals_t.repeat_interleave(n, 0), goal_grad=False)[1]
+            turn = terminal_turn_time(pred.poses[:, :, -1, 2], g_end.reshape(e, n, 2), self.limits.w_max)
         return candidate_costs(pred, t_end, speed_at, self.as_t(s.candidates), prev,
-                               torch.as_tensor(bad | end_blocked), self.config.cost)
+                               torch.as_tensor(bad | end_blocked), self.config.cost, turn)
 
     def command(self, s: Sensed, latent, speed: torch.Tensor, prev: torch.Tensor, temperature: float):
         """The executed command ``[E, 2]`` after the soft selection and the masked projection, the soft weights'

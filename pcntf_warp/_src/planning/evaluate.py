@@ -31,8 +31,9 @@ no method starts from the scene's geometry.
   was redone under the decoded ``s_eff`` or, online, on new geometry (0 for a method on a fixed speed on the known
   map; see ``resolve_change``);
 - ``route_descents_mean``: how many times per episode a robot's route was descended (``--route``; 0 without), and
-  ``route_unmet_mean`` how many of them did not meet (a robot given such a route planned on ``T(x, g)`` until the
-  next), and ``route_kept_mean`` how many, after a change of the field's speed, left the robot on its route
+  ``route_unmet_mean`` how many of them did not meet, ``route_landmark_mean`` how many of those a landmark route
+  replaced (``RouteConfig.landmark_fallback``; a robot given an unmet route planned on ``T(x, g)`` until the next),
+  and ``route_kept_mean`` how many, after a change of the field's speed, left the robot on its route
   (``choose_route``: a descent that did not meet never replaces a route that did);
 - ``map_known_mean``: the fraction of the map's cells the robot had observed at the end (1 on the known map);
 - ``latency_ms_median`` / ``latency_ms_p95``: the replanning cycle of one robot (a dedicated single-robot run of
@@ -541,7 +542,7 @@ def episode_rows(res: dict, eps, seeds) -> list[dict]:
                         np.array([e.geodesic for e in eps]))
     field = res["planner"].field
     none = np.zeros(len(eps), np.int64)  # a field that follows no route (a grid field) counts nothing
-    routes = {f"route_{k}": getattr(field, k, none) for k in ("descents", "unmet", "kept")}
+    routes = {f"route_{k}": getattr(field, k, none) for k in ("descents", "unmet", "kept", "landmark_routes")}
     return [dict(success=bool(res["success"][j]), collision=bool(res["collision"][j]), time=float(res["time"][j]),
                  length=float(res["length"][j]), spl=float(sc["spl"][j]), time_spl=float(sc["time_spl"][j]),
                  resolves=int(res["planner"].resolves[j]), **{k: int(v[j]) for k, v in routes.items()},
@@ -560,6 +561,7 @@ def summarise(rows: list[dict]) -> dict:
             "time_spl": mean("time_spl"), "collision_rate": mean("collision"), "eikonal_residual": mean("residual"),
             "resolves_mean": mean("resolves"), "route_descents_mean": mean("route_descents"),
             "route_unmet_mean": mean("route_unmet"), "route_kept_mean": mean("route_kept"),
+            "route_landmark_mean": mean("route_landmark_routes"),
             "map_known_mean": mean("map_known"),
             "success_ci": wilson_interval(s, n)}
 

@@ -5,7 +5,8 @@ In the paper's order, every cycle (:meth:`Planner.act`):
 1. query the time field at the current pose: the nominal descent direction ``-grad T``;
 2. the shared candidate set (:mod:`.candidates`);
 3. the method's predictor rolls every candidate out from the same history (:mod:`.predictors`);
-4. each candidate costs ``T(x_hat_{t+H}, g) + dT_phys`` plus penalties (:func:`candidate_costs`); with route
+4. each candidate costs ``T(x_hat_{t+H}, g) + dT_phys`` plus the turn from its terminal heading to the field's
+   direction there (:func:`terminal_turn_time`) and penalties (:func:`candidate_costs`); with route
    following (``PlannerConfig.route``, a neural field only) ``T`` is the time to go along the field's own
    bidirectional route (:mod:`pcntf_warp._src.fields.route`, descended in its own latency stage, ``route``), in
    steps 1 and 4 alike;
@@ -58,6 +59,16 @@ class CostConfig:
     contact: float = 3.0  # [s] per unit contact probability
     slip: float = 1.0  # [s] per unit slip fraction
     margin: float = 0.0  # [m] beyond the footprint for the predicted poses to count as feasible
+    # [s per s] of the turn on the spot, at the robot's largest yaw rate, from the predicted terminal heading to the
+    # field's descent direction there (terminal_turn_time); 0 (the default: measured, README "The terminal
+    # heading"): the terminal cost sees the position alone
+    heading: float = 0.0
+
+    def __post_init__(self):
+        for name in ("delay", "tracking", "speed_limit", "smoothness", "contact", "slip", "margin", "heading"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ArgumentError(f"CostConfig.{name} must be a finite weight >= 0, got {v}")
 
 
 @dataclass(frozen=True)
@@ -97,11 +108,34 @@ def speed_change(new: np.ndarray, old: np.ndarray) -> float:
     return float(np.mean(np.abs(new[cells] - old[cells]) / old[cells])) if cells.any() else 0.0
 
 
-def candidate_costs(pred: Prediction, t_end, speed_at, cands, prev, infeasible, cost: CostConfig):
+def terminal_turn_time(heading, grad, yaw_rate: float):
+    """``[...]`` time [s] to turn on the spot at ``yaw_rate`` [rad/s] from the predicted terminal headings ``heading
+    [...]`` [rad] to the field's descent direction ``-grad T`` (``grad [..., 2]`` [s/m]); 0 where the field is flat
+    (the goal). NumPy or torch (differentiable in ``heading`` and in ``grad``).
+
+    Why: the terminal cost ``T(x_hat_{t+H})`` is a function of the position alone, so every candidate that turns on
+    the spot ended where it started and cost the same whichever way it faced; the smoothness term then kept the
+    previous command, and a robot spun past the direction it wanted or kept a yaw command too small to turn it
+    under a heavy payload (README, "The terminal heading")."""
+    if isinstance(heading, np.ndarray):
+        g = np.nan_to_num(np.asarray(grad, np.float64))
+        err = np.abs(np.angle(np.exp(1j * (heading - np.arctan2(-g[..., 1], -g[..., 0])))))
+        return np.where(np.linalg.norm(g, axis=-1) > 1e-6, err / yaw_rate, 0.0)
+    g = torch.nan_to_num(torch.as_tensor(grad, dtype=heading.dtype))
+    flat = g.detach().norm(dim=-1) <= 1e-6
+    g = torch.where(flat[..., None], torch.ones_like(g), g)  # atan2(0, 0) has no derivative, even where discarded
+    d = heading - torch.atan2(-g[..., 1], -g[..., 0])
+    err = torch.atan2(torch.sin(d), torch.cos(d)).abs()
+    return torch.where(flat, torch.zeros_like(err), err / yaw_rate)
+
+
+def candidate_costs(pred: Prediction, t_end, speed_at, cands, prev, infeasible, cost: CostConfig, turn=None):
     """``[E, N]`` cost of each candidate ``cands [E, N, H, 2]``: ``T(x_hat_{t+H}) + dT_phys`` plus the penalties of
     :class:`CostConfig`; ``inf`` where infeasible (a predicted pose unsafe, or the end unreachable). ``speed_at
-    [E, N, H+1]`` is the field's speed at the predicted positions. NumPy in, NumPy out; torch tensors in, a
-    differentiable torch tensor out (the fine-tuning loop's soft selection ranks with the same costs).
+    [E, N, H+1]`` is the field's speed at the predicted positions; ``turn [E, N]`` [s] (:func:`terminal_turn_time`,
+    weighted by ``CostConfig.heading``; None: 0) the turn from the terminal heading to the field's direction there.
+    NumPy in, NumPy out; torch tensors in, a differentiable torch tensor out (the fine-tuning loop's soft selection
+    ranks with the same costs).
 
     ``dT_phys`` and the tracking, slip and speed-limit penalties count what is particular to the candidate: the
     part beyond the median over the candidates that command at least half the largest commanded progress (what the
@@ -113,7 +147,8 @@ def candidate_costs(pred: Prediction, t_end, speed_at, cands, prev, infeasible, 
         as_t = lambda a: torch.as_tensor(np.asarray(a, np.float64))  # noqa: E731
         p = Prediction(None, as_t(pred.speed), as_t(pred.dT), as_t(pred.tracking), as_t(pred.slip), as_t(pred.contact))
         return candidate_costs(p, as_t(t_end), as_t(speed_at), as_t(cands), as_t(prev),
-                               torch.as_tensor(np.asarray(infeasible, bool)), cost).numpy()
+                               torch.as_tensor(np.asarray(infeasible, bool)), cost,
+                               None if turn is None else as_t(turn)).numpy()
     progress = cands[..., 0].abs().sum(-1)
     substantial = progress >= 0.5 * progress.amax(1, keepdim=True)
 
@@ -126,6 +161,8 @@ def candidate_costs(pred: Prediction, t_end, speed_at, cands, prev, infeasible, 
     change = (cands[:, :, 0] - prev[:, None]).square().sum(-1)
     c = (t_end + cost.delay * own(pred.dT) + cost.tracking * own(pred.tracking) + cost.speed_limit * own(over)
          + cost.smoothness * change + cost.contact * pred.contact + cost.slip * own(pred.slip))
+    if turn is not None:
+        c = c + cost.heading * turn
     return torch.where(infeasible | ~torch.isfinite(t_end), torch.full_like(c, float("inf")), c)
 
 
@@ -245,13 +282,15 @@ class Planner:
             times[k] += v
         t0 = time.perf_counter()
         e, n, h1 = pred.poses.shape[:3]
-        t_end, _ = self.field.query_subset(idx, pred.poses[:, :, -1, :2], grad=False)
+        turning = self.config.cost.heading > 0
+        t_end, g_end = self.field.query_subset(idx, pred.poses[:, :, -1, :2], grad=turning)
+        turn = terminal_turn_time(pred.poses[:, :, -1, 2], g_end, self.limits.w_max) if turning else None
         speed_at = np.stack([self.grid.sample(self.speed_grids[i], pred.poses[j, ..., :2].reshape(-1, 2))
                              for j, i in enumerate(idx)]).reshape(e, n, h1)
         infeasible = cells_hit(self.maps.unsafe_plan(idx), self.grid, pred.poses[..., :2])[:, :, 1:].any(-1)
         if self.maps.online:  # the camera looks forward: behind the robot lies space it has not observed
             infeasible |= (cands[..., 0] < 0).any(-1)
-        cost = candidate_costs(pred, t_end, speed_at, cands, prev, infeasible, self.config.cost)
+        cost = candidate_costs(pred, t_end, speed_at, cands, prev, infeasible, self.config.cost, turn)
         times["cost"] += time.perf_counter() - t0
         return cost
 

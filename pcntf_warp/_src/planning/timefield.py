@@ -119,6 +119,7 @@ class NeuralTimeToGo:
         self.descents = np.zeros(len(self.goals), np.int64)
         self.unmet = np.zeros(len(self.goals), np.int64)  # descents whose two ends did not meet
         self.kept = np.zeros(len(self.goals), np.int64)  # descents after a speed change that left the route as it was
+        self.landmark_routes = np.zeros(len(self.goals), np.int64)  # unmet descents replaced by a landmark route
         self.speed_changed = np.zeros(len(self.goals), bool)  # since the route was chosen
 
     def follow(self, idx, poses: np.ndarray) -> None:
@@ -128,7 +129,8 @@ class NeuralTimeToGo:
         waypoint is in reach. After a change of the field's speed (:meth:`condition`) a route is descended on the
         new field and the robot keeps the one it has, timed under the new speed, unless
         :func:`~pcntf_warp._src.fields.route.choose_route` takes the new one. ``descents`` counts every descent,
-        ``unmet`` those whose ends did not meet (kept or not), ``kept`` those that left the robot on its route."""
+        ``unmet`` those whose ends did not meet (kept or not), ``landmark_routes`` those of them replaced by a landmark
+        route (``RouteConfig.landmark_fallback``), ``kept`` those that left the robot on its route."""
         from ..fields.route import choose_route, follow_route
 
         if len(idx) != len(poses):
@@ -145,7 +147,8 @@ class NeuralTimeToGo:
                 new = self.routes[i] = follow_route(self.models[i], *args, poses[j], self.goals[i], self.route, old)
             if new is not old:
                 self.descents[i] += 1
-                self.unmet[i] += not new.met
+                self.unmet[i] += not new.met or new.via is not None
+                self.landmark_routes[i] += new.via is not None
 
     def set_geometry(self, i: int, grid, blocked: np.ndarray) -> None:
         """Robot ``i``'s field describes ``grid`` (its free cells are where :meth:`condition` trains, its landmarks
