@@ -107,12 +107,16 @@ def _shift(parts, direction, eps):
             p.add_(eps * d)
 
 
-def test_whole_chain_gradient_matches_finite_differences(flat_scene):
+@pytest.mark.parametrize("heading", [0.0, 1.0])
+def test_whole_chain_gradient_matches_finite_differences(flat_scene, heading):
     """Parameters of ELWM, the decoders and the field -> costs -> soft commands -> masked projection -> float64
     reference simulator -> time-to-go, clearance and Eikonal losses: autograd's directional derivative equals the
-    central difference (the critic held at a snapshot, as the gradient defines it)."""
+    central difference (the critic held at a snapshot, as the gradient defines it); with the terminal heading in
+    the costs (``CostConfig.heading``) too, whose direction is the field's gradient at the predicted end."""
+    from pcntf_warp.planning import CostConfig
+
     planner, step, frames, pts, params, s0, p0, parts = _setup(flat_scene, torch.float64, "reference",
-                                                               w_consistency=0.0)
+                                                               w_consistency=0.0, cost=CostConfig(heading=heading))
     critic = detached_parameters(planner.field, copy=True)
     loss = _loss(planner, step, frames, pts, params, s0, p0, critic)
     for key in ("time", "eikonal"):

@@ -95,7 +95,8 @@ def follow_route_paths(model: TimeField, grid, speed_grid: np.ndarray, blocked: 
     """Follow ``-grad T_route`` from ``starts [N, 2]`` to the fixed ``goals [N, 2]`` [m] (the planner's route
     following: :func:`~.route.follow_route` and :func:`~.route.route_time`, routes kept out of ``blocked [ny, nx]``,
     times under ``speed_grid [ny, nx]`` [m/s]) in steps of ``step`` [m] (half a cell) until within a step of the
-    goal. Unlike the planner, an unmet route is followed as it is (no fallback to ``T(x, g)``), and ``blocked`` is
+    goal. An unmet descent is replaced by a landmark route as in the planner (``RouteConfig.landmark_fallback``);
+    unlike the planner, one left unmet is followed as it is (no fallback to ``T(x, g)``), and ``blocked`` is
     what the evaluation keeps paths out of (the cells outside the reachable free space), not the footprint's band.
     Returns ``(reached [N] bool, collided [N] bool (a non-free cell entered), steps [N], descents [N])``."""
     from .route import RouteConfig, follow_route, route_time
