@@ -288,7 +288,6 @@ def test_speed_change_is_the_mean_relative_change_over_the_free_cells():
 ])
 def test_planner_config_refuses_bad_condition_settings(bad, message):
     from pcntf_warp._src.planning.evaluate import NavConfig
-
     from pcntf_warp.planning import CostConfig
 
     with pytest.raises(ArgumentError, match=message):
