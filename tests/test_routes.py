@@ -377,6 +377,22 @@ def test_an_unmet_descent_is_replaced_by_a_landmark_route(flat_scene, bound_fiel
         assert 0.95 * exact <= r.remaining[0] <= 1.25 * bound
 
 
+def test_a_landmark_route_leaves_the_footprint_s_band(flat_scene, bound_field):
+    """A robot pressed against a wall (its centre inside the footprint's band, where every neighbour may be in the
+    band too) still gets a landmark route: its walk steps on free cells until it is out of the band, never into a
+    wall, and the route reaches the goal."""
+    model, mask, grid, blocked, s_geo, starts, goals = _setup(flat_scene, bound_field, 10, 12)
+    band = np.argwhere(grid.free & blocked & mask)
+    cells = band[np.random.default_rng(2).choice(len(band), len(goals), replace=False)]
+    xs, ys = grid.cell_centers()
+    for (y, x), goal in zip(cells, goals):
+        start = np.array([xs[x], ys[y]])
+        r = landmark_route(model, grid, s_geo, blocked, start, goal, RouteConfig())
+        assert r is not None and r.met
+        np.testing.assert_allclose(r.points[[0, -1]], [start, goal], atol=1e-9)
+        assert not cells_hit(~grid.free, grid, r.points).any()
+
+
 def test_a_field_without_landmarks_has_no_landmark_route(flat_scene):
     grid = flat_scene.grid
     m = TimeField(FieldConfig.quick("fourier"), *scene_box(grid), max_speed=1.0).eval()

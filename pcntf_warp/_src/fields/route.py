@@ -123,21 +123,26 @@ class Route:
 _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))  # (dy, dx)
 
 
-def descend_cells(times: np.ndarray, cell, passable: np.ndarray) -> list[tuple[int, int]]:
-    """Steepest descent of ``times [ny, nx]`` over 8-connected ``passable`` cells from ``cell`` ``(iy, ix)`` (which
-    may itself be impassable: a robot beside a wall) until no neighbour is lower: the cells ``[(iy, ix), ...]``. A
-    diagonal step needs both cells beside it passable (no corner is cut). On a grid solver's arrival times it ends at
-    the source, each step to a lower time."""
+def descend_cells(times: np.ndarray, cell, passable: np.ndarray, free: np.ndarray | None = None
+                  ) -> list[tuple[int, int]]:
+    """Steepest descent of ``times [ny, nx]`` over 8-connected ``passable`` cells from ``cell`` ``(iy, ix)`` until no
+    neighbour is lower: the cells ``[(iy, ix), ...]``. A walk that starts off ``passable`` (a robot beside a wall, in
+    the footprint's band) may step on any lower ``free`` cell (default ``passable``) until it reaches a passable one,
+    as :func:`descend_routes` lets an end leave blocked space. A diagonal step needs both cells beside it in the
+    same mask (no corner is cut). On a grid solver's arrival times it ends at the source or, where the source lies
+    off ``passable``, at a lowest passable cell next to it."""
     ny, nx = times.shape
+    free = passable if free is None else free
     path = [(int(cell[0]), int(cell[1]))]
     for _ in range(ny * nx):
         y, x = path[-1]
+        allowed = passable if passable[y, x] else free
         best, here = None, times[y, x]
         for dy, dx in _NEIGHBOURS:
             v, u = y + dy, x + dx
-            if not (0 <= v < ny and 0 <= u < nx and passable[v, u]):
+            if not (0 <= v < ny and 0 <= u < nx and allowed[v, u]):
                 continue
-            if dy and dx and not (passable[y + dy, x] and passable[y, x + dx]):
+            if dy and dx and not (allowed[y + dy, x] and allowed[y, x + dx]):
                 continue
             if times[v, u] < here:
                 best, here = (v, u), times[v, u]
@@ -151,14 +156,15 @@ def landmark_route(model, grid, speed: np.ndarray, blocked: np.ndarray, start, g
                    tries: int = 4) -> Route | None:
     """A route from ``start`` to ``goal`` [m] through one of a landmark field's landmarks: the steepest descent
     (:func:`descend_cells`, kept out of the walls and ``blocked``) of the landmark's stored arrival times from both
-    ends, which meet at its source, the start's half then the goal's reversed. The landmark is the one of least
-    ``L_k(start) + L_k(goal)`` (the field's own bound ``U``) whose two descents end in the same cell, of the ``tries``
-    least; None if none does, or the field has no landmarks. Its remaining times are under ``speed``.
+    ends, which meet at its source (or in two neighbouring cells beside a source in the footprint's band), the
+    start's half then the goal's reversed. The landmark is the one of least ``L_k(start) + L_k(goal)`` (the field's
+    own bound ``U``) whose two descents end in the same or neighbouring cells, of the ``tries`` least; None if none
+    does, or the field has no landmarks. Its remaining times are under ``speed``.
 
     Why: where the bidirectional descent's ends do not meet (a goal behind a wall whose door the network does not
     show), a robot planning on ``T(x, g)`` stood at the wall until its time ran out (terrain, 48-64 kg: README,
-    "Landmark routes"); the landmark times are grid solutions under the field's speed (re-solved under ``s_eff``),
-    so their descents always lead somewhere, and the route is an upper bound of the way, a detour at worst."""
+    "Landmark routes"); the landmark times are grid solutions (under ``s_eff`` where the planner re-solves them), so
+    their descents always lead somewhere, and the route is an upper bound of the way, a detour at worst."""
     if not getattr(model, "uses_landmarks", False):
         return None
     times = (model.landmark_times * model.landmark_scale).detach().cpu().numpy().astype(np.float64)
@@ -172,10 +178,12 @@ def landmark_route(model, grid, speed: np.ndarray, blocked: np.ndarray, start, g
     bound = times[:, cells[0, 0], cells[0, 1]] + times[:, cells[1, 0], cells[1, 1]]
     xs, ys = grid.cell_centers()
     for k in np.argsort(bound, kind="stable")[:tries]:
-        half_a, half_b = (descend_cells(times[k], c, passable) for c in cells)
-        if half_a[-1] != half_b[-1]:
-            continue
-        path = half_a + half_b[::-1][1:]
+        half_a, half_b = (descend_cells(times[k], c, passable, grid.free) for c in cells)
+        (ya, xa), (yb, xb) = half_a[-1], half_b[-1]
+        if max(abs(ya - yb), abs(xa - xb)) > 1 or (ya != yb and xa != xb and not (grid.free[ya, xb]
+                                                                                  or grid.free[yb, xa])):
+            continue  # the walks end apart (or diagonally across a wall corner): not this landmark
+        path = half_a + half_b[::-1][(ya, xa) == (yb, xb):]
         centres = np.array([(xs[x], ys[y]) for y, x in path])
         polyline = np.concatenate([ends[:1], centres, ends[1:]])
         route = route_along(polyline, grid, speed, config.spacing, met=True)
@@ -386,7 +394,7 @@ def choose_route(current: Route | None, descended: Route, position, grid, speed:
     if current is None or not current.met or config.keep_margin is None:
         return descended
     kept = Route(points=current.points, remaining=remaining_times(current.points, grid, speed), met=True,
-                 progress=current.progress)
+                 progress=current.progress, via=current.via)
     position = np.asarray(position, np.float64)[:2]
     if advance(kept, position, config) > config.stray:
         return descended

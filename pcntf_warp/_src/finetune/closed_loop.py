@@ -279,7 +279,8 @@ class SoftPlanner:
         turn = None
         if self.config.cost.heading > 0:  # the field's direction at the end, differentiable in the end and the field
             g_end = torch.autograd.grad(t_end.sum(), end, create_graph=True)[0] if end.requires_grad else \
-                self.field.time_and_grad(end, self.goals_t.repeat_interleave(n, 0), goal_grad=False)[1]
+                self.field.time_and_grad(end, self.goals_t.repeat_interleave(n, 0), create_graph=True,
+                                         goal_grad=False)[1]
             turn = terminal_turn_time(pred.poses[:, :, -1, 2], g_end.reshape(e, n, 2), self.limits.w_max)
         return candidate_costs(pred, t_end, speed_at, self.as_t(s.candidates), prev,
                                torch.as_tensor(bad | end_blocked), self.config.cost, turn)

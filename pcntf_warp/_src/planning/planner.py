@@ -5,8 +5,9 @@ In the paper's order, every cycle (:meth:`Planner.act`):
 1. query the time field at the current pose: the nominal descent direction ``-grad T``;
 2. the shared candidate set (:mod:`.candidates`);
 3. the method's predictor rolls every candidate out from the same history (:mod:`.predictors`);
-4. each candidate costs ``T(x_hat_{t+H}, g) + dT_phys`` plus the turn from its terminal heading to the field's
-   direction there (:func:`terminal_turn_time`) and penalties (:func:`candidate_costs`); with route
+4. each candidate costs ``T(x_hat_{t+H}, g) + dT_phys`` plus penalties (:func:`candidate_costs`) and, with
+   ``CostConfig.heading > 0``, the turn from its terminal heading to the field's direction there
+   (:func:`terminal_turn_time`); with route
    following (``PlannerConfig.route``, a neural field only) ``T`` is the time to go along the field's own
    bidirectional route (:mod:`pcntf_warp._src.fields.route`, descended in its own latency stage, ``route``), in
    steps 1 and 4 alike;
