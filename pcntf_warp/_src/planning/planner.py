@@ -34,7 +34,7 @@ import torch
 
 from ..errors import ArgumentError
 from ..fields.route import RouteConfig
-from .candidates import CandidateConfig, CommandLimits, candidate_commands
+from .candidates import CandidateConfig, CommandLimits, candidate_commands, wrap
 from .maps import KnownMaps
 from .predictors import History, Prediction
 from .projection import ProjectionConfig, cells_hit, project
@@ -120,13 +120,12 @@ def terminal_turn_time(heading, grad, yaw_rate: float):
     under a heavy payload (README, "The terminal heading")."""
     if isinstance(heading, np.ndarray):
         g = np.nan_to_num(np.asarray(grad, np.float64))
-        err = np.abs(np.angle(np.exp(1j * (heading - np.arctan2(-g[..., 1], -g[..., 0])))))
+        err = np.abs(wrap(heading - np.arctan2(-g[..., 1], -g[..., 0])))
         return np.where(np.linalg.norm(g, axis=-1) > 1e-6, err / yaw_rate, 0.0)
     g = torch.nan_to_num(torch.as_tensor(grad, dtype=heading.dtype))
     flat = g.detach().norm(dim=-1) <= 1e-6
     g = torch.where(flat[..., None], torch.ones_like(g), g)  # atan2(0, 0) has no derivative, even where discarded
-    d = heading - torch.atan2(-g[..., 1], -g[..., 0])
-    err = torch.atan2(torch.sin(d), torch.cos(d)).abs()
+    err = wrap(heading - torch.atan2(-g[..., 1], -g[..., 0])).abs()
     return torch.where(flat, torch.zeros_like(err), err / yaw_rate)
 
 
