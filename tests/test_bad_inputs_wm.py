@@ -277,6 +277,8 @@ CASES = [
                                 "--steps", "3"), ("--model generic", "elwm"), untouched=("{ws}/elwm",)),
     Case("resume_with_seed", ("train", "wm", "--resume", "{ws}/elwm", "--seed", "3", "--data", "{ws}/q"),
          ("--seed", "--resume"), untouched=("{ws}/elwm",)),
+    Case("resume_with_payload_affine", ("train", "wm", "--resume", "{ws}/elwm", "--payload-affine", "--data", "{ws}/q"),
+         ("--payload-affine", "--resume"), untouched=("{ws}/elwm",)),
     Case("train_no_model", ("train", "wm", "--quick", "--out", "{tmp}/run", "--data", "{ws}/q"),
          ("--model", "--resume"), untouched=NO_RUN),
     Case("eval_out_exists", ("eval", "wm", "--elwm", "{ws}/elwm", "--generic", "{ws}/gen", "--data", "{ws}/q",

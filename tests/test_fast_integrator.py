@@ -92,7 +92,7 @@ def _state(model, batch=8, seed=0):
     z = 0.5 * torch.randn(batch, cfg.d_z, generator=g)
     return LatentState(M=0.5 * torch.randn(batch, cfg.slow_dim, generator=g), z=z,
                        meta_n=torch.zeros(batch, cfg.meta_dim), obs_n=torch.zeros(batch, cfg.proprio_dim),
-                       past_actions=torch.zeros(batch, cfg.command_history, 2))
+                       past_actions=torch.zeros(batch, cfg.command_history, 2), load=torch.zeros(batch, 0))
 
 
 def test_unsupported_structure_falls_back_to_the_reference():

@@ -38,6 +38,21 @@ def test_discrete_energy_balance_on_random_parameters(seed, scale):
     assert st.work.abs().max() > 1e-3 and st.dissipated.max() > 1e-3  # both terms of the balance are active
 
 
+def test_discrete_energy_balance_with_payload_affine():
+    """The payload ratio changes ``G`` and ``R``, not the integrator's identity: the same balance holds, from a
+    light to a heavy robot (lambda 0 to 3), and dissipation stays >= 0."""
+    from test_wm_structure import _with_load
+
+    cfg, ph = random_structure(8, 1.0, payload_affine=True)
+    z0, ctx, u = random_inputs(cfg, 256, 18)
+    z1, st = discrete_gradient_step(ph, z0, u, _with_load(ctx, 8, scale=3.0), 0.1, cfg)
+    assert bool(st.converged.all()) and (z1 - z0).abs().max() > 1e-2
+    rel = relative_residual(st)
+    eps = torch.finfo(torch.float32).eps
+    assert rel.mean() <= 4 * eps and rel.max() <= 16 * eps
+    assert bool((st.dissipated >= 0).all()) and st.dissipated.max() > 1e-3
+
+
 def test_energy_balance_over_a_rollout_with_substeps():
     cfg, ph = random_structure(4, 1.0, substeps=2)
     z, ctx, _ = random_inputs(cfg, 64, 4)

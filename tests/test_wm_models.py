@@ -80,12 +80,15 @@ def test_generic_parameter_count_is_within_ten_percent_of_elwm(preset):
     assert abs(g - e) <= 0.02 * e  # the width is solved for, so the match is much tighter than required
 
 
-def test_elwm_latent_momentum_is_inertia_times_velocity(data):
-    m = make("elwm", data)
+@pytest.mark.parametrize("payload_affine", [False, True])
+def test_elwm_latent_momentum_is_inertia_times_velocity(data, payload_affine):
+    m = make("elwm", data, cfg=replace(quick_config()[0], payload_affine=payload_affine))
     with torch.no_grad():
-        M, Q, V, meta_n = m._encode_steps(data.rgbd[:, : m.cfg.history], data.proprio[:, : m.cfg.history], data.meta)
-        z = m.to_latent(M[:, 0], Q[:, 0], V[:, 0], meta_n)
-        ctx = torch.cat([M[:, 0], meta_n], -1)
+        M, Q, V, meta_n, load = m._encode_steps(data.rgbd[:, : m.cfg.history], data.proprio[:, : m.cfg.history],
+                                                data.meta)
+        assert load.shape == (len(data), 1 if payload_affine else 0)
+        z = m.to_latent(M[:, 0], Q[:, 0], V[:, 0], torch.cat([meta_n, load], -1))
+        ctx = torch.cat([M[:, 0], meta_n, load], -1)
         G = m.ph.inertia(Q[:, 0], ctx)
     n = m.cfg.n
     assert torch.allclose(z[:, n:], (G @ V[:, 0].unsqueeze(-1)).squeeze(-1), atol=1e-5)
@@ -156,3 +159,71 @@ def test_checkpoint_round_trip(kind, data, tmp_path):
     assert torch.equal(a, b)
     with pytest.raises(ArgumentError):
         load_checkpoint(tmp_path / "missing")
+
+
+def _payload_cfg():
+    return replace(quick_config()[0], payload_affine=True)
+
+
+def _with_payload(data, kg):
+    """The same windows with every robot's payload set to ``kg`` (the base mass kept)."""
+    meta = data.meta.clone()
+    meta[:, 0] = meta[:, 0] - meta[:, 1] + kg
+    meta[:, 1] = kg
+    return replace(data, meta=meta)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_with_payload_affine_no_network_reads_the_payload(kind, data):
+    """``payload_affine``: the encoder, the control port's encoder and the decoders' context are the same for any
+    payload (the payload ratio reaches the latent transition only), and the transition does depend on it."""
+    m = make(kind, data, cfg=_payload_cfg())
+    light, heavy = _with_payload(data, 0.0), _with_payload(data, 120.0)  # 120 kg: far past any training payload
+    with torch.no_grad():
+        a, b = m.encode_windows(light).current, m.encode_windows(heavy).current
+        # equal to the base mass's round-off ((base + 120) - 120 in float32)
+        same = lambda x, y: torch.allclose(x, y, rtol=1e-5, atol=1e-5)  # noqa: E731
+        assert same(a.M, b.M) and same(a.meta_n, b.meta_n) and same(a.ctx, b.ctx)
+        assert same(a.z[:, : m.cfg.n], b.z[:, : m.cfg.n])  # Q; P = G V does depend on the mass (ELWM)
+        assert float(a.load.abs().max()) == 0.0 and float(b.load.min()) > 0.0
+        acts = m.future_actions(data)
+        assert same(m.control_input(a, acts), m.control_input(b, acts))
+        ra, rb = m.rollout(a, acts).z, m.rollout(b, acts).z
+    assert not torch.allclose(ra, rb, atol=1e-4)
+
+
+def test_with_payload_affine_heavier_robots_accelerate_less_under_the_same_force():
+    """With ``G = G_0 + lambda G_1`` (``G_1`` PSD), ``G^{-1}`` falls with the payload ratio for any weights: the
+    same latent force ``F`` does less work from rest, ``F^T G^{-1} F`` (a heavier body accelerates less)."""
+    from pcntf_warp._src.wm.structure import PortHamiltonian
+
+    torch.manual_seed(0)
+    cfg = _payload_cfg()
+    ph = PortHamiltonian(cfg).double()
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(16, cfg.n, generator=g, dtype=torch.float64)
+    ctx = torch.randn(16, cfg.slow_dim + cfg.meta_dim, generator=g, dtype=torch.float64)
+    force = torch.randn(16, cfg.n, generator=g, dtype=torch.float64)
+    speeds = []
+    for lam in (0.0, 0.5, 1.0, 3.0):
+        G = ph.inertia(q, torch.cat([ctx, torch.full((16, 1), lam, dtype=torch.float64)], -1))
+        dv = torch.linalg.solve(G, force)
+        speeds.append(float((force * dv).sum(-1).mean()))  # F^T G^{-1} F: the power of the force from rest
+    assert all(a > b for a, b in zip(speeds, speeds[1:])), speeds
+
+
+def test_payload_affine_rejects_a_payload_it_cannot_split(data):
+    m = make("elwm", data, cfg=_payload_cfg())
+    for meta_fix, word in ((lambda t: t[:, 1].fill_(-1.0), "payload_mass"),
+                           (lambda t: t[:, 1].copy_(t[:, 0]), "mass_total")):
+        meta = data.meta.clone()
+        meta_fix(meta)
+        with pytest.raises(ArgumentError, match=word):
+            m.encode_windows(replace(data, meta=meta))
+
+
+def test_payload_affine_keeps_the_capacity_match(data):
+    cfg = _payload_cfg()
+    e, g = build_model("elwm", cfg).num_parameters(), build_model("generic", cfg).num_parameters()
+    assert abs(g - e) <= 0.02 * e
+    assert build_model("elwm", cfg).num_parameters() > build_model("elwm", quick_config()[0]).num_parameters()

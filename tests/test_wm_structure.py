@@ -64,6 +64,42 @@ def test_energy_gradient_matches_autograd():
     assert torch.allclose(ev.dp, v)
 
 
+def _with_load(ctx, seed, scale=2.0):
+    """``ctx`` with a payload ratio ``lambda >= 0`` appended (the structure context of ``payload_affine``)."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.cat([ctx, scale * torch.rand(ctx.shape[0], 1, generator=g).to(ctx.dtype)], -1)
+
+
+def test_energy_gradient_matches_autograd_with_payload_affine():
+    cfg, ph = random_structure(6, 1.5, dtype=torch.float64, payload_affine=True)
+    z, ctx, _ = random_inputs(cfg, 64, 6, torch.float64)
+    ctx = _with_load(ctx, 6)
+    n = cfg.n
+    q, p = z[:, :n].clone().requires_grad_(True), z[:, n:].clone().requires_grad_(True)
+    gq, gp = torch.autograd.grad(ph.energy(q, p, ctx).sum(), (q, p))
+    ev = ph.energy_and_grad(z[:, :n], z[:, n:], ctx)
+    assert torch.allclose(ev.dq, gq, rtol=1e-9, atol=1e-11)
+    assert torch.allclose(ev.dp, gp, rtol=1e-9, atol=1e-11)
+
+
+def test_payload_affine_inertia_and_dissipation_are_affine_psd_in_the_payload_ratio():
+    """``G(lambda) = G(0) + lambda (G(1) - G(0))`` with ``G(1) - G(0)`` PSD, and the same for ``R`` at the same
+    momentum per unit of relative mass ``P / (1 + lambda)``; ``G`` stays PD."""
+    cfg, ph = random_structure(7, 2.0, dtype=torch.float64, payload_affine=True)
+    z, ctx, _ = random_inputs(cfg, 64, 7, torch.float64)
+    n, q, p = cfg.n, z[:, : cfg.n], z[:, cfg.n :]
+    at = lambda lam: torch.cat([ctx, torch.full((64, 1), lam, dtype=torch.float64)], -1)  # noqa: E731
+    G0, G1, G3 = (ph.inertia(q, at(lam)) for lam in (0.0, 1.0, 3.0))
+    assert torch.allclose(G3, G0 + 3.0 * (G1 - G0), atol=1e-10)
+    assert torch.linalg.eigvalsh(G1 - G0).min() >= -1e-10
+    assert torch.linalg.eigvalsh(G3).min() >= 0.99 * cfg.inertia_eps
+    R = lambda lam: ph.dissipation(q, p * (1.0 + lam), at(lam))[:, n:, n:]  # noqa: E731
+    R0, R1, R3 = R(0.0), R(1.0), R(3.0)
+    assert torch.allclose(R3, R0 + 3.0 * (R1 - R0), atol=1e-10)
+    assert torch.linalg.eigvalsh(R1 - R0).min() >= -1e-10
+    assert float((R1 - R0).abs().max().detach()) > 1e-3  # the payload's block is there
+
+
 def test_energy_gradient_without_configuration_dependent_inertia():
     cfg, ph = random_structure(4, 1.0, dtype=torch.float64, inertia_depends_on_q=False)
     z, ctx, _ = random_inputs(cfg, 32, 4, torch.float64)

@@ -117,6 +117,16 @@ def test_train_from_root_uses_the_loader(tmp_path):
     assert torch.isfinite(torch.tensor(r.best_val["loss"]))
 
 
+def test_a_payload_affine_elwm_trains_keeps_its_energy_balance_and_loads_as_saved(tmp_path):
+    loader = lambda root, split: synthetic_split(root, split, n=32)  # noqa: E731
+    r = train_from_root("elwm", "unused", tmp_path, quick=True, loader=loader, steps=4, eval_every=2, val_windows=16,
+                        model_overrides={"payload_affine": True})
+    assert r.best_val["energy_residual_max"] <= 1e-6 and r.best_val["dissipation_nonneg_fraction"] == 1.0
+    m = load_checkpoint(tmp_path)
+    assert m.cfg.payload_affine and m.ph.blocks == 2
+    assert json.loads((tmp_path / "config.json").read_text())["config"]["payload_affine"] is True
+
+
 def _tiny_cfg(**kw):
     mcfg, tcfg = quick_config()
     base = dict(steps=20, eval_every=5, val_windows=8, batch_size=8, warmup_steps=3, sig_slices=16)

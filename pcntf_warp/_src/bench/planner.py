@@ -87,7 +87,7 @@ def run_benchmark(args) -> dict:
         t_dec = time_call(lambda: model.decode(state, fast), args.repeats, warmup=1)
         pose_ref, pose_fast = model.decode(state, ref).pose, model.decode(state, fast).pose
     ft = model._fast_transition()
-    fast_iters, converged = ft.rollout(state.z, fast.u, state.ctx)[1:] if ft is not None else (None, None)
+    fast_iters, converged = ft.rollout(state.z, fast.u, state.structure_ctx)[1:] if ft is not None else (None, None)
     return {
         "model": source, "robots": e, "candidates": int(cmds.shape[1]), "horizon_steps": cfg.horizon,
         "torch_threads": torch.get_num_threads(),

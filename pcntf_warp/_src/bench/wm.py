@@ -61,7 +61,8 @@ def add_arguments(b) -> None:
     b.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
     b.add_argument("--ablations", default="", help="comma-separated ELWM ablations to train and evaluate as rows "
                    "elwm:<name> (from: paper_objective, no_command_history, sig_all, no_slow, phys_tie, "
-                   "one_grad_iter, port_m, regime_id, regime_port_m; 'all' for every one); default none")
+                   "one_grad_iter, port_m, regime_id, regime_port_m, payload_affine; 'all' for every one); "
+                   "default none")
     b.add_argument("--ablation-seeds", type=positive_int, default=1,
                    help="seeds per ablation (the first N of --seeds; default 1)")
     add_force(b)

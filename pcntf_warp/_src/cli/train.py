@@ -38,6 +38,9 @@ def register(sub) -> None:
     w.add_argument("--stop-after", type=positive_int, default=None, metavar="N",
                    help="end this invocation after N more optimisation steps, writing a folder that --resume "
                    "continues (the learning-rate schedule stays that of --steps)")
+    w.add_argument("--payload-affine", action="store_true",
+                   help="the payload reaches the model only as the payload ratio of an inertia and a dissipation "
+                   "affine in it (ELWMConfig.payload_affine; the generic model gets the ratio as an input)")
     w.add_argument("--resume", default=None, metavar="DIR",
                    help="continue the run in training folder DIR from its last.pt (optimizer, step, RNG and data "
                    "order restored) and write DIR back when it ends")
@@ -97,7 +100,8 @@ def run(args) -> int:
     if args.resume is not None:
         if args.out is not None and os.path.abspath(args.out) != os.path.abspath(args.resume):
             raise ArgumentError("--resume writes the run back into its own folder; drop --out")
-        for flag, value in (("--seed", args.seed), ("--quick", args.quick or None), ("--force", args.force or None)):
+        for flag, value in (("--seed", args.seed), ("--quick", args.quick or None), ("--force", args.force or None),
+                            ("--payload-affine", args.payload_affine or None)):
             if value is not None:
                 raise ArgumentError(f"{flag} cannot be combined with --resume (the run keeps its own)")
         resumed = read_resume_state(args.resume)  # verified before any data is read
@@ -135,7 +139,9 @@ def run(args) -> int:
                 overrides["seed"] = args.seed
             overrides.pop("device", None)
             result = train_from_root(args.model, root, args.out, quick=args.quick, device=device, force=args.force,
-                                     stop_after=args.stop_after, **overrides)
+                                     stop_after=args.stop_after,
+                                     model_overrides={"payload_affine": True} if args.payload_affine else None,
+                                     **overrides)
             kind, out = args.model, args.out
         if own_group:
             dist.barrier()

@@ -38,7 +38,8 @@ REFERENCES = ("mlp", "oracle")  # the trained reference rows (folders); the simu
 #: ``elwm:<ablation>``. ``paper_objective`` switches every change off (one-command port, SIGReg on every latent,
 #: no slow-M loss, the truncated gradient of one iteration), ``phys_tie`` turns the energy tie on, ``port_m`` lets the
 #: control port read ``M``, ``regime_id`` supervises ``M`` with the non-input regime values (``lambda_regime``) and
-#: ``regime_port_m`` does both.
+#: ``regime_port_m`` does both; ``payload_affine`` lets the payload reach the transition only through the structure
+#: (``ELWMConfig.payload_affine``: ``G`` and ``R`` affine in the payload ratio, no network reads the payload).
 ABLATIONS = {
     "paper_objective": ({"command_history": 1, "fp_grad_iters": 1}, {"sig_on": "all", "lambda_slow": 0.0}),
     "no_command_history": ({"command_history": 1}, {}),
@@ -49,6 +50,7 @@ ABLATIONS = {
     "port_m": ({"port_sees_m": True}, {}),
     "regime_id": ({}, {"lambda_regime": 1.0}),
     "regime_port_m": ({"port_sees_m": True}, {"lambda_regime": 1.0}),
+    "payload_affine": ({"payload_affine": True}, {}),
 }
 
 

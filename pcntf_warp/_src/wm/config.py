@@ -44,6 +44,13 @@ class ELWMConfig:
     # the port also reads the slow context M: u_k = E_u(a_k .. a_{k-D}, o_t, mu_r, M). Which of the D + 1 commands
     # drives the wheels now is the episode's actuation delay, which only M can know (mu_r does not hold it)
     port_sees_m: bool = False
+    # payload structure (beyond the paper): no network reads the payload; it enters the port-Hamiltonian system as
+    # the ratio lambda = payload / base mass, with G = G_0 + lambda G_1 and R = R_0 + lambda R_1 (G_1, R_1 PSD, from
+    # the same networks), as the body's inertia and the rolling resistance (proportional to the normal force) do.
+    # The networks see the base mass in place of the total and a zero payload, and the dissipation and port read
+    # P / (1 + lambda) (a momentum per unit of relative mass); so a payload outside the training range moves no
+    # network input out of its range, and the dynamics extrapolate in the mass as the structure says
+    payload_affine: bool = False
     # encoder
     conv_channels: tuple[int, ...] = (16, 32, 32)
     frame_features: int = 32  # per-frame image feature size
@@ -80,6 +87,11 @@ class ELWMConfig:
     def d_z(self) -> int:
         return 2 * self.n
 
+    @property
+    def load_dim(self) -> int:
+        """Width of the payload ratio ``lambda`` in the structure's context (1 with ``payload_affine``, else 0)."""
+        return 1 if self.payload_affine else 0
+
     def validate(self) -> "ELWMConfig":
         if self.history < 1 or self.horizon < 1:
             raise ArgumentError(f"history and horizon must be >= 1, got {self.history}, {self.horizon}")
@@ -93,8 +105,9 @@ class ELWMConfig:
             raise ArgumentError(f"command_history must be in [1, history={self.history}], got {self.command_history}")
         if self.q_points < 1:
             raise ArgumentError(f"q_points must be >= 1, got {self.q_points}")
-        if not isinstance(self.port_sees_m, bool):
-            raise ArgumentError(f"port_sees_m must be True or False, got {self.port_sees_m!r}")
+        for name in ("port_sees_m", "payload_affine"):
+            if not isinstance(getattr(self, name), bool):
+                raise ArgumentError(f"{name} must be True or False, got {getattr(self, name)!r}")
         return self
 
 
@@ -202,7 +215,7 @@ def preset(quick: bool) -> tuple[ELWMConfig, TrainConfig]:
 
 
 #: fields added after checkpoints were shipped, with the value a configuration that lacks them was trained with
-LEGACY_VALUES = {ELWMConfig: {"port_sees_m": False}}
+LEGACY_VALUES = {ELWMConfig: {"port_sees_m": False, "payload_affine": False}}
 
 
 def config_from_dict(cls, data: dict):

@@ -128,7 +128,8 @@ def evaluate_model(model: WorldModel, data, batch_size: int = 256, seed: int = 0
         lat.append(latent_mse(roll.z, target_z[sl]))
         if roll.energy is not None:
             energies.append(roll.energy)
-            er, mr, H = model.balance_residuals(torch.cat([st.z.unsqueeze(1), target_z[sl]], 1), roll.u, st.ctx)
+            er, mr, H = model.balance_residuals(torch.cat([st.z.unsqueeze(1), target_z[sl]], 1), roll.u,
+                                             st.structure_ctx)
             e_res.append(er)
             m_res.append(mr)
             h_abs.append(H.abs())

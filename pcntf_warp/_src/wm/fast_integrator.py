@@ -52,18 +52,20 @@ class FastTransition:
     """The learned structure of a :class:`~.structure.PortHamiltonian` repacked for planner-time rollouts.
 
     Build it once per frozen model (``FastTransition(model.ph, model.cfg)``); a model whose weights change needs
-    a new one. Only the default structure is supported (``inertia_depends_on_q`` and ``fp_precondition``):
+    a new one. Only the default structure is supported (``inertia_depends_on_q`` and ``fp_precondition``, no
+    ``payload_affine``):
     :meth:`supports` says whether a configuration is, and the caller uses the reference integrator otherwise.
     """
 
     @staticmethod
     def supports(cfg) -> bool:
         """Whether the structure of an :class:`~.config.ELWMConfig` is the one this path implements."""
-        return bool(cfg.inertia_depends_on_q) and bool(cfg.fp_precondition)
+        return bool(cfg.inertia_depends_on_q) and bool(cfg.fp_precondition) and not cfg.payload_affine
 
     def __init__(self, ph: PortHamiltonian, cfg):
         if not self.supports(cfg):
-            raise ArgumentError("FastTransition needs inertia_depends_on_q=True and fp_precondition=True")
+            raise ArgumentError("FastTransition needs inertia_depends_on_q=True, fp_precondition=True and "
+                                "payload_affine=False")
         n, self.n, self.rank, self.m, self.eps = ph.n, ph.n, ph.rank, ph.control_dim, float(ph.eps)
         self.dt, self.substeps = float(cfg.dt), int(cfg.substeps)
         self.nodes, self.rtol = int(cfg.quad_nodes), float(cfg.fp_rtol)

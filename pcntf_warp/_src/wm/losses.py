@@ -262,7 +262,7 @@ def wm_objective(model, batch, tcfg, generator: torch.Generator | None = None,
     wants_res = tcfg.lambda_energy > 0 or tcfg.lambda_momentum > 0
     if model.kind == "elwm" and (with_residuals or wants_res):
         z_seq = torch.cat([cur.z.unsqueeze(1), target_z], 1)
-        e_res, m_res, H = model.balance_residuals(z_seq, roll.u, cur.ctx)
+        e_res, m_res, H = model.balance_residuals(z_seq, roll.u, cur.structure_ctx)
         eps_e, eps_m = e_res.square().mean(), m_res.square().mean()
         loss = loss + tcfg.lambda_energy * eps_e + tcfg.lambda_momentum * eps_m
         logs["target_energy_residual"] = (eps_e.sqrt() / H.abs().mean().clamp_min(1e-12)).item()

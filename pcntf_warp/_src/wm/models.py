@@ -22,6 +22,7 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import nn
 
+from ..data.fields import META_FIELDS
 from ..errors import ArgumentError
 from .batch import PROPRIO_FIELDS, WMBatch
 from .config import ELWMConfig
@@ -36,13 +37,16 @@ class LatentState:
     """The encoded state at ``t``: ``M [N, m]``, ``z [N, d_z]``, normalised ``meta_n [N, 8]``, the normalised
     latest proprio vector ``obs_n [N, 7]`` (the ``o_t`` of the control encoder) and the commands executed over
     the ``D`` steps before ``t``, ``past_actions [N, D, 2]`` (physical units, oldest first; the last is the
-    command of the step just before ``t``), which the control port sees at the start of a rollout."""
+    command of the step just before ``t``), which the control port sees at the start of a rollout, and the
+    payload ratio ``load [N, 1]`` (payload / base mass) that only the port-Hamiltonian structure reads
+    (``ELWMConfig.payload_affine``; ``[N, 0]`` otherwise)."""
 
     M: torch.Tensor
     z: torch.Tensor
     meta_n: torch.Tensor
     obs_n: torch.Tensor
     past_actions: torch.Tensor
+    load: torch.Tensor
 
     @property
     def prev_action(self) -> torch.Tensor:
@@ -51,8 +55,14 @@ class LatentState:
 
     @property
     def ctx(self) -> torch.Tensor:
-        """``[M, mu_r]``, the context of every structure network."""
+        """``[M, mu_r]``, the context of every network."""
         return torch.cat([self.M, self.meta_n], -1)
+
+    @property
+    def structure_ctx(self) -> torch.Tensor:
+        """``[M, mu_r, lambda]``, the context of the latent transition (``lambda`` absent without
+        ``payload_affine``: then the same as :attr:`ctx`)."""
+        return torch.cat([self.M, self.meta_n, self.load], -1)
 
     def __len__(self) -> int:
         return self.z.shape[0]
@@ -120,7 +130,9 @@ class WorldModel(nn.Module):
         self.decoders = MotionDecoders(cfg)
 
     # -- to be provided by subclasses -------------------------------------------------------------------------
-    def to_latent(self, M, Q, V, meta_n) -> torch.Tensor:  # pragma: no cover - abstract
+    def to_latent(self, M, Q, V, meta_load) -> torch.Tensor:  # pragma: no cover - abstract
+        """The latent ``z`` of the encoder's ``M, Q, V``; ``meta_load`` is ``[mu_r, lambda]`` (see
+        :attr:`LatentState.structure_ctx`)."""
         raise NotImplementedError
 
     def transition(self, state: LatentState, u: torch.Tensor):  # pragma: no cover - abstract
@@ -148,9 +160,28 @@ class WorldModel(nn.Module):
 
     def _encode_steps(self, rgbd, proprio, meta):
         feats = self.encoder.step_features(self.norm.normalize_rgbd(rgbd), self.norm.normalize("proprio", proprio))
+        meta, load = self._split_payload(meta)
         meta_n = self.norm.normalize("meta", meta)
         M, Q, V = self.encoder.aggregate(feats, meta_n)
-        return M, Q, V, meta_n
+        return M, Q, V, meta_n, load
+
+    def _split_payload(self, meta: torch.Tensor):
+        """``(meta the networks read, payload ratio [N, 1] or [N, 0])``. With ``payload_affine`` the networks see
+        the base mass as the total mass and a zero payload, and ``lambda = payload / base mass`` goes to the
+        structure alone (see :mod:`.structure`)."""
+        if not self.cfg.payload_affine:
+            return meta, meta.new_zeros(meta.shape[0], 0)
+        payload = meta[:, _PAYLOAD]
+        base = meta[:, _MASS] - payload
+        if bool((payload < 0).any()) or bool((base <= 0).any()):
+            lo, hi = payload.min().item(), payload.max().item()
+            raise ArgumentError("meta: payload_mass must be >= 0 and below mass_total for every robot "
+                                f"(payload_affine); got payload {lo:.3g}..{hi:.3g} kg, "
+                                f"base mass down to {base.min().item():.3g} kg")
+        sanitized = meta.clone()
+        sanitized[:, _MASS] = base
+        sanitized[:, _PAYLOAD] = 0.0
+        return sanitized, (payload / base).unsqueeze(-1)
 
     def encode(self, rgbd: torch.Tensor, proprio: torch.Tensor, meta: torch.Tensor) -> LatentState:
         """History ``rgbd [N, T, 4, H, W]``, ``proprio [N, T, 7]`` (the last ``L`` steps are used), ``meta [N, 8]``
@@ -158,21 +189,21 @@ class WorldModel(nn.Module):
         L = self.cfg.history
         if rgbd.shape[1] < L or proprio.shape[1] < L:
             raise ArgumentError(f"a history of at least L={L} steps is needed, got {rgbd.shape[1]}")
-        M, Q, V, meta_n = self._encode_steps(rgbd[:, -L:], proprio[:, -L:], meta)
+        M, Q, V, meta_n, load = self._encode_steps(rgbd[:, -L:], proprio[:, -L:], meta)
         M, Q, V = M[:, 0], Q[:, 0], V[:, 0]
-        return LatentState(M=M, z=self.to_latent(M, Q, V, meta_n), meta_n=meta_n,
+        return LatentState(M=M, z=self.to_latent(M, Q, V, torch.cat([meta_n, load], -1)), meta_n=meta_n,
                            obs_n=self.norm.normalize("proprio", proprio[:, -1]),
-                           past_actions=_past_commands(proprio[:, -L:], self.cfg.command_history))
+                           past_actions=_past_commands(proprio[:, -L:], self.cfg.command_history), load=load)
 
     def encode_windows(self, batch: WMBatch) -> WindowEncoding:
         """Current state and same-encoder targets of each window (per-step features computed once)."""
         self._check_batch(batch)
         L, K = self.cfg.history, self.cfg.horizon
-        M, Q, V, meta_n = self._encode_steps(batch.rgbd[:, : L + K], batch.proprio[:, : L + K], batch.meta)
-        z = self.to_latent(M, Q, V, meta_n.unsqueeze(1).expand(-1, K + 1, -1))  # [N, K+1, d_z]
+        M, Q, V, meta_n, load = self._encode_steps(batch.rgbd[:, : L + K], batch.proprio[:, : L + K], batch.meta)
+        z = self.to_latent(M, Q, V, torch.cat([meta_n, load], -1).unsqueeze(1).expand(-1, K + 1, -1))  # [N, K+1, d_z]
         proprio_t = batch.proprio[:, L - 1]
         current = LatentState(M=M[:, 0], z=z[:, 0], meta_n=meta_n, obs_n=self.norm.normalize("proprio", proprio_t),
-                              past_actions=_past_commands(batch.proprio[:, :L], self.cfg.command_history))
+                              past_actions=_past_commands(batch.proprio[:, :L], self.cfg.command_history), load=load)
         return WindowEncoding(current=current, target_z=z[:, 1:], target_M=M[:, 1:])
 
     def _check_batch(self, batch: WMBatch) -> None:
@@ -220,15 +251,16 @@ class WorldModel(nn.Module):
         """Observable motion of a rollout (twist at ``t .. t+K'``, increments, progress and poses relative to
         ``t``). ``detach`` stops decoder gradients at the latents."""
         z_seq = torch.cat([state.z.unsqueeze(1), rollout.z], 1)
-        ctx = state.ctx
+        ctx, structure_ctx = state.ctx, state.structure_ctx
         if detach:
-            z_seq, ctx = z_seq.detach(), ctx.detach()
+            z_seq, ctx, structure_ctx = z_seq.detach(), ctx.detach(), structure_ctx.detach()
         n = self.cfg.n
-        w = self.latent_velocity(z_seq, ctx) if self.cfg.decode_from_velocity else z_seq[..., n:]
+        w = self.latent_velocity(z_seq, structure_ctx) if self.cfg.decode_from_velocity else z_seq[..., n:]
         return self.decoders(z_seq[..., :n], w, ctx, self.norm)
 
     def latent_velocity(self, z_seq: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
-        """The latent velocity ``V [N, T, n]`` of latents ``z_seq [N, T, d_z]`` with context ``ctx [N, c]``."""
+        """The latent velocity ``V [N, T, n]`` of latents ``z_seq [N, T, d_z]`` with the structure context ``ctx``
+        (:attr:`LatentState.structure_ctx`)."""
         return z_seq[..., self.cfg.n :]
 
     def predict_motion(self, state: LatentState, actions: torch.Tensor) -> Motion:
@@ -246,6 +278,7 @@ class WorldModel(nn.Module):
 
 
 _PREV_CMD = PROPRIO_FIELDS.index("prev_cmd_v")
+_MASS, _PAYLOAD = META_FIELDS.index("mass_total"), META_FIELDS.index("payload_mass")
 
 
 def _past_commands(proprio: torch.Tensor, count: int) -> torch.Tensor:
@@ -271,8 +304,8 @@ class ELWM(WorldModel):
         """``c`` [J per unit of H] (positive)."""
         return self.energy_log_scale.exp()
 
-    def to_latent(self, M, Q, V, meta_n):
-        ctx = torch.cat([M, meta_n], -1)
+    def to_latent(self, M, Q, V, meta_load):
+        ctx = torch.cat([M, meta_load], -1)
         lead = Q.shape[:-1]
         P = self.ph.momentum(Q.reshape(-1, Q.shape[-1]), V.reshape(-1, V.shape[-1]), ctx.reshape(-1, ctx.shape[-1]))
         return torch.cat([Q, P.view(*lead, -1)], -1)
@@ -296,7 +329,7 @@ class ELWM(WorldModel):
         if fast is None:
             z, energy = self.transition(state, u)
             return LatentRollout(z=z, u=u, energy=energy)
-        z, _, converged = fast.rollout(state.z, u, state.ctx)
+        z, _, converged = fast.rollout(state.z, u, state.structure_ctx)
         if not bool(converged.all()):
             bad = torch.nonzero(~converged).squeeze(-1)
             z = z.index_put((bad,), self.transition(state.index(bad), u[bad])[0])
@@ -325,7 +358,7 @@ class ELWM(WorldModel):
         return self.ph.energy(z[:, :n], z[:, n:], ctx)
 
     def transition(self, state: LatentState, u: torch.Tensor):
-        ctx, z = state.ctx, state.z
+        ctx, z = state.structure_ctx, state.z
         zs, logs, H = [], [], None
         for k in range(u.shape[1]):
             z, terms = integrate_control_step(self.ph, z, u[:, k], ctx, self.cfg.dt, self.cfg, H0=H)
@@ -351,7 +384,8 @@ class ELWM(WorldModel):
     def balance_residuals(self, z_seq: torch.Tensor, u: torch.Tensor, ctx: torch.Tensor):
         """One-step discrete balance residuals along a *given* latent trajectory (no inner solve).
 
-        For the same-encoder targets ``z_seq [N, K+1, d_z]`` (current latent first) and inputs ``u [N, K, m]``,
+        For the same-encoder targets ``z_seq [N, K+1, d_z]`` (current latent first), inputs ``u [N, K, m]`` and the
+        structure context ``ctx`` (:attr:`LatentState.structure_ctx`),
         with ``gbar`` the AVF gradient between consecutive targets and ``R, B`` at their midpoint:
 
         - energy: ``H(z_{k+1}) - H(z_k) - dt (gbar^T B u - gbar^T R gbar)``, ``[N, K]``;
@@ -390,7 +424,7 @@ def generic_hidden_width(cfg: ELWMConfig) -> int:
     if cfg.generic_hidden > 0:
         return cfg.generic_hidden
     target = sum(p.numel() for p in PortHamiltonian(cfg).parameters())
-    d_in, d_out = cfg.d_z + cfg.slow_dim + cfg.meta_dim + cfg.control_dim, cfg.d_z
+    d_in, d_out = cfg.d_z + cfg.slow_dim + cfg.meta_dim + cfg.load_dim + cfg.control_dim, cfg.d_z
     # params(W) = (d_in + 1) W + (W + 1) W + (W + 1) d_out = W^2 + (d_in + d_out + 2) W + d_out
     b = d_in + d_out + 2
     w = (-b + math.sqrt(b * b + 4 * max(target - d_out, 1))) / 2
@@ -406,14 +440,16 @@ class GenericWM(WorldModel):
         super().__init__(cfg)
         width = generic_hidden_width(cfg)
         self.hidden_width = width
-        d_in = cfg.d_z + cfg.slow_dim + cfg.meta_dim + cfg.control_dim
+        d_in = cfg.d_z + cfg.slow_dim + cfg.meta_dim + cfg.load_dim + cfg.control_dim
         self.f = mlp([d_in, width, width, cfg.d_z])
 
-    def to_latent(self, M, Q, V, meta_n):
+    def to_latent(self, M, Q, V, meta_load):
         return torch.cat([Q, V], -1)
 
     def transition(self, state: LatentState, u: torch.Tensor):
-        ctx, z = state.ctx, state.z
+        # with payload_affine the payload ratio is one more input of the MLP: the same information as ELWM's
+        # structure, without the structure
+        ctx, z = state.structure_ctx, state.z
         h = self.cfg.dt / self.cfg.substeps
         zs = []
         for k in range(u.shape[1]):

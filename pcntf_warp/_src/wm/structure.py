@@ -14,6 +14,12 @@ context ``ctx = [M, mu_r]`` (slow latent and normalised robot meta-information, 
 - ``J = [[0, I], [-I, 0]]``; dissipation ``R = [[0, 0], [0, A A^T]]`` and port ``B = [[0], [B_P]]`` act on ``P``
   only, so that ``dQ/dt = dH/dP = G^{-1} P = V``: the Hamiltonian flow of ``Q`` is the encoder's latent velocity
   (the paper's remark after Eq. 5). ``A A^T`` is PSD for any ``A``; squaring entries elementwise would not be.
+- With ``payload_affine`` (beyond the paper) the context ends with the payload ratio ``lambda = payload / base
+  mass >= 0``, which no network reads: ``G = L_0 L_0^T + lambda L_1 L_1^T + eps I`` and ``R_P = A_0 A_0^T + lambda
+  A_1 A_1^T``, i.e. the factors ``[L_0, sqrt(lambda) L_1]`` and ``[A_0, sqrt(lambda) A_1]``, and the dissipation
+  and port networks read ``P / (1 + lambda)``. The body's inertia and the rolling resistance (proportional to the
+  normal force) scale with the mass in the same way, so a heavier payload than any seen in training changes
+  the dynamics through the structure, not through a network evaluated outside its range.
 
 All networks are smooth (tanh) MLPs: the discrete-gradient integrator needs a smooth ``H``. The gradient of
 ``H`` is computed in closed form through the MLPs (:meth:`TanhMLP.input_vjp`) rather than with
@@ -95,10 +101,13 @@ class PortHamiltonian(nn.Module):
         super().__init__()
         n, c, hid = cfg.n, cfg.slow_dim + cfg.meta_dim, cfg.structure_hidden
         self.n, self.points, self.control_dim = n, cfg.q_points, cfg.control_dim
-        self.rank = cfg.dissipation_rank or n
+        self.net_ctx = c  # the context the networks read; with payload_affine the payload ratio follows it
+        self.blocks = 2 if cfg.payload_affine else 1  # factors of G and R: [L_0, sqrt(lambda) L_1], likewise A
+        self.rank = (cfg.dissipation_rank or n) * self.blocks  # columns of A
         self.eps = float(cfg.inertia_eps)
         self.depends_on_q = bool(cfg.inertia_depends_on_q)
-        self.inertia_net = TanhMLP([(n if self.depends_on_q else 0) + c, hid, hid, n * (n + 1) // 2])
+        tri = n * (n + 1) // 2
+        self.inertia_net = TanhMLP([(n if self.depends_on_q else 0) + c, hid, hid, tri * self.blocks])
         self.potential_net = TanhMLP([n + c, hid, hid, 1])
         self.dissipation_net = TanhMLP([2 * n + c, hid, hid, n * self.rank])
         self.port_net = TanhMLP([2 * n + c, hid, hid, n * self.control_dim])
@@ -106,6 +115,13 @@ class PortHamiltonian(nn.Module):
         self.register_buffer("_ti", ti, persistent=False)
         self.register_buffer("_tj", tj, persistent=False)
         self.register_buffer("_diag", ti == tj, persistent=False)
+
+    # -- context -------------------------------------------------------------------------------------------
+    def split_context(self, ctx: torch.Tensor):
+        """``(network context [B, c], payload ratio lambda [B, 1] or None)`` of a structure context."""
+        if self.blocks == 1:
+            return ctx, None
+        return ctx[..., : self.net_ctx], ctx[..., self.net_ctx :]
 
     # -- inertia ---------------------------------------------------------------------------------------------
     def _inertia_input(self, rho, ctx):
@@ -118,9 +134,17 @@ class PortHamiltonian(nn.Module):
         L[..., self._ti, self._tj] = vals
         return L
 
+    def _inertia_factor(self, raw: torch.Tensor, load) -> torch.Tensor:
+        """``L [B, n, n]``, or with the payload ratio ``[L_0, sqrt(lambda) L_1] [B, n, 2n]``: ``G = L L^T + eps I``."""
+        if load is None:
+            return self._factor(raw)
+        raw0, raw1 = raw.chunk(2, -1)
+        return torch.cat([self._factor(raw0), load.sqrt().unsqueeze(-1) * self._factor(raw1)], -1)
+
     def inertia(self, q: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         """``G = L L^T + eps I``: ``[B, n, n]``, symmetric positive definite."""
-        L = self._factor(self.inertia_net(self._inertia_input(centered(q, self.points), ctx)))
+        net_ctx, load = self.split_context(ctx)
+        L = self._inertia_factor(self.inertia_net(self._inertia_input(centered(q, self.points), net_ctx)), load)
         return L @ L.mT + self.eps * torch.eye(self.n, dtype=q.dtype, device=q.device)
 
     def momentum(self, q: torch.Tensor, v: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
@@ -134,7 +158,7 @@ class PortHamiltonian(nn.Module):
 
     def potential(self, q: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         """``U(rho(Q), M, mu_r) >= 0`` [B]."""
-        raw = self.potential_net(torch.cat([centered(q, self.points), ctx], -1))
+        raw = self.potential_net(torch.cat([centered(q, self.points), self.split_context(ctx)[0]], -1))
         return F.softplus(raw)[..., 0]
 
     def energy_and_grad(self, q: torch.Tensor, p: torch.Tensor, ctx: torch.Tensor) -> EnergyEval:
@@ -143,9 +167,10 @@ class PortHamiltonian(nn.Module):
 
     def _energy(self, q, p, ctx, with_grad: bool) -> EnergyEval:
         rho = centered(q, self.points)
+        ctx, load = self.split_context(ctx)
         # kinetic 1/2 p^T G^{-1} p
         raw_l, acts_l = self.inertia_net.forward_cached(self._inertia_input(rho, ctx))
-        L = self._factor(raw_l)
+        L = self._inertia_factor(raw_l, load)
         chol = torch.linalg.cholesky(L @ L.mT + self.eps * torch.eye(self.n, dtype=q.dtype, device=q.device))
         # K = 1/2 |C^{-1} p|^2 with G = C C^T: a sum of squares, more accurate in float32 than 1/2 p^T G^{-1} p
         y = torch.linalg.solve_triangular(chol, p.unsqueeze(-1), upper=False)
@@ -159,18 +184,31 @@ class PortHamiltonian(nn.Module):
             return EnergyEval(H, None, v, chol)
         g_rho = self.potential_net.input_vjp(acts_u, torch.sigmoid(raw_u))[..., : self.n]
         if self.depends_on_q:
-            # dK/dL_ij = -v_i (L^T v)_j on the lower triangle (from dG = dL L^T + L dL^T)
+            # dK/dL_ij = -v_i (L^T v)_j on the lower triangle (from dG = dL L^T + L dL^T); for the block
+            # sqrt(lambda) L_1 of the factor, the chain rule adds a factor sqrt(lambda)
             w = (L * v.unsqueeze(-1)).sum(-2)
-            d_l = -(v.unsqueeze(-1) * w.unsqueeze(-2))[..., self._ti, self._tj]
-            d_raw = torch.where(self._diag, d_l * torch.sigmoid(raw_l + _SOFTPLUS_ONE), d_l)
+            d_full = -(v.unsqueeze(-1) * w.unsqueeze(-2))  # [B, n, blocks * n]
+            d_raws = []
+            for b, (d_b, raw_b) in enumerate(zip(d_full.split(self.n, -1), raw_l.chunk(self.blocks, -1))):
+                d_l = d_b[..., self._ti, self._tj]
+                if b == 1:
+                    d_l = d_l * load.sqrt()
+                d_raws.append(torch.where(self._diag, d_l * torch.sigmoid(raw_b + _SOFTPLUS_ONE), d_l))
+            d_raw = torch.cat(d_raws, -1)
             g_rho = g_rho + self.inertia_net.input_vjp(acts_l, d_raw)[..., : self.n]
         return EnergyEval(H, centered(g_rho, self.points), v, chol)
 
     # -- dissipation and control port ----------------------------------------------------------------------
     def dissipation_port(self, q: torch.Tensor, p: torch.Tensor, ctx: torch.Tensor):
         """``A [B, n, r]`` with ``R_P = A A^T`` and the port ``B_P [B, n, m]`` at the state ``(q, p)``."""
+        ctx, load = self.split_context(ctx)
+        if load is not None:
+            p = p / (1.0 + load)
         x = torch.cat([centered(q, self.points), p, ctx], -1)
         A = self.dissipation_net(x).unflatten(-1, (self.n, self.rank))
+        if load is not None:
+            A0, A1 = A.chunk(2, -1)
+            A = torch.cat([A0, load.sqrt().unsqueeze(-1) * A1], -1)
         Bp = self.port_net(x).unflatten(-1, (self.n, self.control_dim))
         return A, Bp
 
