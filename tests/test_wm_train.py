@@ -125,6 +125,12 @@ def test_a_payload_affine_elwm_trains_keeps_its_energy_balance_and_loads_as_save
     m = load_checkpoint(tmp_path)
     assert m.cfg.payload_affine and m.ph.blocks == 2
     assert json.loads((tmp_path / "config.json").read_text())["config"]["payload_affine"] is True
+    # the planner refuses it (its physics decoders would not see the payload), naming the option and the folder
+    from pcntf_warp._src.errors import CheckpointError
+    from pcntf_warp._src.planning.evaluate import load_world_models
+
+    with pytest.raises(CheckpointError, match=r"--elwm: .*payload_affine"):
+        load_world_models({"elwm"}, tmp_path, None, tmp_path)
 
 
 def _tiny_cfg(**kw):

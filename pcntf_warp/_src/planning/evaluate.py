@@ -302,6 +302,11 @@ def load_world_models(names, elwm_dir, generic_dir, physics_dir, finetuned_dir=N
                     f"{12 if name == 'elwm' else 3} min on 2 cores, then `python train/train_physics_decoders.py`")
             raise CheckpointError(f"--{option}: no world model at {folder} ({hint})")
         wm = load_checkpoint(folder, expect=kind, label=f"--{option}")
+        if wm.cfg.payload_affine:
+            # its networks' context has no payload, so physics decoders trained on it could not see the payload
+            raise CheckpointError(f"--{option}: {folder} is a payload_affine world model, which the planner does not "
+                                  "support yet (its physics decoders would not see the payload); give a model "
+                                  "trained without --payload-affine")
         dec = load_physics_decoders(path, label="--finetuned" if name == "elwm-ft" else "--physics")
         ctx, lat = wm.cfg.slow_dim + wm.cfg.meta_dim, wm.cfg.d_z
         got = (dec.ctx_dim, dec.latent_dim)
