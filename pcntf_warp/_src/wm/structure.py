@@ -134,12 +134,18 @@ class PortHamiltonian(nn.Module):
         L[..., self._ti, self._tj] = vals
         return L
 
+    @staticmethod
+    def _scale_payload_block(factor: torch.Tensor, load: torch.Tensor) -> torch.Tensor:
+        """``[F_0, sqrt(lambda) F_1]`` of a factor ``[F_0, F_1]`` (columns split in two): ``F F^T`` becomes
+        ``F_0 F_0^T + lambda F_1 F_1^T``."""
+        f0, f1 = factor.chunk(2, -1)
+        return torch.cat([f0, load.sqrt().unsqueeze(-1) * f1], -1)
+
     def _inertia_factor(self, raw: torch.Tensor, load) -> torch.Tensor:
         """``L [B, n, n]``, or with the payload ratio ``[L_0, sqrt(lambda) L_1] [B, n, 2n]``: ``G = L L^T + eps I``."""
         if load is None:
             return self._factor(raw)
-        raw0, raw1 = raw.chunk(2, -1)
-        return torch.cat([self._factor(raw0), load.sqrt().unsqueeze(-1) * self._factor(raw1)], -1)
+        return self._scale_payload_block(torch.cat([self._factor(r) for r in raw.chunk(2, -1)], -1), load)
 
     def inertia(self, q: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         """``G = L L^T + eps I``: ``[B, n, n]``, symmetric positive definite."""
@@ -207,8 +213,7 @@ class PortHamiltonian(nn.Module):
         x = torch.cat([centered(q, self.points), p, ctx], -1)
         A = self.dissipation_net(x).unflatten(-1, (self.n, self.rank))
         if load is not None:
-            A0, A1 = A.chunk(2, -1)
-            A = torch.cat([A0, load.sqrt().unsqueeze(-1) * A1], -1)
+            A = self._scale_payload_block(A, load)
         Bp = self.port_net(x).unflatten(-1, (self.n, self.control_dim))
         return A, Bp
 
