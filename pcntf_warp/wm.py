@@ -45,10 +45,13 @@ from ._src.wm.integrator import StepTerms, discrete_gradient_step, integrate_con
 from ._src.wm.losses import gather_windows, wm_objective
 from ._src.wm.models import ELWM, GenericWM, LatentRollout, LatentState, WorldModel, build_model
 from ._src.wm.physics import (
+    SPEED_HEADS,
+    EnvelopeConstants,
     PhysicsDecoderConfig,
     PhysicsDecoders,
     SceneSpeeds,
     consequence_targets,
+    envelope_speed,
     evaluate_physics_decoders,
     load_physics_decoders,
     material_classes,
@@ -79,6 +82,9 @@ from ._src.wm.windows import (
 )
 
 __all__ = [
+    "EnvelopeConstants",
+    "SPEED_HEADS",
+    "envelope_speed",
     "PhysicsDecoderConfig",
     "PhysicsDecoders",
     "SceneSpeeds",

@@ -16,6 +16,30 @@ def _not_a_checkpoint(f):
     (f / "junk" / "elwm_physics.pt").write_text("not torch")
 
 
+def _decoders_of_other_meta(f):
+    """An untrained ELWM and envelope decoders of its sizes built for another model's meta statistics."""
+    from dataclasses import replace
+
+    from pcntf_warp._src.scenes.robot import RobotSpec
+    from pcntf_warp._src.wm.physics import N_MATERIAL_CLASSES
+    from pcntf_warp.wm import (
+        EnvelopeConstants,
+        PhysicsDecoderConfig,
+        PhysicsDecoders,
+        build_model,
+        save_checkpoint,
+        save_physics_decoders,
+    )
+
+    model = build_model("elwm")
+    save_checkpoint(f / "elwm" / "checkpoint.pt", model)
+    c = EnvelopeConstants.for_model(model, RobotSpec())
+    other = replace(c, meta_mean=(c.meta_mean[0] + 5.0, *c.meta_mean[1:]))
+    dec = PhysicsDecoders(model.cfg.slow_dim + model.cfg.meta_dim, model.cfg.d_z, N_MATERIAL_CLASSES, 1.0,
+                          PhysicsDecoderConfig(speed_head="envelope"), other)
+    save_physics_decoders(f / "phys" / "elwm_physics.pt", dec, "elsewhere")
+
+
 def _existing_results(f):
     (f / "out").mkdir()
     (f / "out" / "nav.json").write_text("{}")
@@ -54,6 +78,9 @@ CASES = [
     Case("mismatched-physics", (*BASE, "--methods", "pcntf-grid", "--elwm", "{fixtures}/elwm", "--physics",
                                 "{fixtures}/phys"), ("--physics", "reads contexts of 5"),
          untouched=("{tmp}/out/nav.json",), setup=elwm_and_wrong_decoders),
+    Case("physics-of-other-meta", (*BASE, "--methods", "pcntf", "--elwm", "{fixtures}/elwm", "--physics",
+                                   "{fixtures}/phys"), ("--physics", "phys/elwm_physics.pt", "meta statistics"),
+         untouched=("{tmp}/out/nav.json",), setup=_decoders_of_other_meta),
     Case("generic-as-elwm", (*BASE, "--methods", "mpc", "--generic", "{fixtures}/elwm"), ("--generic",),
          untouched=("{tmp}/out/nav.json",), setup=untrained_elwm),
     Case("existing-results", (*BASE, "--methods", "oracle", "--out", "{fixtures}/out"), ("nav.json", "--force"),

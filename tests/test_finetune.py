@@ -233,8 +233,9 @@ def test_projection_masks_the_gradient_of_what_it_replaced(flat_scene):
 @pytest.fixture(scope="module")
 def finetuned(tmp_path_factory, flat_scene_path):
     """``pcntf train finetune --quick`` on the unit-test room from an untrained ELWM and decoders."""
+    from pcntf_warp._src.scenes.robot import RobotSpec
     from pcntf_warp._src.wm.config import quick_config
-    from pcntf_warp._src.wm.physics import N_MATERIAL_CLASSES
+    from pcntf_warp._src.wm.physics import N_MATERIAL_CLASSES, EnvelopeConstants, PhysicsDecoderConfig
     from pcntf_warp.cli import main
     from pcntf_warp.wm import PhysicsDecoders, build_model, save_checkpoint, save_physics_decoders
 
@@ -242,7 +243,9 @@ def finetuned(tmp_path_factory, flat_scene_path):
     torch.manual_seed(0)
     model = build_model("elwm", quick_config()[0])
     save_checkpoint(root / "elwm" / "checkpoint.pt", model)
-    dec = PhysicsDecoders(model.cfg.slow_dim + model.cfg.meta_dim, model.cfg.d_z, N_MATERIAL_CLASSES, 1.0)
+    # the envelope head, so that the command line's fine-tuning runs through it too (the planner's default is mlp)
+    dec = PhysicsDecoders(model.cfg.slow_dim + model.cfg.meta_dim, model.cfg.d_z, N_MATERIAL_CLASSES, 1.0,
+                          PhysicsDecoderConfig(speed_head="envelope"), EnvelopeConstants.for_model(model, RobotSpec()))
     save_physics_decoders(root / "phys" / "elwm_physics.pt", dec, "elwm")
     argv = ["train", "finetune", "--quick", "--elwm", str(root / "elwm"), "--physics", str(root / "phys"),
             "--fields", str(root / "cache"), "--scenes", str(flat_scene_path), "--out", str(root / "ft"), "--threads",

@@ -3,21 +3,26 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from pcntf_warp._src.wm.physics import (
+    EnvelopeConstants,
     PhysicsDecoderConfig,
     PhysicsDecoders,
     SceneSpeeds,
     consequence_targets,
+    envelope_speed,
     evaluate_physics_decoders,
     train_physics_decoders,
     window_latents,
 )
 from pcntf_warp._src.wm.synthetic import synthetic_windows
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
 def test_consequence_labels_on_a_hand_made_window():
@@ -46,7 +51,8 @@ def test_consequence_labels_on_a_hand_made_window():
 
 
 def test_speed_is_bounded_by_the_robot_speed():
-    dec = PhysicsDecoders(ctx_dim=4, latent_dim=6, n_materials=3, max_speed=1.2)
+    dec = PhysicsDecoders(ctx_dim=4, latent_dim=6, n_materials=3, max_speed=1.2,
+                          cfg=PhysicsDecoderConfig(speed_head="mlp"))
     s = dec.speed(torch.randn(50, 4) * 100, torch.eye(3)[torch.randint(3, (50,))], torch.ones(50, 3),
                   torch.rand(50) * 5)
     assert (s > 0).all() and (s <= 1.2).all()
@@ -68,17 +74,226 @@ def tiny(tmp_path_factory):
     return root, load_manifest(root), model, train
 
 
-def test_fitting_lowers_the_speed_error_and_reports_the_regime_breakdown(tiny):
+@pytest.mark.parametrize("head", ["envelope", "mlp"])
+def test_fitting_lowers_the_speed_error_and_reports_the_regime_breakdown(tiny, head):
     root, manifest, model, train = tiny
     speeds = SceneSpeeds(root, manifest)
     lat = window_latents(model, train)
-    max_speed = float(speeds.scenes[0].robot.max_speed)
+    robot = speeds.robot()
+    max_speed = float(robot.max_speed)
+    env = EnvelopeConstants.for_model(model, robot) if head == "envelope" else None
+    cfg = PhysicsDecoderConfig(steps=150, batch_windows=16, speed_head=head)
     torch.manual_seed(0)
-    untrained = PhysicsDecoders(lat["ctx"].shape[1], lat["z0"].shape[1], speeds.n_materials, max_speed).eval()
+    untrained = PhysicsDecoders(lat["ctx"].shape[1], lat["z0"].shape[1], speeds.n_materials, max_speed, cfg,
+                                env).eval()
     before = evaluate_physics_decoders(untrained, lat, speeds)
-    dec = train_physics_decoders(lat, speeds, max_speed, PhysicsDecoderConfig(steps=150, batch_windows=16))
+    dec = train_physics_decoders(lat, speeds, max_speed, cfg, env)
     after = evaluate_physics_decoders(dec, lat, speeds)
-    assert after["s_eff_mae"] < 0.5 * before["s_eff_mae"]
+    # the envelope head starts from typical ground and actuation values, already a fair guess of s*
+    assert after["s_eff_mae"] < (0.8 if head == "envelope" else 0.5) * before["s_eff_mae"]
     assert after["dT_mae"] < before["dT_mae"]
     assert set(after["by_payload"]) and all(set(v) == {"decoded", "true"} for v in after["by_payload"].values())
     assert all(0 < v["true"] <= max_speed and 0 < v["decoded"] <= max_speed for v in after["by_payload"].values())
+
+
+ENVELOPE_HEAD = PhysicsDecoderConfig(speed_head="envelope")
+ENVELOPE = EnvelopeConstants((0.0,) * 8, (1.0,) * 8, max_wheel_torque=3.0, motor_no_load_speed=1.5, substep=0.025,
+                             slip_velocity=0.05)
+
+
+@pytest.mark.parametrize("regime", [(0.0, 0.05, 0.15, 1.0, 1.0), (64.0, 0.2, 0.45, 0.5, 1.3),
+                                    (80.0, 0.0, 0.1, 0.12, 2.6), (24.0, 0.1, 0.18, 1.2, 0.8),
+                                    (80.0, 0.0, 0.05, 1.0, 2.6), (48.0, 0.0, 0.02, 1.0, 2.0)])
+def test_envelope_head_is_the_simulators_envelope(regime):
+    """With the regime's true ground and actuation, :func:`envelope_speed` is ``effective_speed_grid`` cell for cell
+    (delays on whole substeps, as the simulator applies them). The regimes make each limit bind somewhere: braking
+    in all, the servo droop in the last, the motor's back-EMF limit under 80 kg on rolling x2.6 with a quick servo
+    (checked: a faster no-load speed changes those cells and no others' limits)."""
+    from pcntf_warp._src.scenes.loader import load_scene
+    from pcntf_warp._src.sim.config import SimConfig
+    from pcntf_warp._src.sim.speed import braking_friction, effective_speed_grid
+
+    payload, delay, tau, fs, rs = regime
+    grid = load_scene(str(SCENES / "terrain_0.usda")).grid
+    robot = load_scene(str(SCENES / "terrain_0.usda")).robot.with_(payload_mass=payload, actuation_delay=delay,
+                                                                    motor_time_constant=tau)
+    sim = SimConfig()
+    c = replace(ENVELOPE, max_wheel_torque=robot.max_wheel_torque, motor_no_load_speed=robot.motor_no_load_speed,
+                substep=sim.h, slip_velocity=sim.slip_velocity)
+    free = grid.free
+    cells = lambda a: torch.as_tensor(np.asarray(a, np.float64)[free])  # noqa: E731
+    const = lambda v: torch.full((int(free.sum()),), float(v), dtype=torch.float64)  # noqa: E731
+    got = envelope_speed(const(robot.total_mass), const(payload), const(robot.wheel_radius), const(robot.max_speed),
+                         const(robot.max_accel), cells(np.maximum(grid.rolling_resistance, 0.0) * rs),
+                         cells(braking_friction(grid, robot, fs)), const(delay), const(tau),
+                         cells(np.clip(grid.sdf - robot.footprint_radius, 0.0, None)), c)
+    want = effective_speed_grid(grid, robot, friction_scale=fs, rolling_scale=rs)[free]
+    np.testing.assert_allclose(got.numpy(), want, atol=2e-7)
+    assert want.min() < want.max()  # the regime leaves some cells unconstrained and slows others
+    if regime == (80.0, 0.0, 0.05, 1.0, 2.6):  # the motor limit binds at some cells
+        faster = envelope_speed(const(robot.total_mass), const(payload), const(robot.wheel_radius),
+                                const(robot.max_speed), const(robot.max_accel),
+                                cells(np.maximum(grid.rolling_resistance, 0.0) * rs),
+                                cells(braking_friction(grid, robot, fs)), const(delay), const(tau),
+                                cells(np.clip(grid.sdf - robot.footprint_radius, 0.0, None)),
+                                replace(c, motor_no_load_speed=1.1 * c.motor_no_load_speed))
+        assert int((faster > got + 1e-6).sum()) > 100
+
+
+def _envelope_inputs(n: int, m: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    ctx = torch.randn(n, 12, generator=g)
+    ctx[:, 4:] = torch.tensor([20.0, 0.0, 0.4, 0.08, 0.25, 1.0, 2.0, 1.5])  # the meta part (identity statistics)
+    return ctx, torch.eye(m)[torch.randint(m, (n,), generator=g)], torch.ones(n, m), torch.rand(n, generator=g) * 3
+
+
+def test_envelope_speed_is_bounded_and_falls_with_the_payload():
+    torch.manual_seed(0)
+    dec = PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE)
+    ctx, mat, near, clear = _envelope_inputs(200, 3)
+    with torch.no_grad():
+        for head in (dec.ground_net, dec.actuation_net):  # estimates spread over their ranges
+            head[-1].weight.mul_(40.0)
+        speeds = []
+        for payload in (0.0, 16.0, 48.0, 80.0):
+            c = ctx.clone()
+            c[:, 4], c[:, 5] = 20.0 + payload, payload
+            speeds.append(dec.speed(c, mat, near, clear))
+    s = torch.stack(speeds)
+    assert (s >= 0.05 - 1e-7).all() and (s <= 1.0).all()
+    assert (s[1:] <= s[:-1] + 1e-7).all()  # the estimates do not read the payload; the physics slows the robot
+    assert (s[-1] < s[0] - 1e-3).float().mean() > 0.5
+
+
+def test_envelope_decoders_round_trip_and_old_decoders_load_as_mlp(tmp_path):
+    from pcntf_warp._src.wm.physics import load_physics_decoders, save_physics_decoders
+    from pcntf_warp.errors import ArgumentError
+
+    torch.manual_seed(0)
+    dec = PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE).eval()
+    save_physics_decoders(tmp_path / "d.pt", dec, "here")
+    back = load_physics_decoders(tmp_path / "d.pt")
+    x = _envelope_inputs(50, 3)
+    assert back.cfg.speed_head == "envelope" and back.envelope == ENVELOPE
+    assert torch.equal(back.speed(*x), dec.speed(*x))
+    # a checkpoint written before the envelope head: no speed_head in its configuration, no envelope in its dims
+    mlp_dec = PhysicsDecoders(12, 6, 3, 1.0, PhysicsDecoderConfig(speed_head="mlp")).eval()
+    save_physics_decoders(tmp_path / "old.pt", mlp_dec, "here")
+    ck = torch.load(tmp_path / "old.pt", weights_only=False)
+    del ck["config"]["speed_head"], ck["dims"]["envelope"]
+    torch.save(ck, tmp_path / "old.pt")
+    old = load_physics_decoders(tmp_path / "old.pt")
+    assert old.cfg.speed_head == "mlp" and torch.equal(old.speed(*x), mlp_dec.speed(*x))
+    # an mlp head takes no constants, and reads any model's contexts
+    with pytest.raises(ArgumentError, match="mlp speed head takes no EnvelopeConstants"):
+        PhysicsDecoders(12, 6, 3, 1.0, PhysicsDecoderConfig(speed_head="mlp"), ENVELOPE)
+    assert PhysicsDecoders(12, 6, 3, 1.0, PhysicsDecoderConfig(speed_head="mlp")).reads_meta_of(None)
+
+
+def test_consequence_heads_start_alike_whichever_speed_head():
+    torch.manual_seed(3)
+    a = PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE)
+    torch.manual_seed(3)
+    b = PhysicsDecoders(12, 6, 3, 1.0, PhysicsDecoderConfig(speed_head="mlp"))
+    for pa, pb in zip(a.consequence_net.parameters(), b.consequence_net.parameters()):
+        assert torch.equal(pa, pb)
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: PhysicsDecoderConfig(speed_head="table"), "speed_head must be one of"),
+    (lambda: PhysicsDecoderConfig(estimate_weight=-1.0), "estimate_weight must be a finite number >= 0"),
+    (lambda: PhysicsDecoderConfig(estimate_weight=float("nan")), "estimate_weight must be a finite number >= 0"),
+    (lambda: PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD), "needs EnvelopeConstants"),
+    (lambda: PhysicsDecoders(4, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE),
+     "meta statistics of 8 / 8 columns for a context of 4"),
+])
+def test_bad_envelope_configurations_are_named(make, match):
+    from pcntf_warp.errors import ArgumentError
+
+    with pytest.raises(ArgumentError, match=match):
+        make()
+
+
+def test_envelope_constants_refuse_a_payload_affine_model_and_check_the_meta_statistics():
+    from pcntf_warp._src.scenes.robot import RobotSpec
+    from pcntf_warp._src.wm.config import quick_config
+    from pcntf_warp._src.wm.models import build_model
+    from pcntf_warp.errors import ArgumentError
+
+    mcfg, _ = quick_config()
+    model = build_model("elwm", mcfg)
+    c = EnvelopeConstants.for_model(model, RobotSpec())
+    dec = PhysicsDecoders(mcfg.slow_dim + mcfg.meta_dim, mcfg.d_z, 3, 1.0, ENVELOPE_HEAD, c)
+    assert dec.reads_meta_of(model)
+    with torch.no_grad():
+        model.norm.meta_mean[0] += 5.0  # another model's statistics
+    assert not dec.reads_meta_of(model)
+    with pytest.raises(ArgumentError, match="payload_affine"):
+        EnvelopeConstants.for_model(build_model("elwm", replace(mcfg, payload_affine=True)), RobotSpec())
+
+
+def test_estimate_targets_give_the_speed_targets_through_the_envelope(tiny):
+    """The labels of the envelope head's estimates are the simulator's: through :func:`envelope_speed` they give
+    the ``s*`` targets, and :func:`estimate_loss` is zero at them."""
+    from pcntf_warp._src.sim.config import SimConfig
+
+    root, manifest, model, _ = tiny
+    speeds = SceneSpeeds(root, manifest)
+    robot = speeds.robot()
+    c = EnvelopeConstants.for_model(model, robot, SimConfig())
+    checked = 0
+    for sid in range(len(speeds.scenes)):
+        for cid, (payload, delay, _tau) in enumerate(manifest["config"]["configs"]):
+            if abs(delay / c.substep - round(delay / c.substep)) > 1e-6:
+                continue  # the simulator rounds delays up to whole substeps
+            for gid in range(len(manifest["config"]["surfaces"])):
+                est = torch.as_tensor(speeds.estimate_targets(sid, cid, gid), dtype=torch.float64)
+                clear = torch.as_tensor(speeds.inputs(sid)[3], dtype=torch.float64)
+                full = lambda v: torch.full_like(clear, float(v))  # noqa: E731
+                got = envelope_speed(full(robot.mass + payload), full(payload), full(robot.wheel_radius),
+                                     full(robot.max_speed), full(robot.max_accel), est[:, 0], est[:, 1], est[:, 2],
+                                     est[:, 3], clear, c)
+                np.testing.assert_allclose(got.numpy(), speeds.targets(sid, cid, gid), atol=2e-7)
+                checked += 1
+    assert checked > 0
+
+
+def test_estimate_loss_is_relative_for_the_ground_and_absolute_for_the_actuation():
+    from pcntf_warp._src.wm.physics import estimate_loss
+
+    names = ("rolling", "friction", "delay", "time_constant")
+    truth = torch.tensor([[0.05, 0.6, 0.1, 0.15], [0.0, 0.0, 0.0, 0.1]])  # the second: no rolling, no friction
+    as_est = lambda t: {k: t[:, i] for i, k in enumerate(names)}  # noqa: E731
+    assert estimate_loss(as_est(truth), truth).item() == 0.0
+    # twice the rolling coefficient costs what half of it does (log); a 0.05 s delay error one unit (quadratic part)
+    twice, half = truth.clone(), truth.clone()
+    twice[0, 0], half[0, 0] = 0.1, 0.025
+    assert estimate_loss(as_est(twice), truth).item() == pytest.approx(estimate_loss(as_est(half), truth).item())
+    late = truth.clone()
+    late[0, 2] += 0.05
+    assert estimate_loss(as_est(late), truth).item() == pytest.approx(0.5 / 8)  # Huber 0.5 x^2, mean of 8
+    # ground without rolling resistance or friction: floored, finite, with a finite gradient
+    est = truth.clone().requires_grad_(True)
+    loss = estimate_loss(as_est(est + 0.01), truth)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(est.grad).all()
+
+
+def test_envelope_speed_gradient_matches_finite_differences():
+    """The envelope head is differentiable where the fine-tuning loop takes its gradient: away from the kinks of
+    its minimum over the limits (float64, random interior points)."""
+    g = torch.Generator().manual_seed(0)
+
+    def uniform(lo, hi, n=64):
+        return (lo + (hi - lo) * torch.rand(n, generator=g, dtype=torch.float64)).requires_grad_(True)
+
+    # payload [kg] of a 20 kg robot, rolling coefficient, braking friction, delay [s], room [m]
+    args = (uniform(0.0, 80.0), uniform(0.0, 0.2), uniform(0.2, 1.0), uniform(0.0, 0.3), uniform(0.0, 2.0))
+
+    def speed(payload, c_roll, friction, delay, room):
+        full = lambda v: torch.full_like(payload, v)  # noqa: E731
+        return envelope_speed(20.0 + payload, payload, full(0.08), full(1.0), full(1.5), c_roll, friction, delay,
+                              full(0.15), room, ENVELOPE)
+
+    assert torch.autograd.gradcheck(speed, args, eps=1e-7, atol=1e-5, rtol=1e-4)
+

@@ -1,7 +1,8 @@
 """Fit the physics decoders (``s_eff``, ``dT_WM``, ``rho``) on frozen ELWM and generic latents and compare them.
 
 Run: ``.venv/bin/python train/train_physics_decoders.py --elwm runs/bench_wm/elwm_seed0
---generic runs/bench_wm/generic_seed0 [--data data/wm] [--out runs/physics] [--steps N] [--force]``
+--generic runs/bench_wm/generic_seed0 [--data data/wm] [--out runs/physics] [--steps N] [--speed-head mlp|envelope]
+[--force]``
 
 Success looks like: ``OUT/physics.json`` holds, for each world model and each evaluated split (``val``, the three
 extrapolation splits, ``heldout_scene``), the ``s_eff`` error against the simulator's envelope ``s*`` (MAE,
@@ -21,6 +22,8 @@ import torch
 from pcntf_warp.data import DEFAULT_DATA, load_manifest, load_split
 from pcntf_warp.errors import PcntfError
 from pcntf_warp.wm import (
+    SPEED_HEADS,
+    EnvelopeConstants,
     PhysicsDecoderConfig,
     SceneSpeeds,
     claim_output,
@@ -42,6 +45,9 @@ def main(argv=None) -> int:
     parser.add_argument("--data", default=DEFAULT_DATA, help="dataset folder (default data/wm)")
     parser.add_argument("--out", default="runs/physics", help="output folder (default runs/physics)")
     parser.add_argument("--steps", type=int, default=2000, help="decoder training steps (default 2000)")
+    parser.add_argument("--speed-head", choices=SPEED_HEADS, default="mlp",
+                        help="s_eff head: one network (mlp, default) or the simulator's envelope on estimated ground "
+                             "and actuation (envelope; README: better speed figures, mixed navigation)")
     parser.add_argument("--force", action="store_true", help="replace existing outputs")
     args = parser.parse_args(argv)
     out = Path(args.out)
@@ -55,9 +61,10 @@ def main(argv=None) -> int:
         for name, folder in (("elwm", args.elwm), ("generic", args.generic)):
             model = load_checkpoint(folder, expect=name, label=f"--{name}")
             lat = {s: window_latents(model, w) for s, w in windows.items()}
-            max_speed = float(speeds.scenes[0].robot.max_speed)
-            cfg = PhysicsDecoderConfig(steps=args.steps)
-            dec = train_physics_decoders(lat["train"], speeds, max_speed, cfg)
+            robot = speeds.robot() if args.speed_head == "envelope" else speeds.scenes[0].robot
+            cfg = PhysicsDecoderConfig(steps=args.steps, speed_head=args.speed_head)
+            envelope = EnvelopeConstants.for_model(model, robot) if args.speed_head == "envelope" else None
+            dec = train_physics_decoders(lat["train"], speeds, float(robot.max_speed), cfg, envelope)
             out.mkdir(parents=True, exist_ok=True)
             save_physics_decoders(out / f"{name}_physics.pt", dec, str(folder))
             results[name] = {s: evaluate_physics_decoders(dec, lat[s], speeds) for s in SPLITS}

@@ -314,6 +314,10 @@ def load_world_models(names, elwm_dir, generic_dir, physics_dir, finetuned_dir=N
             label = "--finetuned" if name == "elwm-ft" else "--physics"
             raise CheckpointError(f"{label}: {path} reads contexts of {got[0]} and latents of {got[1]}, the "
                                   f"--{option} model {folder} gives {ctx} and {lat} (decoders of another model?)")
+        if not dec.reads_meta_of(wm):
+            label = "--finetuned" if name == "elwm-ft" else "--physics"
+            raise CheckpointError(f"{label}: {path} reads the robot's mass with meta statistics other than those of "
+                                  f"the --{option} model {folder} (decoders of another model?)")
         setattr(models, "finetuned" if name == "elwm-ft" else name, wm)
         models.decoders[name] = dec
     return models

@@ -43,17 +43,23 @@ def effective_speed_grid(grid, robot: RobotSpec, floor: float | None = None, fri
     load = crr * normal * robot.wheel_radius  # per wheel [N m]
     v_motor = robot.motor_no_load_speed * np.clip(1.0 - load / robot.max_wheel_torque, 0.0, None)
     v_servo = robot.max_speed - load * robot.wheel_radius / robot.servo_gain
-    # a stop may slide onto other ground: brake with the lowest friction within the longest stopping distance
-    mu = np.maximum(grid.friction, 0.0) * friction_scale
-    a_low = max(float(robot.braking_decel(float(mu[grid.occupancy == FREE].min(initial=np.inf)))), 1e-6) \
-        if np.any(grid.occupancy == FREE) else 1.0
-    reach = robot.max_speed * braking_reaction_time(robot, a_low / GRAVITY, config) + robot.max_speed**2 / (2 * a_low)
-    mu = min_filter(mu, int(np.ceil(reach / grid.resolution)))
+    mu = braking_friction(grid, robot, friction_scale, config)
     decel = np.maximum(robot.braking_decel(mu), 1e-6)
     room = np.clip(grid.sdf - robot.footprint_radius, 0.0, None)
     v_brake = _braking_speed(room, decel, braking_reaction_time(robot, mu, config))
     speed = np.minimum(np.minimum(v_motor, v_servo), np.minimum(v_brake, robot.max_speed))
     return np.where(grid.occupancy == FREE, np.maximum(speed, floor), 0.0).astype(np.float32)
+
+
+def braking_friction(grid, robot: RobotSpec, friction_scale: float = 1.0,
+                     config: SimConfig = SimConfig()) -> np.ndarray:
+    """``[ny, nx]`` the friction coefficient a stop from each cell brakes with: a stop may slide onto other ground, so
+    the lowest friction within the longest stopping distance (at ``max_speed`` on the scene's least friction)."""
+    mu = np.maximum(grid.friction, 0.0) * friction_scale
+    a_low = max(float(robot.braking_decel(float(mu[grid.occupancy == FREE].min(initial=np.inf)))), 1e-6) \
+        if np.any(grid.occupancy == FREE) else 1.0
+    reach = robot.max_speed * braking_reaction_time(robot, a_low / GRAVITY, config) + robot.max_speed**2 / (2 * a_low)
+    return min_filter(mu, int(np.ceil(reach / grid.resolution)))
 
 
 def braking_reaction_time(robot: RobotSpec, friction, config: SimConfig = SimConfig()):

@@ -7,7 +7,19 @@ traversal delay ``dT_WM >= 0`` and the consequence summary ``rho`` (tracking err
 the nearest obstacle. Never the ground-truth friction, rolling resistance, delay or lag. Supervised with a Huber
 loss on the simulator's physics-speed envelope ``s*`` (:func:`~pcntf_warp._src.sim.speed.effective_speed_grid`
 under the episode's regime: payload, delay, motor time constant, friction and rolling scales) at random free cells
-of the episode's scene. ``s_eff`` is bounded to ``(0, max_speed]`` by a sigmoid.
+of the episode's scene. Two heads (``PhysicsDecoderConfig.speed_head``):
+
+- ``"envelope"`` (beyond the paper; not the default, see the README's "The envelope speed head"): the networks
+  estimate what the robot cannot observe, the ground's rolling-resistance coefficient at ``x`` and the friction a
+  stop from ``x`` brakes with (from the context and the materials), and the actuation delay and motor time
+  constant (from the context alone), with the context's mass and payload columns held at their training means;
+  the simulator's own closed-form envelope
+  (:func:`envelope_speed`, the formulas of ``effective_speed_grid``) turns them into ``s_eff`` with the robot's
+  known mass, payload included, read from the context's meta part. So the payload acts through the physics (normal
+  load, inertia, braking), not through a network reading it out of its training range (the latent ``M`` may still
+  carry it). The estimates are also supervised with the simulator's values (:func:`estimate_loss`,
+  ``estimate_weight``): training labels, never inputs.
+- ``"mlp"`` (the default): one network from all inputs, bounded to ``(0, max_speed]`` by a sigmoid.
 
 **Consequences of a candidate** (from the latent rollout of its ``K`` commands): ``dT_WM`` [s], the extra time the
 executed progress costs against the commanded progress, ``K dt max(0, 1 - P_exec / P_cmd)`` with ``P_cmd`` the
@@ -29,6 +41,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ..errors import ArgumentError
+from ..scenes.robot import GRAVITY
 from .encoder import mlp
 
 #: Radius [m] within which the materials present are an input of the speed decoder.
@@ -71,6 +84,9 @@ def speed_inputs(grid, footprint_radius: float, cells=None):
     return free, mat, near.astype(np.float32), clearance.astype(np.float32)
 
 
+SPEED_HEADS = ("envelope", "mlp")
+
+
 @dataclass
 class PhysicsDecoderConfig:
     hidden: int = 128
@@ -80,6 +96,83 @@ class PhysicsDecoderConfig:
     lr: float = 2e-3
     huber_delta: float = 0.05  # [m/s]
     seed: int = 0
+    speed_head: str = "mlp"  # or "envelope" (see the module docstring)
+    # the envelope head's estimates supervised with the simulator's values (estimate_loss; training labels only)
+    estimate_weight: float = 1.0
+
+    def __post_init__(self):
+        if self.speed_head not in SPEED_HEADS:
+            raise ArgumentError(f"PhysicsDecoderConfig.speed_head must be one of {SPEED_HEADS}, got "
+                                f"{self.speed_head!r}")
+        if not (isinstance(self.estimate_weight, (int, float)) and np.isfinite(self.estimate_weight)
+                and self.estimate_weight >= 0):
+            raise ArgumentError(f"PhysicsDecoderConfig.estimate_weight must be a finite number >= 0, got "
+                                f"{self.estimate_weight!r}")
+
+
+#: Columns of the meta vector (``data.fields.META_COLUMNS``) the envelope head reads.
+META_MASS, META_PAYLOAD, META_WHEEL_RADIUS, META_MAX_SPEED, META_MAX_ACCEL = 0, 1, 3, 5, 7
+#: Ranges [s.i.] of the envelope head's estimates (sigmoids) and their initial values.
+ROLLING_RANGE, FRICTION_RANGE, DELAY_RANGE, TIME_CONSTANT_RANGE = 1.0, 1.5, 0.5, 1.0
+ROLLING_INIT, FRICTION_INIT, DELAY_INIT, TIME_CONSTANT_INIT = 0.05, 0.6, 0.05, 0.12
+
+
+@dataclass(frozen=True)
+class EnvelopeConstants:
+    """What the envelope head knows besides its estimates: the world model's meta statistics (to read the robot's
+    meta vector back from the context ``[M, meta_n]``), the robot's motor constants (not in the meta vector) and the
+    simulator's substep and friction regularisation."""
+
+    meta_mean: tuple[float, ...]
+    meta_std: tuple[float, ...]
+    max_wheel_torque: float  # [N m]
+    motor_no_load_speed: float  # [m/s]
+    substep: float  # [s]
+    slip_velocity: float  # [m/s]
+
+    @classmethod
+    def for_model(cls, model, robot, sim=None) -> "EnvelopeConstants":
+        """For a world model (its ``norm``) driving ``robot`` (a ``RobotSpec``) in the simulator ``sim``."""
+        from ..sim.config import SimConfig
+
+        if getattr(model.cfg, "payload_affine", False):
+            raise ArgumentError("the envelope speed head reads the robot's total mass from the context, which a "
+                                "payload_affine world model does not carry: use speed_head='mlp'")
+        sim = sim or SimConfig()
+        return cls(tuple(model.norm.meta_mean.tolist()), tuple(model.norm.meta_std.tolist()),
+                   float(robot.max_wheel_torque), float(robot.motor_no_load_speed), float(sim.h),
+                   float(sim.slip_velocity))
+
+
+def envelope_speed(mass, payload, wheel_radius, max_speed, max_accel, c_roll, friction, delay, time_constant, room,
+                   c: EnvelopeConstants):
+    """``s_eff`` [m/s] of :func:`~pcntf_warp._src.sim.speed.effective_speed_grid` in torch, per cell: total
+    ``mass`` and ``payload`` [kg], the rolling-resistance coefficient ``c_roll`` at the cell, the ``friction`` a stop
+    from it brakes with, the actuation ``delay`` [s] (the simulator rounds it up to whole substeps), the base robot's
+    motor ``time_constant`` [s] and the ``room`` to the nearest obstacle [m] (clearance less the footprint), all
+    broadcastable tensors; floored at 5% of ``max_speed``."""
+    base = mass - payload
+    normal = 0.5 * mass * GRAVITY
+    load = c_roll * normal * wheel_radius  # per wheel [N m]
+    v_motor = c.motor_no_load_speed * torch.relu(1.0 - load / c.max_wheel_torque)
+    # the proportional servo's droop, load r / K with K = 0.5 m_base r^2 / time_constant (RobotSpec.servo_gain)
+    v_servo = max_speed - load * time_constant / (0.5 * base * wheel_radius)
+    decel = torch.minimum(torch.clamp(2.0 * c.max_wheel_torque / (wheel_radius * mass), max=max_accel),
+                          friction * GRAVITY).clamp_min(1e-6)
+    ratio = torch.clamp(decel / max_accel, max=1.0)
+    lag = time_constant * mass / base * torch.clamp(-torch.log(torch.clamp(1.0 - ratio, min=1e-12)), max=1.0)
+    reaction = delay + lag + c.slip_velocity / (friction.clamp_min(1e-6) * GRAVITY) + c.substep
+    v_brake = torch.sqrt((decel * reaction) ** 2 + 2.0 * decel * room) - decel * reaction
+    speed = torch.minimum(torch.minimum(v_motor, v_servo), torch.minimum(v_brake, max_speed))
+    return torch.maximum(speed, 0.05 * max_speed)
+
+
+def _bounded(raw: torch.Tensor, limit: float) -> torch.Tensor:
+    return limit * torch.sigmoid(raw)
+
+
+def _logit(p: float) -> float:
+    return float(np.log(p / (1.0 - p)))
 
 
 def consequence_targets(batch, horizon: int) -> dict:
@@ -103,21 +196,79 @@ class PhysicsDecoders(nn.Module):
     """``s_eff`` and the consequence heads on a frozen world model's latents (see the module docstring)."""
 
     def __init__(self, ctx_dim: int, latent_dim: int, n_materials: int, max_speed: float,
-                 cfg: PhysicsDecoderConfig = PhysicsDecoderConfig()):
+                 cfg: PhysicsDecoderConfig = PhysicsDecoderConfig(), envelope: EnvelopeConstants | None = None):
         super().__init__()
         self.cfg, self.n_materials = cfg, n_materials
         self.ctx_dim, self.latent_dim = int(ctx_dim), int(latent_dim)
+        if cfg.speed_head == "mlp" and envelope is not None:
+            raise ArgumentError("the mlp speed head takes no EnvelopeConstants (they belong to the envelope head)")
+        self.envelope = envelope
         self.register_buffer("max_speed", torch.tensor(float(max_speed)))
-        self.speed_net = mlp([ctx_dim + 2 * n_materials + 1, cfg.hidden, cfg.hidden, 1])
+        # drawn for either head, so that the consequence heads start from the same weights whichever speed head
+        speed_mlp = mlp([ctx_dim + 2 * n_materials + 1, cfg.hidden, cfg.hidden, 1])
+        if cfg.speed_head == "mlp":
+            self.speed_net = speed_mlp
         # the consequence heads read the context, the latent at t and at t+K, and the mean commanded speed
         self.consequence_net = mlp([ctx_dim + 2 * latent_dim + 2, cfg.hidden, cfg.hidden, 4])
+        if cfg.speed_head == "mlp":
+            return
+        if envelope is None:
+            raise ArgumentError("the envelope speed head needs EnvelopeConstants (EnvelopeConstants.for_model)")
+        if len(envelope.meta_mean) > ctx_dim or len(envelope.meta_std) != len(envelope.meta_mean):
+            raise ArgumentError(f"EnvelopeConstants hold meta statistics of {len(envelope.meta_mean)} / "
+                                f"{len(envelope.meta_std)} columns for a context of {ctx_dim}")
+        self.register_buffer("meta_mean", torch.tensor(envelope.meta_mean, dtype=torch.float32))
+        self.register_buffer("meta_std", torch.tensor(envelope.meta_std, dtype=torch.float32))
+        # the ground at x (rolling coefficient, braking friction) and the actuation (delay, time constant)
+        self.ground_net = mlp([ctx_dim + 2 * n_materials, cfg.hidden, cfg.hidden, 2])
+        self.actuation_net = mlp([ctx_dim, cfg.hidden, 2])
+        with torch.no_grad():  # start from typical values
+            self.ground_net[-1].bias.copy_(torch.tensor([_logit(ROLLING_INIT / ROLLING_RANGE),
+                                                         _logit(FRICTION_INIT / FRICTION_RANGE)]))
+            self.actuation_net[-1].bias.copy_(torch.tensor([_logit(DELAY_INIT / DELAY_RANGE),
+                                                            _logit(TIME_CONSTANT_INIT / TIME_CONSTANT_RANGE)]))
 
     def speed(self, ctx: torch.Tensor, material: torch.Tensor, nearby: torch.Tensor,
               clearance: torch.Tensor) -> torch.Tensor:
         """``s_eff [N]`` [m/s] for contexts ``ctx [N, c]``, material one-hots ``[N, m]``, nearby multi-hots
-        ``[N, m]`` and clearances ``[N]`` [m] (clipped at 2 m)."""
-        x = torch.cat([ctx, material, nearby, clearance.clamp(0.0, 2.0).unsqueeze(-1)], -1)
-        return self.max_speed * torch.sigmoid(self.speed_net(x).squeeze(-1))
+        ``[N, m]`` and clearances ``[N]`` [m] (the mlp head reads them clipped at 2 m)."""
+        if self.cfg.speed_head == "mlp":
+            x = torch.cat([ctx, material, nearby, clearance.clamp(0.0, 2.0).unsqueeze(-1)], -1)
+            return self.max_speed * torch.sigmoid(self.speed_net(x).squeeze(-1))
+        est = self.physical_estimates(ctx, material, nearby)
+        meta = ctx[:, -len(self.meta_mean):] * self.meta_std + self.meta_mean
+        col = lambda k: meta[:, k]  # noqa: E731
+        return envelope_speed(col(META_MASS), col(META_PAYLOAD), col(META_WHEEL_RADIUS), col(META_MAX_SPEED),
+                              col(META_MAX_ACCEL), est["rolling"], est["friction"], est["delay"],
+                              est["time_constant"], clearance.clamp_min(0.0), self.envelope)
+
+    def reads_meta_of(self, model) -> bool:
+        """Whether this decoder reads the meta vector of ``model``'s contexts right: always for the mlp head; for
+        the envelope head, when it was built with ``model``'s meta statistics."""
+        if self.cfg.speed_head == "mlp":
+            return True
+        norm = model.norm
+        return (tuple(norm.meta_mean.shape) == tuple(self.meta_mean.shape)
+                and torch.allclose(norm.meta_mean.float(), self.meta_mean.float(), rtol=1e-6, atol=1e-6)
+                and torch.allclose(norm.meta_std.float(), self.meta_std.float(), rtol=1e-6, atol=1e-6))
+
+    def _without_mass(self, ctx: torch.Tensor) -> torch.Tensor:
+        """The context with the total mass and payload at their training means (0 once normalised): the ground
+        and the actuation do not depend on the payload, which reaches ``s_eff`` through the envelope alone."""
+        keep = torch.ones(ctx.shape[-1], dtype=ctx.dtype, device=ctx.device)
+        first = ctx.shape[-1] - len(self.meta_mean)
+        keep[first + META_MASS] = 0.0
+        keep[first + META_PAYLOAD] = 0.0
+        return ctx * keep
+
+    def physical_estimates(self, ctx: torch.Tensor, material: torch.Tensor, nearby: torch.Tensor) -> dict:
+        """The envelope head's estimates ``[N]`` each: ``rolling`` (coefficient at x), ``friction`` (braking),
+        ``delay`` [s] and ``time_constant`` [s]."""
+        ctx = self._without_mass(ctx)
+        g = self.ground_net(torch.cat([ctx, material, nearby], -1))
+        a = self.actuation_net(ctx)
+        return {"rolling": _bounded(g[:, 0], ROLLING_RANGE), "friction": _bounded(g[:, 1], FRICTION_RANGE),
+                "delay": _bounded(a[:, 0], DELAY_RANGE), "time_constant": _bounded(a[:, 1], TIME_CONSTANT_RANGE)}
 
     def consequences(self, ctx, z0, z1, cmd) -> dict:
         """Heads for rollouts from ``z0 [N, d]`` to ``z1 [N, d]`` under commands ``cmd [N, K, 2]``."""
@@ -141,6 +292,15 @@ class SceneSpeeds:
         self._targets: dict = {}
         self._inputs: dict = {}
 
+    def robot(self):
+        """The first scene's robot, checked to share its motor constants (the envelope head's, not in the meta
+        vector) with every other scene's."""
+        motors = {(s.robot.max_wheel_torque, s.robot.motor_no_load_speed) for s in self.scenes}
+        if len(motors) != 1:
+            raise ArgumentError(f"the dataset's scenes carry {len(motors)} different motors (stall torque, no-load "
+                                "speed); the envelope speed head takes one robot's")
+        return self.scenes[0].robot
+
     def inputs(self, scene_id: int):
         """``(free cell indices [F, 2] (iy, ix), material one-hot [F, m], nearby multi-hot [F, m], clearance [F])``."""
         if scene_id not in self._inputs:
@@ -150,17 +310,31 @@ class SceneSpeeds:
 
     def targets(self, scene_id: int, config_id: int, surface_id: int) -> np.ndarray:
         """``s*`` at the free cells of :meth:`inputs` under the regime."""
+        return self._labels(scene_id, config_id, surface_id)[0]
+
+    def estimate_targets(self, scene_id: int, config_id: int, surface_id: int) -> np.ndarray:
+        """``[F, 4]`` what the envelope head estimates, as the simulator has it at the free cells of :meth:`inputs`
+        under the regime: rolling-resistance coefficient, braking friction, actuation delay [s], motor time constant
+        [s] (training labels only, never inputs). The braking friction is the least within the loaded robot's
+        stopping reach (:func:`~pcntf_warp._src.sim.speed.braking_friction`), so unlike the others it depends on the
+        payload and the actuation: a longer reach takes in more ground."""
+        return self._labels(scene_id, config_id, surface_id)[1]
+
+    def _labels(self, scene_id: int, config_id: int, surface_id: int):
         key = (scene_id, config_id, surface_id)
         if key not in self._targets:
-            from ..sim.speed import effective_speed_grid
+            from ..sim.speed import braking_friction, effective_speed_grid
 
             scene = self.scenes[scene_id]
             payload, delay, tau = self.cfg["configs"][config_id]
             mu, crr = self.cfg["surfaces"][surface_id]
             robot = scene.robot.with_(payload_mass=payload, actuation_delay=delay, motor_time_constant=tau)
             s = effective_speed_grid(scene.grid, robot, friction_scale=mu, rolling_scale=crr)
-            free = self.inputs(scene_id)[0]
-            self._targets[key] = s[free[:, 0], free[:, 1]]
+            iy, ix = self.inputs(scene_id)[0].T
+            rolling = np.maximum(scene.grid.rolling_resistance[iy, ix], 0.0) * crr
+            est = np.stack([rolling, braking_friction(scene.grid, robot, mu)[iy, ix], np.full_like(rolling, delay),
+                            np.full_like(rolling, tau)], -1).astype(np.float32)
+            self._targets[key] = (s[iy, ix], est)
         return self._targets[key]
 
 
@@ -194,7 +368,9 @@ def window_latents(model, windows, batch_size: int = 128) -> dict:
 
 
 def _speed_batch(lat: dict, speeds: SceneSpeeds, idx: np.ndarray, cells: int, rng: np.random.Generator):
-    ctx, mat, near, clear, tgt = [], [], [], [], []
+    """``(inputs of PhysicsDecoders.speed, s* [N], estimate targets [N, 4])`` at ``cells`` random free cells of each
+    window's scene."""
+    ctx, mat, near, clear, tgt, est = [], [], [], [], [], []
     for i in idx:
         sid, cid, gid = (int(lat[k][i]) for k in ("scene_id", "config_id", "surface_id"))
         free, m, n, c = speeds.inputs(sid)
@@ -205,17 +381,30 @@ def _speed_batch(lat: dict, speeds: SceneSpeeds, idx: np.ndarray, cells: int, rn
         near.append(torch.from_numpy(n[j]))
         clear.append(torch.from_numpy(c[j]))
         tgt.append(torch.from_numpy(s[j]))
-    return (torch.cat(ctx), torch.cat(mat), torch.cat(near), torch.cat(clear)), torch.cat(tgt)
+        est.append(torch.from_numpy(speeds.estimate_targets(sid, cid, gid)[j]))
+    return (torch.cat(ctx), torch.cat(mat), torch.cat(near), torch.cat(clear)), torch.cat(tgt), torch.cat(est)
+
+
+def estimate_loss(est: dict, target: torch.Tensor) -> torch.Tensor:
+    """Huber loss of the envelope head's estimates against the simulator's values ``[N, 4]``: the rolling
+    coefficient and the braking friction in log (relative errors, floored at ``1e-4``: ground without rolling
+    resistance or friction), delay and time constant in units of 0.05 s."""
+    log = lambda x: torch.log(x.clamp_min(1e-4))  # noqa: E731
+    parts = torch.stack([log(est["rolling"]) - log(target[:, 0]), log(est["friction"]) - log(target[:, 1]),
+                         (est["delay"] - target[:, 2]) / 0.05, (est["time_constant"] - target[:, 3]) / 0.05], -1)
+    return F.huber_loss(parts, torch.zeros_like(parts))
 
 
 def train_physics_decoders(lat: dict, speeds: SceneSpeeds, max_speed: float,
-                           cfg: PhysicsDecoderConfig = PhysicsDecoderConfig()) -> PhysicsDecoders:
-    """Fit :class:`PhysicsDecoders` on the latents of :func:`window_latents` (training windows)."""
+                           cfg: PhysicsDecoderConfig = PhysicsDecoderConfig(),
+                           envelope: EnvelopeConstants | None = None) -> PhysicsDecoders:
+    """Fit :class:`PhysicsDecoders` on the latents of :func:`window_latents` (training windows); the envelope head
+    needs ``envelope`` (:meth:`EnvelopeConstants.for_model` of the world model and the dataset's robot)."""
     if len(lat["ctx"]) < 2:
         raise ArgumentError("physics decoders need at least two training windows")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        dec = PhysicsDecoders(lat["ctx"].shape[1], lat["z0"].shape[1], speeds.n_materials, max_speed, cfg)
+        dec = PhysicsDecoders(lat["ctx"].shape[1], lat["z0"].shape[1], speeds.n_materials, max_speed, cfg, envelope)
     opt = torch.optim.AdamW(dec.parameters(), lr=cfg.lr, weight_decay=1e-4)
     rng = np.random.default_rng(cfg.seed)
     scale = {k: lat[k].std().clamp_min(1e-3) for k in ("dT", "tracking")}
@@ -224,8 +413,10 @@ def train_physics_decoders(lat: dict, speeds: SceneSpeeds, max_speed: float,
         for g in opt.param_groups:
             g["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * step / cfg.steps)))
         idx = rng.integers(0, n, size=min(cfg.batch_windows, n))
-        x, target = _speed_batch(lat, speeds, idx, cfg.cells_per_window, rng)
+        x, target, est_target = _speed_batch(lat, speeds, idx, cfg.cells_per_window, rng)
         loss = F.huber_loss(dec.speed(*x), target, delta=cfg.huber_delta) / cfg.huber_delta
+        if cfg.speed_head == "envelope" and cfg.estimate_weight > 0:
+            loss = loss + cfg.estimate_weight * estimate_loss(dec.physical_estimates(*x[:3]), est_target)
         it = torch.as_tensor(idx)
         c = dec.consequences(lat["ctx"][it], lat["z0"][it], lat["z1"][it], lat["cmd"][it])
         loss = loss + F.huber_loss(c["dT"] / scale["dT"], lat["dT"][it] / scale["dT"])
@@ -249,7 +440,7 @@ def evaluate_physics_decoders(dec: PhysicsDecoders, lat: dict, speeds: SceneSpee
     pred, true, payload, friction = [], [], [], []
     for s in range(0, len(idx), 64):
         chunk = idx[s : s + 64]
-        x, t = _speed_batch(lat, speeds, chunk, cells, rng)
+        x, t, _ = _speed_batch(lat, speeds, chunk, cells, rng)
         pred.append(dec.speed(*x))
         true.append(t)
         payload.append(lat["regime"][chunk, 0].repeat_interleave(cells))
@@ -282,7 +473,7 @@ def save_physics_decoders(path, dec: PhysicsDecoders, world_model: str, meta: di
     from ..io import atomic_path
 
     dims = dict(ctx_dim=dec.ctx_dim, latent_dim=dec.latent_dim, n_materials=dec.n_materials,
-                max_speed=float(dec.max_speed))
+                max_speed=float(dec.max_speed), envelope=None if dec.envelope is None else asdict(dec.envelope))
     with atomic_path(path) as tmp:
         torch.save({"kind": "physics_decoders", "config": asdict(dec.cfg), "dims": dims,
                     "state_dict": dec.state_dict(), "world_model": str(world_model), "meta": dict(meta or {})}, tmp)
@@ -305,8 +496,12 @@ def load_physics_decoders(path, label: str = "--physics") -> PhysicsDecoders:
         raise CheckpointError(f"{label}: {path} is not a physics-decoder checkpoint (written by "
                               "train/train_physics_decoders.py)")
     d = ck["dims"]
-    dec = PhysicsDecoders(d["ctx_dim"], d["latent_dim"], d["n_materials"], d["max_speed"],
-                          PhysicsDecoderConfig(**ck["config"]))
+    try:  # decoders written before the envelope head have the mlp head and no "speed_head" entry
+        cfg = PhysicsDecoderConfig(**{"speed_head": "mlp", **ck["config"]})
+        envelope = EnvelopeConstants(**d["envelope"]) if d.get("envelope") is not None else None
+        dec = PhysicsDecoders(d["ctx_dim"], d["latent_dim"], d["n_materials"], d["max_speed"], cfg, envelope)
+    except (TypeError, ValueError, ArgumentError) as exc:
+        raise CheckpointError(f"{label}: {path} holds a bad decoder configuration ({exc})") from None
     try:
         dec.load_state_dict(ck["state_dict"])
     except RuntimeError as exc:
