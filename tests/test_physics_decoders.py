@@ -297,3 +297,41 @@ def test_envelope_speed_gradient_matches_finite_differences():
 
     assert torch.autograd.gradcheck(speed, args, eps=1e-7, atol=1e-5, rtol=1e-4)
 
+
+
+def _train_script():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "train" / "train_physics_decoders.py"
+    spec = importlib.util.spec_from_file_location("train_physics_decoders", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("argv, names, existing", [
+    (["--speed-head", "table"], ["--speed-head", "table"], False),
+    (["--data", "{tmp}/no_data"], ["no_data"], False),
+    ([], ["physics.json", "--force"], True),
+])
+def test_bad_inputs_of_the_decoder_training_script(tmp_path, capsys, argv, names, existing):
+    """``train/train_physics_decoders.py``: one error line naming the argument, exit 2, nothing written."""
+    out = tmp_path / "out"
+    if existing:
+        out.mkdir()
+        (out / "physics.json").write_text("{}")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    full = ["--elwm", str(tmp_path / "e"), "--generic", str(tmp_path / "g"), "--out", str(out), *argv]
+    try:
+        code = _train_script().main(full)
+    except SystemExit as exc:  # argparse
+        code = exc.code
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip() and "error" in line]
+    assert code == 2 and len(err) == 1, err
+    for name in names:
+        assert name.replace("{tmp}", str(tmp_path)) in err[0], err[0]
+    if existing:
+        assert sorted(p.name for p in out.iterdir()) == ["physics.json"]
+        assert (out / "physics.json").read_text() == "{}"
+    else:
+        assert not out.exists()

@@ -307,15 +307,14 @@ def load_world_models(names, elwm_dir, generic_dir, physics_dir, finetuned_dir=N
             raise CheckpointError(f"--{option}: {folder} is a payload_affine world model, which the planner does not "
                                   "support yet (its physics decoders would not see the payload); give a model "
                                   "trained without --payload-affine")
-        dec = load_physics_decoders(path, label="--finetuned" if name == "elwm-ft" else "--physics")
+        label = "--finetuned" if name == "elwm-ft" else "--physics"
+        dec = load_physics_decoders(path, label=label)
         ctx, lat = wm.cfg.slow_dim + wm.cfg.meta_dim, wm.cfg.d_z
         got = (dec.ctx_dim, dec.latent_dim)
         if got != (ctx, lat):
-            label = "--finetuned" if name == "elwm-ft" else "--physics"
             raise CheckpointError(f"{label}: {path} reads contexts of {got[0]} and latents of {got[1]}, the "
                                   f"--{option} model {folder} gives {ctx} and {lat} (decoders of another model?)")
         if not dec.reads_meta_of(wm):
-            label = "--finetuned" if name == "elwm-ft" else "--physics"
             raise CheckpointError(f"{label}: {path} reads the robot's mass with meta statistics other than those of "
                                   f"the --{option} model {folder} (decoders of another model?)")
         setattr(models, "finetuned" if name == "elwm-ft" else name, wm)

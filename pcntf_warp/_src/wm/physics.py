@@ -232,15 +232,21 @@ class PhysicsDecoders(nn.Module):
               clearance: torch.Tensor) -> torch.Tensor:
         """``s_eff [N]`` [m/s] for contexts ``ctx [N, c]``, material one-hots ``[N, m]``, nearby multi-hots
         ``[N, m]`` and clearances ``[N]`` [m] (the mlp head reads them clipped at 2 m)."""
+        return self.speed_and_estimates(ctx, material, nearby, clearance)[0]
+
+    def speed_and_estimates(self, ctx: torch.Tensor, material: torch.Tensor, nearby: torch.Tensor,
+                            clearance: torch.Tensor):
+        """``(s_eff [N], estimates)``: :meth:`speed` and, for the envelope head, the :meth:`physical_estimates` it
+        was computed from (``None`` for the mlp head), so that training evaluates the networks once."""
         if self.cfg.speed_head == "mlp":
             x = torch.cat([ctx, material, nearby, clearance.clamp(0.0, 2.0).unsqueeze(-1)], -1)
-            return self.max_speed * torch.sigmoid(self.speed_net(x).squeeze(-1))
+            return self.max_speed * torch.sigmoid(self.speed_net(x).squeeze(-1)), None
         est = self.physical_estimates(ctx, material, nearby)
         meta = ctx[:, -len(self.meta_mean):] * self.meta_std + self.meta_mean
         col = lambda k: meta[:, k]  # noqa: E731
         return envelope_speed(col(META_MASS), col(META_PAYLOAD), col(META_WHEEL_RADIUS), col(META_MAX_SPEED),
                               col(META_MAX_ACCEL), est["rolling"], est["friction"], est["delay"],
-                              est["time_constant"], clearance.clamp_min(0.0), self.envelope)
+                              est["time_constant"], clearance.clamp_min(0.0), self.envelope), est
 
     def reads_meta_of(self, model) -> bool:
         """Whether this decoder reads the meta vector of ``model``'s contexts right: always for the mlp head; for
@@ -367,9 +373,10 @@ def window_latents(model, windows, batch_size: int = 128) -> dict:
     return res
 
 
-def _speed_batch(lat: dict, speeds: SceneSpeeds, idx: np.ndarray, cells: int, rng: np.random.Generator):
-    """``(inputs of PhysicsDecoders.speed, s* [N], estimate targets [N, 4])`` at ``cells`` random free cells of each
-    window's scene."""
+def _speed_batch(lat: dict, speeds: SceneSpeeds, idx: np.ndarray, cells: int, rng: np.random.Generator,
+                 estimates: bool = False):
+    """``(inputs of PhysicsDecoders.speed, s* [N], estimate targets [N, 4] or None)`` at ``cells`` random free cells
+    of each window's scene (the estimate targets with ``estimates``)."""
     ctx, mat, near, clear, tgt, est = [], [], [], [], [], []
     for i in idx:
         sid, cid, gid = (int(lat[k][i]) for k in ("scene_id", "config_id", "surface_id"))
@@ -381,8 +388,10 @@ def _speed_batch(lat: dict, speeds: SceneSpeeds, idx: np.ndarray, cells: int, rn
         near.append(torch.from_numpy(n[j]))
         clear.append(torch.from_numpy(c[j]))
         tgt.append(torch.from_numpy(s[j]))
-        est.append(torch.from_numpy(speeds.estimate_targets(sid, cid, gid)[j]))
-    return (torch.cat(ctx), torch.cat(mat), torch.cat(near), torch.cat(clear)), torch.cat(tgt), torch.cat(est)
+        if estimates:
+            est.append(torch.from_numpy(speeds.estimate_targets(sid, cid, gid)[j]))
+    return ((torch.cat(ctx), torch.cat(mat), torch.cat(near), torch.cat(clear)), torch.cat(tgt),
+            torch.cat(est) if estimates else None)
 
 
 def estimate_loss(est: dict, target: torch.Tensor) -> torch.Tensor:
@@ -413,10 +422,12 @@ def train_physics_decoders(lat: dict, speeds: SceneSpeeds, max_speed: float,
         for g in opt.param_groups:
             g["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * step / cfg.steps)))
         idx = rng.integers(0, n, size=min(cfg.batch_windows, n))
-        x, target, est_target = _speed_batch(lat, speeds, idx, cfg.cells_per_window, rng)
-        loss = F.huber_loss(dec.speed(*x), target, delta=cfg.huber_delta) / cfg.huber_delta
-        if cfg.speed_head == "envelope" and cfg.estimate_weight > 0:
-            loss = loss + cfg.estimate_weight * estimate_loss(dec.physical_estimates(*x[:3]), est_target)
+        supervise_estimates = cfg.speed_head == "envelope" and cfg.estimate_weight > 0
+        x, target, est_target = _speed_batch(lat, speeds, idx, cfg.cells_per_window, rng, supervise_estimates)
+        speed, est = dec.speed_and_estimates(*x)
+        loss = F.huber_loss(speed, target, delta=cfg.huber_delta) / cfg.huber_delta
+        if supervise_estimates:
+            loss = loss + cfg.estimate_weight * estimate_loss(est, est_target)
         it = torch.as_tensor(idx)
         c = dec.consequences(lat["ctx"][it], lat["z0"][it], lat["z1"][it], lat["cmd"][it])
         loss = loss + F.huber_loss(c["dT"] / scale["dT"], lat["dT"][it] / scale["dT"])
