@@ -80,7 +80,8 @@ def untrained_elwm(fixtures: Path) -> None:
 def elwm_and_wrong_decoders(fixtures: Path) -> None:
     """A ``setup``: :func:`untrained_elwm` plus ``{fixtures}/phys/elwm_physics.pt`` sized for another model
     (contexts of 5, latents of 7)."""
-    from pcntf_warp.wm import PhysicsDecoders, save_physics_decoders
+    from pcntf_warp.wm import PhysicsDecoderConfig, PhysicsDecoders, save_physics_decoders
 
     untrained_elwm(fixtures)
-    save_physics_decoders(fixtures / "phys" / "elwm_physics.pt", PhysicsDecoders(5, 7, 7, 1.0), "elsewhere")
+    wrong = PhysicsDecoders(5, 7, 7, 1.0, PhysicsDecoderConfig(speed_head="mlp"))
+    save_physics_decoders(fixtures / "phys" / "elwm_physics.pt", wrong, "elsewhere")

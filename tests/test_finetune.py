@@ -41,7 +41,7 @@ def _models(scene, dtype):
     mcfg = replace(mcfg, fp_max_iters=0, fp_grad_iters=6, image_hw=(12, 16), horizon=CYCLES)
     model = build_model("elwm", mcfg).to(dtype)
     dec = PhysicsDecoders(mcfg.slow_dim + mcfg.meta_dim, mcfg.d_z, N_MATERIAL_CLASSES, scene.robot.max_speed,
-                          PhysicsDecoderConfig(hidden=16)).to(dtype)
+                          PhysicsDecoderConfig(hidden=16, speed_head="mlp")).to(dtype)
     centre, half = scene_box(scene.grid)
     fld = TimeField(FieldConfig.quick(encoding="fourier"), centre, half, max_speed=scene.robot.max_speed).to(dtype)
     return model, dec, fld

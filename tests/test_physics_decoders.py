@@ -152,7 +152,7 @@ def test_envelope_speed_is_bounded_and_falls_with_the_payload():
     dec = PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE)
     ctx, mat, near, clear = _envelope_inputs(200, 3)
     with torch.no_grad():
-        for head in (dec.ground_net, dec.actuation_net):  # estimates spread over their ranges
+        for head in (dec.ground_net, dec.actuation_net, dec.rolling_net):  # estimates spread over their ranges
             head[-1].weight.mul_(40.0)
         speeds = []
         for payload in (0.0, 16.0, 48.0, 80.0):
@@ -190,6 +190,33 @@ def test_envelope_decoders_round_trip_and_old_decoders_load_as_mlp(tmp_path):
     assert PhysicsDecoders(12, 6, 3, 1.0, PhysicsDecoderConfig(speed_head="mlp")).reads_meta_of(None)
 
 
+def test_rolling_coefficient_reads_the_map_and_the_robot_unless_told_to_read_the_latent(tmp_path):
+    """By default the rolling coefficient ignores the latent context ``M`` (it would read a payload outside
+    training as rolling resistance); the friction and the actuation read it. An envelope checkpoint written before
+    the option read ``M`` for the rolling coefficient too, and loads that way."""
+    from pcntf_warp._src.wm.physics import load_physics_decoders, save_physics_decoders
+
+    ctx, mat, near, _ = _envelope_inputs(100, 3)
+    moved = ctx.clone()
+    moved[:, :4] += torch.randn(100, 4, generator=torch.Generator().manual_seed(1))  # only M changes
+    for reads in (False, True):
+        torch.manual_seed(0)
+        dec = PhysicsDecoders(12, 6, 3, 1.0, replace(ENVELOPE_HEAD, rolling_reads_latent=reads), ENVELOPE).eval()
+        with torch.no_grad():
+            a, b = dec.physical_estimates(ctx, mat, near), dec.physical_estimates(moved, mat, near)
+        assert torch.equal(a["rolling"], b["rolling"]) is not reads
+        for name in ("friction", "delay", "time_constant"):
+            assert (a[name] - b[name]).abs().max() > 1e-4
+        assert (a["rolling"] != dec.physical_estimates(ctx, mat.roll(1, 1), near)["rolling"]).any()  # the map
+    save_physics_decoders(tmp_path / "old.pt", dec, "here")
+    ck = torch.load(tmp_path / "old.pt", weights_only=False)
+    del ck["config"]["rolling_reads_latent"]
+    torch.save(ck, tmp_path / "old.pt")
+    old = load_physics_decoders(tmp_path / "old.pt")
+    assert old.cfg.rolling_reads_latent and torch.equal(old.speed(*_envelope_inputs(50, 3)),
+                                                        dec.speed(*_envelope_inputs(50, 3)))
+
+
 def test_consequence_heads_start_alike_whichever_speed_head():
     torch.manual_seed(3)
     a = PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE)
@@ -203,6 +230,7 @@ def test_consequence_heads_start_alike_whichever_speed_head():
     (lambda: PhysicsDecoderConfig(speed_head="table"), "speed_head must be one of"),
     (lambda: PhysicsDecoderConfig(estimate_weight=-1.0), "estimate_weight must be a finite number >= 0"),
     (lambda: PhysicsDecoderConfig(estimate_weight=float("nan")), "estimate_weight must be a finite number >= 0"),
+    (lambda: PhysicsDecoderConfig(rolling_reads_latent="yes"), "rolling_reads_latent must be a bool"),
     (lambda: PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD), "needs EnvelopeConstants"),
     (lambda: PhysicsDecoders(4, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE),
      "meta statistics of 8 / 8 columns for a context of 4"),

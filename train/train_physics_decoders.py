@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python train/train_physics_decoders.py --elwm runs/bench_wm/elwm_seed0
 --generic runs/bench_wm/generic_seed0 [--data data/wm] [--out runs/physics] [--steps N] [--speed-head mlp|envelope]
-[--force]``
+[--rolling-reads-latent] [--force]``
 
 Success looks like: ``OUT/physics.json`` holds, for each world model and each evaluated split (``val``, the three
 extrapolation splits, ``heldout_scene``), the ``s_eff`` error against the simulator's envelope ``s*`` (MAE,
@@ -45,9 +45,12 @@ def main(argv=None) -> int:
     parser.add_argument("--data", default=DEFAULT_DATA, help="dataset folder (default data/wm)")
     parser.add_argument("--out", default="runs/physics", help="output folder (default runs/physics)")
     parser.add_argument("--steps", type=int, default=2000, help="decoder training steps (default 2000)")
-    parser.add_argument("--speed-head", choices=SPEED_HEADS, default="mlp",
-                        help="s_eff head: one network (mlp, default) or the simulator's envelope on estimated ground "
-                             "and actuation (envelope; README: better speed figures, mixed navigation)")
+    parser.add_argument("--speed-head", choices=SPEED_HEADS, default="envelope",
+                        help="s_eff head: the simulator's envelope on estimated ground and actuation (envelope, "
+                             "default) or one network (mlp, the default before 2026-12-24)")
+    parser.add_argument("--rolling-reads-latent", action="store_true",
+                        help="envelope head: the rolling coefficient reads the latent context M too (before "
+                             "2026-12-24: README, 'The rolling coefficient from the map')")
     parser.add_argument("--force", action="store_true", help="replace existing outputs")
     args = parser.parse_args(argv)
     out = Path(args.out)
@@ -62,7 +65,8 @@ def main(argv=None) -> int:
             model = load_checkpoint(folder, expect=name, label=f"--{name}")
             lat = {s: window_latents(model, w) for s, w in windows.items()}
             robot = speeds.robot() if args.speed_head == "envelope" else speeds.scenes[0].robot
-            cfg = PhysicsDecoderConfig(steps=args.steps, speed_head=args.speed_head)
+            cfg = PhysicsDecoderConfig(steps=args.steps, speed_head=args.speed_head,
+                                       rolling_reads_latent=args.rolling_reads_latent)
             envelope = EnvelopeConstants.for_model(model, robot) if args.speed_head == "envelope" else None
             dec = train_physics_decoders(lat["train"], speeds, float(robot.max_speed), cfg, envelope)
             out.mkdir(parents=True, exist_ok=True)

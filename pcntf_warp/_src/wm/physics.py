@@ -9,17 +9,21 @@ loss on the simulator's physics-speed envelope ``s*`` (:func:`~pcntf_warp._src.s
 under the episode's regime: payload, delay, motor time constant, friction and rolling scales) at random free cells
 of the episode's scene. Two heads (``PhysicsDecoderConfig.speed_head``):
 
-- ``"envelope"`` (beyond the paper; not the default, see the README's "The envelope speed head"): the networks
-  estimate what the robot cannot observe, the ground's rolling-resistance coefficient at ``x`` and the friction a
-  stop from ``x`` brakes with (from the context and the materials), and the actuation delay and motor time
-  constant (from the context alone), with the context's mass and payload columns held at their training means;
+- ``"envelope"`` (beyond the paper; the default since 2026-12-24, see the README's "The envelope speed head" and
+  "The rolling coefficient from the map"): the networks
+  estimate what the robot cannot observe, the ground's rolling-resistance coefficient at ``x`` (from the materials
+  and the robot's meta vector: ``M`` adds nothing to it in distribution and carries the payload, which it would
+  read as rolling resistance under payloads outside training; ``rolling_reads_latent`` restores the context as an
+  input), the friction a stop from ``x`` brakes with (from the context and the materials), and the actuation delay
+  and motor time constant (from the context alone), with the context's mass and payload columns held at their
+  training means;
   the simulator's own closed-form envelope
   (:func:`envelope_speed`, the formulas of ``effective_speed_grid``) turns them into ``s_eff`` with the robot's
   known mass, payload included, read from the context's meta part. So the payload acts through the physics (normal
   load, inertia, braking), not through a network reading it out of its training range (the latent ``M`` may still
   carry it). The estimates are also supervised with the simulator's values (:func:`estimate_loss`,
   ``estimate_weight``): training labels, never inputs.
-- ``"mlp"`` (the default): one network from all inputs, bounded to ``(0, max_speed]`` by a sigmoid.
+- ``"mlp"`` (the default before): one network from all inputs, bounded to ``(0, max_speed]`` by a sigmoid.
 
 **Consequences of a candidate** (from the latent rollout of its ``K`` commands): ``dT_WM`` [s], the extra time the
 executed progress costs against the commanded progress, ``K dt max(0, 1 - P_exec / P_cmd)`` with ``P_cmd`` the
@@ -96,14 +100,20 @@ class PhysicsDecoderConfig:
     lr: float = 2e-3
     huber_delta: float = 0.05  # [m/s]
     seed: int = 0
-    speed_head: str = "mlp"  # or "envelope" (see the module docstring)
+    speed_head: str = "envelope"  # or "mlp" (see the module docstring)
     # the envelope head's estimates supervised with the simulator's values (estimate_loss; training labels only)
     estimate_weight: float = 1.0
+    # whether the envelope head's rolling coefficient reads the latent context M (False: the materials and the
+    # robot's meta vector only; envelope checkpoints written before this option read it, and load with True)
+    rolling_reads_latent: bool = False
 
     def __post_init__(self):
         if self.speed_head not in SPEED_HEADS:
             raise ArgumentError(f"PhysicsDecoderConfig.speed_head must be one of {SPEED_HEADS}, got "
                                 f"{self.speed_head!r}")
+        if not isinstance(self.rolling_reads_latent, bool):
+            raise ArgumentError(f"PhysicsDecoderConfig.rolling_reads_latent must be a bool, got "
+                                f"{self.rolling_reads_latent!r}")
         if not (isinstance(self.estimate_weight, (int, float)) and np.isfinite(self.estimate_weight)
                 and self.estimate_weight >= 0):
             raise ArgumentError(f"PhysicsDecoderConfig.estimate_weight must be a finite number >= 0, got "
@@ -219,14 +229,21 @@ class PhysicsDecoders(nn.Module):
                                 f"{len(envelope.meta_std)} columns for a context of {ctx_dim}")
         self.register_buffer("meta_mean", torch.tensor(envelope.meta_mean, dtype=torch.float32))
         self.register_buffer("meta_std", torch.tensor(envelope.meta_std, dtype=torch.float32))
-        # the ground at x (rolling coefficient, braking friction) and the actuation (delay, time constant)
-        self.ground_net = mlp([ctx_dim + 2 * n_materials, cfg.hidden, cfg.hidden, 2])
+        # the ground at x (braking friction, and the rolling coefficient when it reads the latent) and the actuation
+        # (delay, time constant); the rolling coefficient from the map and the robot otherwise (rolling_net)
+        ground = [_logit(FRICTION_INIT / FRICTION_RANGE)]
+        if cfg.rolling_reads_latent:
+            ground.insert(0, _logit(ROLLING_INIT / ROLLING_RANGE))
+        self.ground_net = mlp([ctx_dim + 2 * n_materials, cfg.hidden, cfg.hidden, len(ground)])
         self.actuation_net = mlp([ctx_dim, cfg.hidden, 2])
+        if not cfg.rolling_reads_latent:
+            self.rolling_net = mlp([len(envelope.meta_mean) + 2 * n_materials, cfg.hidden, cfg.hidden, 1])
         with torch.no_grad():  # start from typical values
-            self.ground_net[-1].bias.copy_(torch.tensor([_logit(ROLLING_INIT / ROLLING_RANGE),
-                                                         _logit(FRICTION_INIT / FRICTION_RANGE)]))
+            self.ground_net[-1].bias.copy_(torch.tensor(ground))
             self.actuation_net[-1].bias.copy_(torch.tensor([_logit(DELAY_INIT / DELAY_RANGE),
                                                             _logit(TIME_CONSTANT_INIT / TIME_CONSTANT_RANGE)]))
+            if not cfg.rolling_reads_latent:
+                self.rolling_net[-1].bias.fill_(_logit(ROLLING_INIT / ROLLING_RANGE))
 
     def speed(self, ctx: torch.Tensor, material: torch.Tensor, nearby: torch.Tensor,
               clearance: torch.Tensor) -> torch.Tensor:
@@ -273,7 +290,11 @@ class PhysicsDecoders(nn.Module):
         ctx = self._without_mass(ctx)
         g = self.ground_net(torch.cat([ctx, material, nearby], -1))
         a = self.actuation_net(ctx)
-        return {"rolling": _bounded(g[:, 0], ROLLING_RANGE), "friction": _bounded(g[:, 1], FRICTION_RANGE),
+        if self.cfg.rolling_reads_latent:
+            rolling = g[:, 0]
+        else:  # the meta part of the context: the robot's known configuration, its mass held as above
+            rolling = self.rolling_net(torch.cat([ctx[:, -len(self.meta_mean):], material, nearby], -1))[:, 0]
+        return {"rolling": _bounded(rolling, ROLLING_RANGE), "friction": _bounded(g[:, -1], FRICTION_RANGE),
                 "delay": _bounded(a[:, 0], DELAY_RANGE), "time_constant": _bounded(a[:, 1], TIME_CONSTANT_RANGE)}
 
     def consequences(self, ctx, z0, z1, cmd) -> dict:
@@ -507,8 +528,10 @@ def load_physics_decoders(path, label: str = "--physics") -> PhysicsDecoders:
         raise CheckpointError(f"{label}: {path} is not a physics-decoder checkpoint (written by "
                               "train/train_physics_decoders.py)")
     d = ck["dims"]
-    try:  # decoders written before the envelope head have the mlp head and no "speed_head" entry
-        cfg = PhysicsDecoderConfig(**{"speed_head": "mlp", **ck["config"]})
+    try:  # decoders written before the envelope head have the mlp head and no "speed_head" entry; envelope heads
+        # written before rolling_reads_latent read the latent for the rolling coefficient
+        written = {"speed_head": "mlp", **ck["config"]}
+        cfg = PhysicsDecoderConfig(**{"rolling_reads_latent": written["speed_head"] == "envelope", **written})
         envelope = EnvelopeConstants(**d["envelope"]) if d.get("envelope") is not None else None
         dec = PhysicsDecoders(d["ctx_dim"], d["latent_dim"], d["n_materials"], d["max_speed"], cfg, envelope)
     except (TypeError, ValueError, ArgumentError) as exc:
