@@ -243,7 +243,7 @@ def finetuned(tmp_path_factory, flat_scene_path):
     torch.manual_seed(0)
     model = build_model("elwm", quick_config()[0])
     save_checkpoint(root / "elwm" / "checkpoint.pt", model)
-    # the envelope head, so that the command line's fine-tuning runs through it too (the planner's default is mlp)
+    # the envelope head (the default), so that the command line's fine-tuning runs through it (_models keeps mlp)
     dec = PhysicsDecoders(model.cfg.slow_dim + model.cfg.meta_dim, model.cfg.d_z, N_MATERIAL_CLASSES, 1.0,
                           PhysicsDecoderConfig(speed_head="envelope"), EnvelopeConstants.for_model(model, RobotSpec()))
     save_physics_decoders(root / "phys" / "elwm_physics.pt", dec, "elwm")

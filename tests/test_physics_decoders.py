@@ -191,23 +191,37 @@ def test_envelope_decoders_round_trip_and_old_decoders_load_as_mlp(tmp_path):
 
 
 def test_rolling_coefficient_reads_the_map_and_the_robot_unless_told_to_read_the_latent(tmp_path):
-    """By default the rolling coefficient ignores the latent context ``M`` (it would read a payload outside
-    training as rolling resistance); the friction and the actuation read it. An envelope checkpoint written before
-    the option read ``M`` for the rolling coefficient too, and loads that way."""
-    from pcntf_warp._src.wm.physics import load_physics_decoders, save_physics_decoders
+    """By default the rolling coefficient ignores the latent ``M`` (which would read a payload outside training as
+    rolling resistance) and the mass columns, and reads the materials and the rest of the robot's meta vector; the
+    friction and the actuation read ``M``. The form of before (``rolling_reads_latent``) reads the ground network's
+    first output, and an envelope checkpoint written before the option loads as that form with the same speeds."""
+    from pcntf_warp._src.wm.physics import ROLLING_RANGE, load_physics_decoders, save_physics_decoders
 
     ctx, mat, near, _ = _envelope_inputs(100, 3)
-    moved = ctx.clone()
-    moved[:, :4] += torch.randn(100, 4, generator=torch.Generator().manual_seed(1))  # only M changes
+    g = torch.Generator().manual_seed(1)
+    moved_m, moved_mass, moved_meta = ctx.clone(), ctx.clone(), ctx.clone()
+    moved_m[:, :4] += torch.randn(100, 4, generator=g)  # only M changes
+    moved_mass[:, 4:6] += torch.tensor([30.0, 30.0])  # the total mass and the payload
+    moved_meta[:, 6:] *= 1.5  # the robot's configuration besides its mass
     for reads in (False, True):
         torch.manual_seed(0)
         dec = PhysicsDecoders(12, 6, 3, 1.0, replace(ENVELOPE_HEAD, rolling_reads_latent=reads), ENVELOPE).eval()
         with torch.no_grad():
-            a, b = dec.physical_estimates(ctx, mat, near), dec.physical_estimates(moved, mat, near)
-        assert torch.equal(a["rolling"], b["rolling"]) is not reads
-        for name in ("friction", "delay", "time_constant"):
-            assert (a[name] - b[name]).abs().max() > 1e-4
-        assert (a["rolling"] != dec.physical_estimates(ctx, mat.roll(1, 1), near)["rolling"]).any()  # the map
+            a = dec.physical_estimates(ctx, mat, near)
+            b = dec.physical_estimates(moved_m, mat, near)
+            c, d = dec.physical_estimates(moved_mass, mat, near), dec.physical_estimates(moved_meta, mat, near)
+            assert torch.equal(a["rolling"], b["rolling"]) is not reads
+            assert torch.equal(a["rolling"], c["rolling"])
+            assert (a["rolling"] - d["rolling"]).abs().max() > 1e-4
+            for name in ("friction", "delay", "time_constant"):
+                assert (a[name] - b[name]).abs().max() > 1e-4
+            assert (a["rolling"] != dec.physical_estimates(ctx, mat.roll(1, 1), near)["rolling"]).any()  # the map
+            if reads:  # the form of before: rolling and friction are the ground network's two outputs, in order
+                held = ctx.clone()
+                held[:, 4:6] = 0.0  # the mass columns held at their means
+                raw = dec.ground_net(torch.cat([held, mat, near], -1))
+                assert torch.equal(a["rolling"], ROLLING_RANGE * torch.sigmoid(raw[:, 0]))
+                assert not hasattr(dec, "rolling_net")
     save_physics_decoders(tmp_path / "old.pt", dec, "here")
     ck = torch.load(tmp_path / "old.pt", weights_only=False)
     del ck["config"]["rolling_reads_latent"]
@@ -231,6 +245,7 @@ def test_consequence_heads_start_alike_whichever_speed_head():
     (lambda: PhysicsDecoderConfig(estimate_weight=-1.0), "estimate_weight must be a finite number >= 0"),
     (lambda: PhysicsDecoderConfig(estimate_weight=float("nan")), "estimate_weight must be a finite number >= 0"),
     (lambda: PhysicsDecoderConfig(rolling_reads_latent="yes"), "rolling_reads_latent must be a bool"),
+    (lambda: PhysicsDecoderConfig(speed_head="mlp", rolling_reads_latent=True), "applies to the envelope head only"),
     (lambda: PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD), "needs EnvelopeConstants"),
     (lambda: PhysicsDecoders(4, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE),
      "meta statistics of 8 / 8 columns for a context of 4"),
@@ -339,6 +354,7 @@ def _train_script():
 
 @pytest.mark.parametrize("argv, names, existing", [
     (["--speed-head", "table"], ["--speed-head", "table"], False),
+    (["--speed-head", "mlp", "--rolling-reads-latent"], ["--rolling-reads-latent", "envelope"], False),
     (["--data", "{tmp}/no_data"], ["no_data"], False),
     ([], ["physics.json", "--force"], True),
 ])

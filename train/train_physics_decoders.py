@@ -49,11 +49,13 @@ def main(argv=None) -> int:
                         help="s_eff head: the simulator's envelope on estimated ground and actuation (envelope, "
                              "default) or one network (mlp, the default before 2026-12-24)")
     parser.add_argument("--rolling-reads-latent", action="store_true",
-                        help="envelope head: the rolling coefficient reads the latent context M too (before "
-                             "2026-12-24: README, 'The rolling coefficient from the map')")
+                        help="envelope head: the rolling coefficient reads the latent context M too (as before "
+                             "2026-12-24; README, 'The rolling coefficient from the map')")
     parser.add_argument("--force", action="store_true", help="replace existing outputs")
     args = parser.parse_args(argv)
     out = Path(args.out)
+    if args.rolling_reads_latent and args.speed_head != "envelope":
+        parser.error("--rolling-reads-latent applies to --speed-head envelope only")
     try:
         claim_output(out / "physics.json", args.force, "results file")
         torch.set_num_threads(2)

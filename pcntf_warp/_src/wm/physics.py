@@ -10,13 +10,12 @@ under the episode's regime: payload, delay, motor time constant, friction and ro
 of the episode's scene. Two heads (``PhysicsDecoderConfig.speed_head``):
 
 - ``"envelope"`` (beyond the paper; the default since 2026-12-24, see the README's "The envelope speed head" and
-  "The rolling coefficient from the map"): the networks
-  estimate what the robot cannot observe, the ground's rolling-resistance coefficient at ``x`` (from the materials
-  and the robot's meta vector: ``M`` adds nothing to it in distribution and carries the payload, which it would
-  read as rolling resistance under payloads outside training; ``rolling_reads_latent`` restores the context as an
-  input), the friction a stop from ``x`` brakes with (from the context and the materials), and the actuation delay
-  and motor time constant (from the context alone), with the context's mass and payload columns held at their
-  training means;
+  "The rolling coefficient from the map"): the networks estimate what the robot cannot observe, the ground's
+  rolling-resistance coefficient at ``x`` (from the materials at and around ``x`` and the robot's meta vector, its
+  mass held: ``M`` adds nothing to it in distribution and carries the payload, which it would read as rolling
+  resistance under payloads outside training; ``rolling_reads_latent`` restores ``M`` as an input), the friction a
+  stop from ``x`` brakes with (from the context and the materials), and the actuation delay and motor time constant
+  (from the context alone), with the context's mass and payload columns held at their training means;
   the simulator's own closed-form envelope
   (:func:`envelope_speed`, the formulas of ``effective_speed_grid``) turns them into ``s_eff`` with the robot's
   known mass, payload included, read from the context's meta part. So the payload acts through the physics (normal
@@ -114,6 +113,9 @@ class PhysicsDecoderConfig:
         if not isinstance(self.rolling_reads_latent, bool):
             raise ArgumentError(f"PhysicsDecoderConfig.rolling_reads_latent must be a bool, got "
                                 f"{self.rolling_reads_latent!r}")
+        if self.rolling_reads_latent and self.speed_head != "envelope":
+            raise ArgumentError("PhysicsDecoderConfig.rolling_reads_latent applies to the envelope head only, got "
+                                f"speed_head={self.speed_head!r}")
         if not (isinstance(self.estimate_weight, (int, float)) and np.isfinite(self.estimate_weight)
                 and self.estimate_weight >= 0):
             raise ArgumentError(f"PhysicsDecoderConfig.estimate_weight must be a finite number >= 0, got "
@@ -223,7 +225,9 @@ class PhysicsDecoders(nn.Module):
         if cfg.speed_head == "mlp":
             return
         if envelope is None:
-            raise ArgumentError("the envelope speed head needs EnvelopeConstants (EnvelopeConstants.for_model)")
+            raise ArgumentError("the envelope speed head (the default) needs EnvelopeConstants: pass "
+                                "EnvelopeConstants.for_model(world_model, robot), or PhysicsDecoderConfig("
+                                "speed_head='mlp')")
         if len(envelope.meta_mean) > ctx_dim or len(envelope.meta_std) != len(envelope.meta_mean):
             raise ArgumentError(f"EnvelopeConstants hold meta statistics of {len(envelope.meta_mean)} / "
                                 f"{len(envelope.meta_std)} columns for a context of {ctx_dim}")
