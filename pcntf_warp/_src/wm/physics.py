@@ -263,7 +263,7 @@ class PhysicsDecoders(nn.Module):
             x = torch.cat([ctx, material, nearby, clearance.clamp(0.0, 2.0).unsqueeze(-1)], -1)
             return self.max_speed * torch.sigmoid(self.speed_net(x).squeeze(-1)), None
         est = self.physical_estimates(ctx, material, nearby)
-        meta = ctx[:, -len(self.meta_mean):] * self.meta_std + self.meta_mean
+        meta = self._meta_part(ctx) * self.meta_std + self.meta_mean
         col = lambda k: meta[:, k]  # noqa: E731
         return envelope_speed(col(META_MASS), col(META_PAYLOAD), col(META_WHEEL_RADIUS), col(META_MAX_SPEED),
                               col(META_MAX_ACCEL), est["rolling"], est["friction"], est["delay"],
@@ -278,6 +278,10 @@ class PhysicsDecoders(nn.Module):
         return (tuple(norm.meta_mean.shape) == tuple(self.meta_mean.shape)
                 and torch.allclose(norm.meta_mean.float(), self.meta_mean.float(), rtol=1e-6, atol=1e-6)
                 and torch.allclose(norm.meta_std.float(), self.meta_std.float(), rtol=1e-6, atol=1e-6))
+
+    def _meta_part(self, ctx: torch.Tensor) -> torch.Tensor:
+        """The normalised meta vector at the end of the context ``[M, meta_n]``."""
+        return ctx[:, -len(self.meta_mean):]
 
     def _without_mass(self, ctx: torch.Tensor) -> torch.Tensor:
         """The context with the total mass and payload at their training means (0 once normalised): the ground
@@ -297,7 +301,7 @@ class PhysicsDecoders(nn.Module):
         if self.cfg.rolling_reads_latent:
             rolling = g[:, 0]
         else:  # the meta part of the context: the robot's known configuration, its mass held as above
-            rolling = self.rolling_net(torch.cat([ctx[:, -len(self.meta_mean):], material, nearby], -1))[:, 0]
+            rolling = self.rolling_net(torch.cat([self._meta_part(ctx), material, nearby], -1))[:, 0]
         return {"rolling": _bounded(rolling, ROLLING_RANGE), "friction": _bounded(g[:, -1], FRICTION_RANGE),
                 "delay": _bounded(a[:, 0], DELAY_RANGE), "time_constant": _bounded(a[:, 1], TIME_CONSTANT_RANGE)}
 
