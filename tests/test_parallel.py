@@ -129,6 +129,71 @@ def test_ctrl_c_stops_every_worker(tmp_path):
             os.kill(pid, 0)  # terminated and reaped, not left running
 
 
+_STOPPABLE = """
+import os, sys, time
+from pathlib import Path
+from pcntf_warp._src.parallel import map_shards
+
+def wait(chunk, start, report, folder):
+    Path(folder, f"{os.getpid()}.pid").write_text("")
+    time.sleep(120)
+    return chunk
+
+if __name__ == "__main__":
+    Path(sys.argv[1], "parent").write_text(str(os.getpid()))
+    map_shards(wait, range(4), sys.argv[1], workers=2)
+"""
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie waiting for a parent that does not reap it counts as stopped)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.exists() and stat.read_text().rsplit(")", 1)[-1].split()[0] == "Z")
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGKILL, -signal.SIGKILL)])
+def test_a_stopped_parent_leaves_no_worker_running(tmp_path, sig, status):
+    """SIGTERM unwinds the parent, which terminates its workers; after SIGKILL (no chance to) they exit by
+    themselves, within ORPHAN_CHECK_S of noticing."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "stoppable.py"
+    script.write_text(_STOPPABLE)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    workers = [int(p.stem) for p in tmp_path.glob("*.pid")]
+    assert len(workers) == 2, proc.communicate(timeout=5)[1].decode()
+    proc.send_signal(sig)
+    assert proc.wait(timeout=30) == status
+    deadline = time.monotonic() + 10
+    while any(_running(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_running(pid) for pid in workers)
+
+
+def test_sigterm_handling_is_restored_and_a_callers_handler_kept():
+    assert map_shards(_chunk_info, range(4), workers=2)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+    def own(signum, frame):
+        pass
+
+    before = signal.signal(signal.SIGTERM, own)
+    try:
+        with Workers(2) as pool:
+            pool.map_shards(_chunk_info, range(4))
+            assert signal.getsignal(signal.SIGTERM) is own
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 # --- dataset generation ---------------------------------------------------------------------------------------
 
 SMALL = DatasetConfig(steps=8, train_rooms=1, train_terrain=1, heldout_scenes=1, episodes_train=7, episodes_val=3,

@@ -10,9 +10,11 @@ process, on all items (the serial path); ``fn`` must give the same per-item resu
 
 - Local workers are ``spawn``-ed processes (:class:`concurrent.futures.ProcessPoolExecutor`); each shares the
   machine's cores with the others (``PCNTF_THREADS`` is set to cores / workers in each unless already set) and
-  ignores Ctrl-C, which the parent handles by terminating them. Warp compiles kernels into a cache shared by all
-  processes: pass ``warm``, a callable run in the parent before any worker starts, that loads (and so compiles)
-  every Warp module the workers will use, so that they only ever read finished cache entries.
+  ignores Ctrl-C, which the parent handles by terminating them. While workers run, SIGTERM to the parent unwinds it
+  like Ctrl-C (it raises ``SystemExit(143)``: outputs are rolled back, the workers terminated), and a worker whose
+  parent is gone (killed with SIGKILL, say) exits within :data:`ORPHAN_CHECK_S`. Warp compiles kernels into a
+  cache shared by all processes: pass ``warm``, a callable run in the parent before any worker starts, that loads
+  (and so compiles) every Warp module the workers will use, so that they only ever read finished cache entries.
 - ``ray_address`` runs the chunks as Ray tasks: ``"auto"`` or ``"ray://host:10001"`` / ``"host:6379"`` joins a
   running cluster, ``"local"`` starts a private single-machine Ray (for testing). Ray is an optional extra
   (``pip install 'pcntf-warp[ray]'``) and is imported only here, only when an address is given.
@@ -31,6 +33,12 @@ from .errors import ArgumentError
 
 #: How long joining a Ray cluster may take before the address is reported unreachable [s].
 RAY_CONNECT_TIMEOUT_S = 20.0
+
+#: How often a local worker checks that its parent is still alive [s].
+ORPHAN_CHECK_S = 1.0
+
+#: The exit status of a parent stopped by SIGTERM while its workers ran (the shell's 128 + signal number).
+EXIT_TERMINATED = 128 + signal.SIGTERM
 
 RAY_MISSING = ("--ray-address needs Ray, which is not installed: install the optional extra with "
                "`pip install 'pcntf-warp[ray]'` (or `pip install 'ray[default]==2.61.0'`)")
@@ -87,6 +95,7 @@ class Workers:
         self.workers, self.ray_address, self.warm, self.preload = workers, ray_address, warm, tuple(preload)
         self._pool = self._queue = self._ray = None
         self._closed = self._ray_started = False
+        self._sigterm_before = None  # the SIGTERM handler replaced while local workers run
 
     @property
     def serial(self) -> bool:
@@ -115,10 +124,16 @@ class Workers:
         self._closed = True
         pool, self._pool = self._pool, None
         if pool is not None:
-            if kill:
+            try:
+                if kill:
+                    _kill_pool(pool, [])
+                else:
+                    pool.shutdown(wait=True)
+            except BaseException:  # SIGTERM or Ctrl-C while waiting for the workers to finish
                 _kill_pool(pool, [])
-            else:
-                pool.shutdown(wait=True)
+                raise
+            finally:
+                self._restore_sigterm()
         if self._queue is not None:
             self._queue.close()
             self._queue.join_thread()
@@ -164,7 +179,29 @@ class Workers:
             threads = max(1, default_threads() // workers)
             self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                                              initargs=(self._queue, threads))
+            self._catch_sigterm()
         return self._pool
+
+    def _catch_sigterm(self) -> None:
+        """SIGTERM raises ``SystemExit`` while the workers run, so that the caller unwinds (rolling its outputs back)
+        and the workers are terminated, where the default action would kill this process and leave them running.
+        Only from the main thread (where Python runs signal handlers) and only over the default action: a handler of
+        the caller's own is kept."""
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            return
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+            self._sigterm_before = signal.signal(signal.SIGTERM, _raise_terminated)
+
+    def _restore_sigterm(self) -> None:
+        before, self._sigterm_before = self._sigterm_before, None
+        if before is not None and signal.getsignal(signal.SIGTERM) is _raise_terminated:
+            signal.signal(signal.SIGTERM, before)
+
+
+def _raise_terminated(signum, frame):
+    raise SystemExit(EXIT_TERMINATED)
 
 
 def map_items(fn, items, *args, **kwargs) -> list:
@@ -226,9 +263,21 @@ _queue = None  # in a local worker: where report(k) goes
 
 def _init_worker(queue, threads: int) -> None:
     global _queue
+    import threading
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates the workers
     os.environ.setdefault("PCNTF_THREADS", str(threads))
     _queue = queue
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True, name="pcntf-orphan-check").start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Exit this worker once its parent is gone (then it is re-parented): a parent killed without a chance to
+    terminate its workers (SIGKILL, a crash) would otherwise leave them computing chunks nobody collects."""
+    while True:
+        time.sleep(ORPHAN_CHECK_S)
+        if os.getppid() != parent:
+            os._exit(1)
 
 
 def _preload(modules) -> None:

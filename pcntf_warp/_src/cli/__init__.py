@@ -59,7 +59,8 @@ EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 1, 130
 def main(argv=None) -> int:
     """Run one ``pcntf`` command. Every failure ends in one line on stderr: bad input (exit 2) names the file,
     prim, attribute or argument; anything unexpected (exit 1) is reported with a hint to rerun with ``--debug``,
-    which prints the traceback instead; Ctrl-C exits 130 after the command's outputs were rolled back."""
+    which prints the traceback instead; Ctrl-C exits 130 after the command's outputs were rolled back, and so does
+    SIGTERM while worker processes run, with 143."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     argv = [a for a in argv if a != "--debug"]
@@ -79,6 +80,12 @@ def main(argv=None) -> int:
             raise
         print(f"pcntf {name}: interrupted; partial outputs were removed", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except SystemExit as exc:  # SIGTERM while worker processes ran (parallel.Workers raises it)
+        from ..parallel import EXIT_TERMINATED
+
+        if exc.code == EXIT_TERMINATED:
+            print(f"pcntf {name}: terminated; the workers were stopped and partial outputs removed", file=sys.stderr)
+        raise
     except Exception as exc:  # the last resort: one line, never a traceback unless asked for
         if debug:
             raise
