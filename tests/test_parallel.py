@@ -151,8 +151,10 @@ def _running(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().rsplit(")", 1)[-1].split()[0] == "Z")
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:  # reaped meanwhile, or no /proc
+        return False
 
 
 @pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGKILL, -signal.SIGKILL)])
@@ -169,17 +171,33 @@ def test_a_stopped_parent_leaves_no_worker_running(tmp_path, sig, status):
     while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)
     workers = [int(p.stem) for p in tmp_path.glob("*.pid")]
-    assert len(workers) == 2, proc.communicate(timeout=5)[1].decode()
+    if len(workers) < 2:
+        proc.kill()
+        pytest.fail(f"the workers did not start: {proc.communicate(timeout=30)[1].decode()}")
     proc.send_signal(sig)
-    assert proc.wait(timeout=30) == status
+    proc.communicate(timeout=30)
+    assert proc.returncode == status
     deadline = time.monotonic() + 10
     while any(_running(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(_running(pid) for pid in workers)
 
 
-def test_sigterm_handling_is_restored_and_a_callers_handler_kept():
-    assert map_shards(_chunk_info, range(4), workers=2)
+def test_sigterm_is_caught_while_pools_live_and_a_callers_handler_kept():
+    from pcntf_warp._src.parallel import _raise_terminated
+
+    seen = []
+    record = lambda k: seen.append(signal.getsignal(signal.SIGTERM))  # noqa: E731 - runs in the parent
+    assert map_shards(_chunk_info, range(4), workers=2, progress=record)
+    assert seen and all(h is _raise_terminated for h in seen)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    # overlapping pools: the handler stays until the last one closes
+    first, second = Workers(2), Workers(2)
+    first.map_shards(_chunk_info, range(4))
+    second.map_shards(_chunk_info, range(4))
+    first.close()
+    assert signal.getsignal(signal.SIGTERM) is _raise_terminated
+    second.close()
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
     def own(signum, frame):
@@ -187,11 +205,33 @@ def test_sigterm_handling_is_restored_and_a_callers_handler_kept():
 
     before = signal.signal(signal.SIGTERM, own)
     try:
+        seen.clear()
         with Workers(2) as pool:
-            pool.map_shards(_chunk_info, range(4))
-            assert signal.getsignal(signal.SIGTERM) is own
+            pool.map_shards(_chunk_info, range(4), progress=record)
+        assert seen and all(h is own for h in seen)
+        assert signal.getsignal(signal.SIGTERM) is own
     finally:
         signal.signal(signal.SIGTERM, before)
+
+
+def test_the_cli_reports_a_sigterm_in_one_line(monkeypatch, capsys):
+    import argparse
+
+    from pcntf_warp._src import cli
+    from pcntf_warp._src.parallel import EXIT_TERMINATED
+
+    def terminated(args):
+        raise SystemExit(EXIT_TERMINATED)
+
+    parser = argparse.ArgumentParser(prog="pcntf")
+    parser.set_defaults(command="work", func=terminated)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main([]) == EXIT_TERMINATED
+    assert capsys.readouterr().err.strip() == ("pcntf work: terminated; the workers were stopped and partial outputs "
+                                               "removed")
+    with pytest.raises(SystemExit):  # any other exit status is left alone
+        parser.set_defaults(func=lambda args: (_ for _ in ()).throw(SystemExit(3)))
+        cli.main([])
 
 
 # --- dataset generation ---------------------------------------------------------------------------------------

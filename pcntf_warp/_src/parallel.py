@@ -95,7 +95,7 @@ class Workers:
         self.workers, self.ray_address, self.warm, self.preload = workers, ray_address, warm, tuple(preload)
         self._pool = self._queue = self._ray = None
         self._closed = self._ray_started = False
-        self._sigterm_before = None  # the SIGTERM handler replaced while local workers run
+        self._holds_sigterm = False  # whether this object's pool counts in _SIGTERM_HOLDERS
 
     @property
     def serial(self) -> bool:
@@ -110,9 +110,13 @@ class Workers:
             self._ray = ray
         elif not self.serial and self.preload:
             # start the workers now: they import while the caller prepares the work
-            pool = self._local(self.workers)
-            for _ in range(self.workers):
-                pool.submit(_preload, self.preload)
+            try:
+                pool = self._local(self.workers)
+                for _ in range(self.workers):
+                    pool.submit(_preload, self.preload)
+            except BaseException:  # __exit__ does not run when __enter__ fails
+                self.close(kill=True)
+                raise
         return self
 
     def __exit__(self, kind, exc, tb):
@@ -178,26 +182,48 @@ class Workers:
             self._queue = ctx.Queue()
             threads = max(1, default_threads() // workers)
             self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                             initargs=(self._queue, threads))
-            self._catch_sigterm()
+                                             initargs=(self._queue, threads, os.getpid()))
+            self._holds_sigterm = _hold_sigterm()
         return self._pool
 
-    def _catch_sigterm(self) -> None:
-        """SIGTERM raises ``SystemExit`` while the workers run, so that the caller unwinds (rolling its outputs back)
-        and the workers are terminated, where the default action would kill this process and leave them running.
-        Only from the main thread (where Python runs signal handlers) and only over the default action: a handler of
-        the caller's own is kept."""
-        import threading
-
-        if threading.current_thread() is not threading.main_thread():
-            return
-        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
-            self._sigterm_before = signal.signal(signal.SIGTERM, _raise_terminated)
-
     def _restore_sigterm(self) -> None:
-        before, self._sigterm_before = self._sigterm_before, None
-        if before is not None and signal.getsignal(signal.SIGTERM) is _raise_terminated:
-            signal.signal(signal.SIGTERM, before)
+        if self._holds_sigterm:
+            self._holds_sigterm = False
+            _release_sigterm()
+
+
+# SIGTERM while local pools exist: the number of pools that hold the handler, and what it replaced
+_SIGTERM_HOLDERS = 0
+_SIGTERM_BEFORE = None
+
+
+def _hold_sigterm() -> bool:
+    """From the first live pool to the last, SIGTERM raises ``SystemExit``, so that the caller unwinds (rolling its
+    outputs back) and the workers are terminated, where the default action would kill this process and leave them
+    running. Only from the main thread (where Python runs signal handlers) and only over the default action: a
+    handler of the caller's own is kept. True when this pool counts as a holder."""
+    global _SIGTERM_HOLDERS, _SIGTERM_BEFORE
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    if _SIGTERM_HOLDERS == 0:
+        if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+            return False
+        _SIGTERM_BEFORE = signal.signal(signal.SIGTERM, _raise_terminated)
+    _SIGTERM_HOLDERS += 1
+    return True
+
+
+def _release_sigterm() -> None:
+    global _SIGTERM_HOLDERS, _SIGTERM_BEFORE
+    import threading
+
+    _SIGTERM_HOLDERS -= 1
+    if _SIGTERM_HOLDERS == 0 and threading.current_thread() is threading.main_thread():
+        if signal.getsignal(signal.SIGTERM) is _raise_terminated:
+            signal.signal(signal.SIGTERM, _SIGTERM_BEFORE)
+        _SIGTERM_BEFORE = None
 
 
 def _raise_terminated(signum, frame):
@@ -261,14 +287,15 @@ def _call(fn, items, a, b, args, report, what):
 _queue = None  # in a local worker: where report(k) goes
 
 
-def _init_worker(queue, threads: int) -> None:
+def _init_worker(queue, threads: int, parent: int) -> None:
     global _queue
     import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates the workers
     os.environ.setdefault("PCNTF_THREADS", str(threads))
     _queue = queue
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True, name="pcntf-orphan-check").start()
+    # the parent's pid comes from the parent: one killed before this line ran is then noticed too
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True, name="pcntf-orphan-check").start()
 
 
 def _exit_with_parent(parent: int) -> None:

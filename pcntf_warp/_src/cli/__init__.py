@@ -83,9 +83,10 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # SIGTERM while worker processes ran (parallel.Workers raises it)
         from ..parallel import EXIT_TERMINATED
 
-        if exc.code == EXIT_TERMINATED:
-            print(f"pcntf {name}: terminated; the workers were stopped and partial outputs removed", file=sys.stderr)
-        raise
+        if exc.code != EXIT_TERMINATED or debug:
+            raise
+        print(f"pcntf {name}: terminated; the workers were stopped and partial outputs removed", file=sys.stderr)
+        return EXIT_TERMINATED
     except Exception as exc:  # the last resort: one line, never a traceback unless asked for
         if debug:
             raise
