@@ -200,6 +200,17 @@ def test_sigterm_is_caught_while_pools_live_and_a_callers_handler_kept():
     second.close()
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
+    # the last pool closed off the main thread cannot restore the default; the next pool takes the handler over
+    lone = Workers(2)
+    lone.map_shards(_chunk_info, range(4))
+    closer = threading.Thread(target=lone.close)
+    closer.start()
+    closer.join()
+    assert signal.getsignal(signal.SIGTERM) is _raise_terminated
+    with Workers(2) as pool:
+        pool.map_shards(_chunk_info, range(4))
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
     def own(signum, frame):
         pass
 

@@ -63,12 +63,12 @@ def main(argv=None) -> int:
         speeds = SceneSpeeds(args.data, manifest)
         windows = {s: load_split(args.data, s, history=8, horizon=8, stride=8) for s in ("train", *SPLITS)}
         results = {}
+        cfg = PhysicsDecoderConfig(steps=args.steps, speed_head=args.speed_head,
+                                   rolling_reads_latent=args.rolling_reads_latent)
+        robot = speeds.robot() if args.speed_head == "envelope" else speeds.scenes[0].robot
         for name, folder in (("elwm", args.elwm), ("generic", args.generic)):
             model = load_checkpoint(folder, expect=name, label=f"--{name}")
             lat = {s: window_latents(model, w) for s, w in windows.items()}
-            robot = speeds.robot() if args.speed_head == "envelope" else speeds.scenes[0].robot
-            cfg = PhysicsDecoderConfig(steps=args.steps, speed_head=args.speed_head,
-                                       rolling_reads_latent=args.rolling_reads_latent)
             envelope = EnvelopeConstants.for_model(model, robot) if args.speed_head == "envelope" else None
             dec = train_physics_decoders(lat["train"], speeds, float(robot.max_speed), cfg, envelope)
             out.mkdir(parents=True, exist_ok=True)

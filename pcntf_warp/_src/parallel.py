@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 
 from .errors import ArgumentError
@@ -203,27 +204,26 @@ def _hold_sigterm() -> bool:
     running. Only from the main thread (where Python runs signal handlers) and only over the default action: a
     handler of the caller's own is kept. True when this pool counts as a holder."""
     global _SIGTERM_HOLDERS, _SIGTERM_BEFORE
-    import threading
 
     if threading.current_thread() is not threading.main_thread():
         return False
     if _SIGTERM_HOLDERS == 0:
-        if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        current = signal.getsignal(signal.SIGTERM)
+        if current is signal.SIG_DFL:
+            _SIGTERM_BEFORE = signal.signal(signal.SIGTERM, _raise_terminated)
+        elif current is not _raise_terminated:  # ours is still there when the last pool closed off the main thread
             return False
-        _SIGTERM_BEFORE = signal.signal(signal.SIGTERM, _raise_terminated)
     _SIGTERM_HOLDERS += 1
     return True
 
 
 def _release_sigterm() -> None:
-    global _SIGTERM_HOLDERS, _SIGTERM_BEFORE
-    import threading
+    global _SIGTERM_HOLDERS
 
     _SIGTERM_HOLDERS -= 1
     if _SIGTERM_HOLDERS == 0 and threading.current_thread() is threading.main_thread():
         if signal.getsignal(signal.SIGTERM) is _raise_terminated:
             signal.signal(signal.SIGTERM, _SIGTERM_BEFORE)
-        _SIGTERM_BEFORE = None
 
 
 def _raise_terminated(signum, frame):
@@ -289,8 +289,6 @@ _queue = None  # in a local worker: where report(k) goes
 
 def _init_worker(queue, threads: int, parent: int) -> None:
     global _queue
-    import threading
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates the workers
     os.environ.setdefault("PCNTF_THREADS", str(threads))
     _queue = queue

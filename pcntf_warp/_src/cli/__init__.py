@@ -11,6 +11,7 @@ import json
 import sys
 
 from ..errors import PcntfError
+from ..parallel import EXIT_TERMINATED
 
 #: Modules under ``pcntf_warp._src.cli`` that contribute sub-commands, in ``--help`` order.
 COMMAND_MODULES = ("demo", "scene", "eikonal", "data", "train", "evaluate", "bench")
@@ -81,8 +82,6 @@ def main(argv=None) -> int:
         print(f"pcntf {name}: interrupted; partial outputs were removed", file=sys.stderr)
         return EXIT_INTERRUPTED
     except SystemExit as exc:  # SIGTERM while worker processes ran (parallel.Workers raises it)
-        from ..parallel import EXIT_TERMINATED
-
         if exc.code != EXIT_TERMINATED or debug:
             raise
         print(f"pcntf {name}: terminated; the workers were stopped and partial outputs removed", file=sys.stderr)
