@@ -197,6 +197,7 @@ def test_eval_nav_online_runs_paired_and_reproducible_episodes(tmp_path, capsys,
         m = online["methods"][name]
         assert 0.0 < m["map_known_mean"] < 1.0 and known["methods"][name]["map_known_mean"] == 1.0
         assert m["stages_ms_median"]["map"] > 0.0 and known["methods"][name]["stages_ms_median"]["map"] == 0.0
+        assert m["stages_ms_median"]["rollout"] > 0.0  # the kinematic prediction is timed too (not before 12-24)
         assert m["resolves_mean"] >= 1  # re-solved on new geometry, although the speed model is fixed
         assert m["collision_rate"] == 0.0
     cached = sorted(p.name for p in (tmp_path / "f" / "fields").iterdir())

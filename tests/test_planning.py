@@ -335,6 +335,33 @@ def test_metric_definitions_on_hand_made_episodes():
     np.testing.assert_allclose(wilson_interval(10, 10), [0.7225, 1.0], atol=1e-4)
 
 
+def test_regimes_are_labelled_by_their_values_overrides_included():
+    from pcntf_warp._src.data.generate import DatasetConfig
+    from pcntf_warp._src.planning.evaluate import REGIME_MIX, draw_regimes, regime_split
+
+    ds = DatasetConfig()
+    for split, _ in REGIME_MIX:  # every regime of a split's pool carries the split's name
+        configs, surfaces = ds.regime_pools("train" if split == "in_range" else split)
+        assert {regime_split(Regime.from_vector(ds.regime(c, s)), ds) for c in configs for s in surfaces} == {split}
+    drawn = draw_regimes(200, np.random.default_rng(3))
+    assert {s for _, s in drawn} == {name for name, _ in REGIME_MIX}
+    # --payload 60 puts every episode outside the training payloads (0-32 kg), whatever was drawn
+    heavy = draw_regimes(200, np.random.default_rng(3), payload=60.0)
+    assert all("payload" in s.split("_", 1)[1].split("+") for _, s in heavy)
+    assert any(s == "extrap_actuation+payload" for _, s in heavy)
+    # --friction-scale 1.0 brings the low-friction grounds back in range; the rolling-scale ones stay outside
+    for (r0, s0), (r1, s1) in zip(drawn, draw_regimes(200, np.random.default_rng(3), friction_scale=1.0)):
+        assert r1 == replace(r0, friction_scale=1.0)
+        if s0 == "extrap_ground":
+            assert s1 == ("extrap_ground" if r0.rolling_scale > 1.8 else "in_range")
+        else:
+            assert s1 == s0
+    assert regime_split(Regime(payload_mass=20.0, actuation_delay=0.05, motor_time_constant=0.12,
+                               friction_scale=0.9, rolling_scale=1.1), ds) == "in_range"  # between table values
+    assert regime_split(Regime(payload_mass=33.0, actuation_delay=0.25, friction_scale=0.3), ds) == \
+        "extrap_actuation+payload+ground"
+
+
 def test_cost_counts_only_the_candidates_own_delay():
     from pcntf_warp.planning import CostConfig, candidate_costs
 

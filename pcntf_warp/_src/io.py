@@ -9,6 +9,8 @@ Temporaries orphaned by a killed process (SIGKILL skips every clean-up) are remo
 destination, and an old folder set aside by a run killed between its two renames is renamed back first.
 
 The overwrite policy (:func:`claim_output`, :func:`claim_folder`): what exists is replaced only with ``force``.
+A command's output folder is made by :func:`output_folder`: a run that fails before writing anything into it leaves no
+empty folder behind (nor the parents it made); the writers above use it for their destination's parent.
 """
 
 from __future__ import annotations
@@ -24,25 +26,49 @@ from .errors import ArgumentError
 
 
 @contextlib.contextmanager
+def output_folder(path: str | os.PathLike):
+    """Yield the folder ``path``, created with its missing parents; if the block raises (``KeyboardInterrupt`` and
+    ``SystemExit`` included), the folders this call created are removed again, deepest first, as long as they are
+    empty. A folder that holds something (a partial result kept on purpose) stays, and so do its parents."""
+    path = Path(path)
+    made = []
+    p = path
+    while not p.exists() and p != p.parent:
+        made.append(p)
+        p = p.parent
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        yield path
+    except BaseException:
+        for folder in made:
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (or already gone): kept, and so are its parents
+                break
+        raise
+
+
+@contextlib.contextmanager
 def atomic_path(dest: str | os.PathLike, suffix: str | None = None):
-    """Yield a temporary path next to ``dest``; on success rename it to ``dest``, on error delete it.
+    """Yield a temporary path next to ``dest``; on success rename it to ``dest``, on error delete it (and the
+    folders made for it, :func:`output_folder`).
 
     ``suffix`` defaults to the destination's suffix so that writers which pick a format from the extension
     (USD, PNG, NumPy) keep working.
     """
     dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
     suffix = dest.suffix if suffix is None else suffix
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=suffix, dir=dest.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; outputs get the usual permissions
-    try:
-        yield Path(tmp)
-        os.replace(tmp, dest)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    with output_folder(dest.parent):
+        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=suffix, dir=dest.parent)
+        os.close(fd)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; outputs get the usual permissions
+        try:
+            yield Path(tmp)
+            os.replace(tmp, dest)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
 
 
 @contextlib.contextmanager
@@ -130,15 +156,15 @@ def atomic_folder(dest, force: bool, what: str, markers: tuple[str, ...] = ()):
             all, so that ``--force`` never deletes a folder that is not an output of this kind (``--out .``).
     """
     dest = claim_folder(dest, force, what, markers)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
-    try:
-        os.chmod(tmp, 0o777 & ~_umask())
-        yield tmp
-        swap_in(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with output_folder(dest.parent):
+        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+        try:
+            os.chmod(tmp, 0o777 & ~_umask())
+            yield tmp
+            swap_in(tmp, dest)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
 
 
 def swap_in(new: Path, dest: Path) -> None:

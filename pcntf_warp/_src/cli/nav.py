@@ -91,7 +91,7 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from ..errors import ArgumentError
-    from ..io import _json_default, claim_output, write_json
+    from ..io import _json_default, claim_output, output_folder, write_json
     from ..planning.evaluate import (
         NavConfig,
         evaluate_nav,
@@ -142,9 +142,9 @@ def run(args) -> int:
                 tuned = finetuned_field(scene, args.finetuned) if "pcntf-ft" in methods and not online else None
                 if tuned is not None:
                     models.finetuned_fields[i] = tuned
-        out.mkdir(parents=True, exist_ok=True)
-        with tqdm(total=cfg.episodes * len(methods), desc="eval nav", unit="episode", disable=args.json,
-                  file=sys.stderr) as bar:
+        # a run stopped before its first method finishes (nav.partial.json) leaves no empty --out behind
+        with output_folder(out), tqdm(total=cfg.episodes * len(methods), desc="eval nav", unit="episode",
+                                      disable=args.json, file=sys.stderr) as bar:
             result = evaluate_nav(paths, scenes, cfg, models, out=out, progress=bar.update, log=log, workers=workers)
     write_json(out / "nav.json", result)
     if args.json:

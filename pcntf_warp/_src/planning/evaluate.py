@@ -7,7 +7,8 @@ completed with :func:`~pcntf_warp._src.env.gym_env.sample_queries` (>= 2 m apart
 Each episode draws its regime from :data:`REGIME_MIX`: 40% inside the world models' training ranges, 20% each with
 one factor outside (actuation delay / motor lag, payload 48-80 kg, friction x0.12-0.16 or rolling x2.2-2.6), the
 values from the world-model datasets' tables (``DatasetConfig``). ``--payload`` / ``--friction-scale`` override
-the drawn values for every episode. All methods run the same episodes with the same seeds (paired).
+the drawn values for every episode, and an episode's split is then that of its resulting regime (:func:`regime_split`).
+All methods run the same episodes with the same seeds (paired).
 
 **Maps.** ``map="known"`` (default): every method plans and executes on the scene's grid. ``map="online"``: each
 robot starts from an empty map and adds its camera's newest depth frame every cycle (:mod:`.maps`); its field is
@@ -187,7 +188,8 @@ class NavEpisode:
 
 # -- episodes -------------------------------------------------------------------------------------------------------
 def draw_regimes(n: int, rng: np.random.Generator, payload=None, friction_scale=None):
-    """``n`` ``(Regime, split)`` pairs from :data:`REGIME_MIX` and the datasets' regime tables."""
+    """``n`` ``(Regime, split)`` pairs from :data:`REGIME_MIX` and the datasets' regime tables; ``payload`` [kg] /
+    ``friction_scale`` replace the drawn values, and the split is the resulting regime's (:func:`regime_split`)."""
     from ..data.generate import DatasetConfig
     from ..env.vector import Regime
 
@@ -202,8 +204,29 @@ def draw_regimes(n: int, rng: np.random.Generator, payload=None, friction_scale=
             r = replace(r, payload_mass=float(payload))
         if friction_scale is not None:
             r = replace(r, friction_scale=float(friction_scale))
-        out.append((r, split))
+        out.append((r, regime_split(r, ds)))
     return out
+
+
+def regime_split(regime, ds=None) -> str:
+    """The split of a :class:`~..env.vector.Regime` by its values against the world models' training ranges (the
+    span of each factor's values in the training tables of ``ds``, a ``DatasetConfig``; the default one if None):
+    ``"in_range"`` when every factor lies inside, ``"extrap_<factor>"`` when one lies outside (``actuation``: the
+    delay or the motor time constant; ``payload``; ``ground``: the friction or the rolling scale), the factors
+    joined by ``+`` when several do (``"extrap_actuation+payload"``: a drawn actuation regime under ``--payload
+    60``). A regime drawn from a split's pool (:meth:`~..data.generate.DatasetConfig.regime_pools`) gets that
+    split's name."""
+    from ..data.generate import DatasetConfig
+
+    ds = ds or DatasetConfig()
+    inside = lambda v, values: min(values) <= v <= max(values)  # noqa: E731
+    frictions, rollings = zip(*ds.ground_modifiers)
+    outside = [name for name, ok in (
+        ("actuation", inside(regime.actuation_delay, ds.delays)
+         and inside(regime.motor_time_constant, ds.motor_time_constants)),
+        ("payload", inside(regime.payload_mass, ds.payloads)),
+        ("ground", inside(regime.friction_scale, frictions) and inside(regime.rolling_scale, rollings))) if not ok]
+    return "extrap_" + "+".join(outside) if outside else "in_range"
 
 
 def suite_scenes(suite: str, count: int, per_scene: int, cache: Path):

@@ -79,10 +79,11 @@ class KinematicPredictor:
 
     def predict(self, hist: History, commands: np.ndarray) -> Prediction:
         e, n = commands.shape[:2]
+        t0 = time.perf_counter()
         poses = unicycle(np.broadcast_to(hist.pose[:, None], (e, n, 3)), commands, self.dt)
         speed = np.concatenate([np.zeros((e, n, 1)), commands[..., 0]], -1)
         zeros = np.zeros((e, n))
-        return Prediction(poses, speed, zeros, zeros, zeros, zeros)
+        return Prediction(poses, speed, zeros, zeros, zeros, zeros, {"rollout": time.perf_counter() - t0})
 
 
 def to_world(pose, rel):
@@ -138,14 +139,14 @@ class WorldModelPredictor:
         t2 = time.perf_counter()
         motion = self.model.decode(s, roll)
         cons = self.decoders.consequences(s.ctx, s.z, roll.z[:, -1], cmd)
-        t3 = time.perf_counter()
         rel = motion.pose.numpy().reshape(e, n, h, 3)
         poses = np.concatenate([np.broadcast_to(hist.pose[:, None, None], (e, n, 1, 3)),
                                 to_world(hist.pose[:, None, None], rel)], 2)
         speed = motion.twist[..., 0].numpy().reshape(e, n, h + 1)
         get = lambda k: cons[k].numpy().reshape(e, n)  # noqa: E731
-        return Prediction(poses, speed, get("dT"), get("tracking"), get("slip"),
-                          1.0 / (1.0 + np.exp(-get("contact_logit"))),
+        contact = 1.0 / (1.0 + np.exp(-get("contact_logit")))
+        t3 = time.perf_counter()  # the decode stage includes putting the decoded poses in the world frame
+        return Prediction(poses, speed, get("dT"), get("tracking"), get("slip"), contact,
                           {"encode": t1 - t0, "rollout": t2 - t1, "decode": t3 - t2})
 
     @torch.no_grad()
