@@ -75,3 +75,21 @@ def test_an_interrupted_eval_nav_leaves_no_empty_out(tmp_path, monkeypatch, caps
     assert code == 130
     assert "interrupted" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+def test_an_interrupted_bench_wm_leaves_no_empty_out_and_restores_the_threads(tmp_path, monkeypatch, capsys):
+    import torch
+
+    from pcntf_warp._src.data import store
+    from pcntf_warp.cli import main
+
+    def interrupted(*args, **kwargs):
+        assert (tmp_path / "runs" / "bench").is_dir() and torch.get_num_threads() == 1
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store, "ensure_dataset", interrupted)
+    before = torch.get_num_threads()
+    code = main(["bench", "wm", "--quick", "--threads", "1", "--out", str(tmp_path / "runs" / "bench"),
+                 "--data", str(tmp_path / "data")])
+    assert code == 130 and "interrupted" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists() and torch.get_num_threads() == before

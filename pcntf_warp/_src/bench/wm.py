@@ -18,6 +18,7 @@ in about a minute).
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -103,58 +104,56 @@ def run_benchmark(args) -> dict:
     torch.set_num_threads(args.threads)
     times, folders = {}, {k: [] for k in ("elwm", "generic", "mlp", "oracle", *(f"elwm:{a}" for a in ablations))}
     start = time.monotonic()
-    with output_folder(out):  # a run stopped before its first model leaves no empty --out
-        try:
-            t0 = time.monotonic()
-            ensure_dataset(root, args.quick)
-            times["data_s"] = time.monotonic() - t0
-            ref_train = None
-            for seed in range(args.seeds):
-                runs = [("elwm", "elwm", {}, {}), ("generic", "generic", {}, {})]
-                if seed < args.ablation_seeds:
-                    runs += [(f"elwm:{a}", "elwm", *ABLATIONS[a]) for a in ablations]
-                for row, kind, model_overrides, train_overrides in runs:
-                    folder = out / f"{row.replace(':', '_')}_seed{seed}"
-                    folders[row].append(str(folder))
-                    overrides = {"seed": seed, "threads": args.threads, **train_overrides}
-                    if args.steps:
-                        overrides["steps"] = args.steps
-                    if (folder / CHECKPOINT_NAME).is_file() and not args.force:
-                        mcfg, tcfg = preset(args.quick)
-                        stale = stale_settings(folder, replace(mcfg, **model_overrides), replace(tcfg, **overrides))
-                        if stale:
-                            raise ArgumentError(f"--out: {str(folder)!r} holds a {row} model trained with other "
-                                                f"settings ({'; '.join(stale)}); pass --force to retrain it, or give "
-                                                "another --out")
-                        continue
-                    t0 = time.monotonic()
-                    train_from_root(kind, root, folder, quick=args.quick, force=True, model_overrides=model_overrides,
-                                    **overrides)
-                    times[f"train_{folder.name}_s"] = time.monotonic() - t0
-                for kind in ("mlp", "oracle"):
-                    folder = out / f"{kind}_seed{seed}"
-                    folders[kind].append(str(folder))
-                    if (folder / REFERENCE_NAME).is_file() and not args.force:
-                        continue
-                    if ref_train is None:
-                        ref_train = load_split(root, "train", history=8, horizon=32, stride=2)
-                    steps = args.reference_steps or (300 if args.quick else 3000)
-                    t0 = time.monotonic()
-                    model, record = train_reference(ref_train, ReferenceConfig(kind=kind, seed=seed, steps=steps))
-                    save_reference(folder, model, record)
-                    times[f"train_{folder.name}_s"] = time.monotonic() - t0
-            t0 = time.monotonic()
-            results = evaluate_from_dirs(folders, root)
-            times["eval_s"] = time.monotonic() - t0
-            t0 = time.monotonic()
-            # the probes' windows
-            probe_train, probe_val = default_loader(root, "train"), benchmark_windows(root, "val")
-            identifiability = aggregate([regime_identifiability(probe_train, probe_val, seed=seed,
-                                                                steps=300 if args.quick else 3000)
-                                         for seed in range(args.seeds)])
-            times["identifiability_s"] = time.monotonic() - t0
-        finally:
-            torch.set_num_threads(previous)
+    with contextlib.ExitStack() as restore:
+        restore.callback(torch.set_num_threads, previous)
+        restore.enter_context(output_folder(out))  # a run stopped before its first model leaves no empty --out
+        t0 = time.monotonic()
+        ensure_dataset(root, args.quick)
+        times["data_s"] = time.monotonic() - t0
+        ref_train = None
+        for seed in range(args.seeds):
+            runs = [("elwm", "elwm", {}, {}), ("generic", "generic", {}, {})]
+            if seed < args.ablation_seeds:
+                runs += [(f"elwm:{a}", "elwm", *ABLATIONS[a]) for a in ablations]
+            for row, kind, model_overrides, train_overrides in runs:
+                folder = out / f"{row.replace(':', '_')}_seed{seed}"
+                folders[row].append(str(folder))
+                overrides = {"seed": seed, "threads": args.threads, **train_overrides}
+                if args.steps:
+                    overrides["steps"] = args.steps
+                if (folder / CHECKPOINT_NAME).is_file() and not args.force:
+                    mcfg, tcfg = preset(args.quick)
+                    stale = stale_settings(folder, replace(mcfg, **model_overrides), replace(tcfg, **overrides))
+                    if stale:
+                        raise ArgumentError(f"--out: {str(folder)!r} holds a {row} model trained with other "
+                                            f"settings ({'; '.join(stale)}); pass --force to retrain it, or give "
+                                            "another --out")
+                    continue
+                t0 = time.monotonic()
+                train_from_root(kind, root, folder, quick=args.quick, force=True, model_overrides=model_overrides,
+                                **overrides)
+                times[f"train_{folder.name}_s"] = time.monotonic() - t0
+            for kind in ("mlp", "oracle"):
+                folder = out / f"{kind}_seed{seed}"
+                folders[kind].append(str(folder))
+                if (folder / REFERENCE_NAME).is_file() and not args.force:
+                    continue
+                if ref_train is None:
+                    ref_train = load_split(root, "train", history=8, horizon=32, stride=2)
+                steps = args.reference_steps or (300 if args.quick else 3000)
+                t0 = time.monotonic()
+                model, record = train_reference(ref_train, ReferenceConfig(kind=kind, seed=seed, steps=steps))
+                save_reference(folder, model, record)
+                times[f"train_{folder.name}_s"] = time.monotonic() - t0
+        t0 = time.monotonic()
+        results = evaluate_from_dirs(folders, root)
+        times["eval_s"] = time.monotonic() - t0
+        t0 = time.monotonic()
+        probe_train, probe_val = default_loader(root, "train"), benchmark_windows(root, "val")  # the probes' windows
+        identifiability = aggregate([regime_identifiability(probe_train, probe_val, seed=seed,
+                                                            steps=300 if args.quick else 3000)
+                                     for seed in range(args.seeds)])
+        times["identifiability_s"] = time.monotonic() - t0
     times["total_s"] = time.monotonic() - start
     return {"benchmark": "wm", "data": str(root), "seeds": args.seeds, "quick": bool(args.quick),
             "results": results, "discrimination": discrimination(results), "identifiability": identifiability,
