@@ -482,6 +482,37 @@ def test_a_field_trained_under_conditions_is_cached_apart_with_them(tmp_path, fl
         scene_field(flat_scene, tmp_path, cfg, log=lambda *a: None)
 
 
+def test_a_cached_field_of_another_training_preset_is_refused_and_an_unrecorded_one_is_kept(tmp_path, flat_scene):
+    from dataclasses import replace
+
+    from pcntf_warp._src.fields.checkpoint import load_field, save_field
+    from pcntf_warp._src.fields.model import GeoSpeed
+    from pcntf_warp._src.fields.train import FieldTrainConfig
+    from pcntf_warp._src.planning.evaluate import NavConfig, field_cache_name, scene_field, training_record
+    from pcntf_warp.errors import CheckpointError
+
+    cfg = NavConfig(quick=True)
+    scene_field(flat_scene, tmp_path, cfg, log=lambda *a: None)
+    path = tmp_path / "fields" / field_cache_name(flat_scene, cfg)
+    model, payload = load_field(path, grid=flat_scene.grid)
+    assert payload["meta"]["train"] == training_record(FieldTrainConfig.quick())
+    speed = GeoSpeed.for_robot(flat_scene.robot)
+    other = training_record(replace(FieldTrainConfig.quick(), pinn_weight=1.0))
+    save_field(path, model, speed=speed, grid=flat_scene.grid, meta={**payload["meta"], "train": other})
+    with pytest.raises(CheckpointError, match=r"another preset.*pinn_weight=1\.0 \(this run: 0\.1\)"):
+        scene_field(flat_scene, tmp_path, cfg, log=lambda *a: None)
+    newer = {**training_record(FieldTrainConfig.quick())}
+    newer.pop("exclude_cells")  # a field the preset gained after the cache was written is not compared
+    save_field(path, model, speed=speed, grid=flat_scene.grid, meta={**payload["meta"], "train": newer})
+    logged = []
+    scene_field(flat_scene, tmp_path, cfg, log=logged.append)
+    legacy = {k: v for k, v in payload["meta"].items() if k != "train"}  # a cache written before the preset was
+    save_field(path, model, speed=speed, grid=flat_scene.grid, meta=legacy)
+    reused = scene_field(flat_scene, tmp_path, cfg, log=logged.append)
+    assert logged == []  # taken as it is, not retrained
+    assert all(torch.equal(a, b) for a, b in zip(reused.state_dict().values(), model.state_dict().values()))
+
+
 def test_a_cached_field_of_another_configuration_is_refused(tmp_path, flat_scene):
     from pcntf_warp._src.fields.checkpoint import save_field
     from pcntf_warp._src.fields.model import FieldConfig, GeoSpeed, TimeField, scene_box

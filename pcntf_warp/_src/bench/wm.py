@@ -9,6 +9,13 @@
    network trained on the regime labels from the same history, one per seed,
    :func:`~pcntf_warp._src.wm.benchmark.regime_identifiability`), ``targets``, per-stage times and the folders.
 
+The models train in ``--workers`` processes (default: one per core, so two on a 2-core machine), each with
+``--threads`` torch threads (default: cores / workers); the longest trainings (ELWM and its ablations) start first.
+Every model's seed is fixed, so for the same ``--threads`` the figures do not depend on how many workers trained
+them; a different thread count changes torch's rounding (the 3-seed table came out the same to the digits shown
+trained with 1 thread two at a time and with 2 threads one at a time). Each worker holds its own copy of the
+training windows (about 0.7 GB a process).
+
 Training folders live in ``--out`` (``elwm_seed0``, ``generic_seed0``, ``mlp_seed0``, ...); a folder that already
 holds a finished model is reused (so an interrupted benchmark continues where it stopped) if its stored
 configuration is the one this run would train (a world model trained under other defaults or overrides is refused,
@@ -19,12 +26,63 @@ in about a minute).
 from __future__ import annotations
 
 import contextlib
+import functools
+import os
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 #: ``--out`` names the benchmark's folder (training folders and ``bench.json``), not a report file.
 OUT_FOLDER = "bench.json"
+
+#: Training order by expected cost, longest first (ELWM takes about 4x the generic model or a reference MLP), so
+#: the workers finish together.
+COST_RANK = {"elwm": 0, "generic": 1, "mlp": 2, "oracle": 2}
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One model the benchmark trains: its report ``row`` (``elwm``, ``generic``, ``mlp``, ``oracle`` or
+    ``elwm:<ablation>``), the model ``kind`` and the folder it is written to."""
+
+    row: str
+    kind: str
+    seed: int
+    folder: str
+    model_overrides: dict = field(default_factory=dict)
+    train_overrides: dict = field(default_factory=dict)
+
+
+def schedule(jobs: list[TrainJob]) -> list[TrainJob]:
+    """``jobs`` longest first (:data:`COST_RANK`), in their given order within a rank."""
+    return sorted(jobs, key=lambda job: COST_RANK[job.kind])
+
+
+def train_job(job: TrainJob, index: int, root: str, quick: bool, reference_steps: int, threads: int,
+              progress: bool) -> float:
+    """Train ``job`` on the dataset at ``root`` with ``threads`` torch threads (``progress``: the training's own
+    bar, else none); returns its time [s]. A worker function of :func:`~pcntf_warp._src.parallel.map_items`
+    (module level, picklable arguments)."""
+    import torch
+
+    from ..wm.reference import ReferenceConfig, save_reference, train_reference
+    from ..wm.train import train_from_root
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    t0 = time.monotonic()
+    try:
+        if job.kind in ("elwm", "generic"):
+            quiet = {} if progress else {"progress": False}
+            train_from_root(job.kind, root, job.folder, quick=quick, force=True,
+                            model_overrides=job.model_overrides, threads=threads, **{**job.train_overrides, **quiet})
+        else:
+            model, record = train_reference(reference_windows(root), ReferenceConfig(kind=job.kind, seed=job.seed,
+                                                                     steps=reference_steps), progress=progress)
+            save_reference(Path(job.folder), model, record)
+    finally:
+        torch.set_num_threads(previous)
+    return time.monotonic() - t0
 
 
 def stale_settings(folder: Path, model_cfg, train_cfg) -> list[str]:
@@ -49,6 +107,30 @@ def stale_settings(folder: Path, model_cfg, train_cfg) -> list[str]:
     return out
 
 
+@functools.lru_cache(maxsize=1)
+def reference_windows(root: str):
+    """The reference MLPs' training windows of the dataset at ``root`` (8 steps of history, 32 ahead, stride 2),
+    loaded once per process."""
+    from ..data.store import load_split
+
+    return load_split(root, "train", history=8, horizon=32, stride=2)
+
+
+def clean_after_stop(jobs: list[TrainJob]) -> None:
+    """Remove what ``jobs`` stopped mid-way left behind: a worker ended by ``terminate()`` skips its own clean-up,
+    so its training folder's temporary (and a reference MLP's half-written file) would stay in ``--out``."""
+    from ..io import recover_and_clean, remove_stale_temporaries
+    from ..wm.reference import REFERENCE_NAME
+
+    for job in jobs:
+        folder = Path(os.path.abspath(job.folder))
+        recover_and_clean(folder)
+        if job.kind in ("mlp", "oracle") and folder.is_dir():
+            remove_stale_temporaries(folder, REFERENCE_NAME)
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only when nothing else is in it
+
+
 def add_arguments(b) -> None:
     from ..cli.args import add_force, positive_int
 
@@ -59,7 +141,11 @@ def add_arguments(b) -> None:
     b.add_argument("--steps", type=positive_int, default=None, help="override the world models' training steps")
     b.add_argument("--reference-steps", type=positive_int, default=None,
                    help="override the reference MLPs' training steps (default 3000; quick 300)")
-    b.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
+    b.add_argument("--workers", type=positive_int, default=None, metavar="N",
+                   help="train the models in N processes (default: one per core, at most one per model; each holds "
+                   "its own copy of the training windows, about 0.7 GB)")
+    b.add_argument("--threads", type=positive_int, default=None,
+                   help="torch threads per training process (default: cores / workers, at least 1)")
     b.add_argument("--ablations", default="", help="comma-separated ELWM ablations to train and evaluate as rows "
                    "elwm:<name> (from: paper_objective, no_command_history, sig_all, no_slow, phys_tie, "
                    "one_grad_iter, port_m, regime_id, regime_port_m, payload_affine; 'all' for every one); "
@@ -70,12 +156,17 @@ def add_arguments(b) -> None:
 
 
 def run_benchmark(args) -> dict:
+    import sys
+
     import torch
+    from tqdm import tqdm
 
     from ..data.paths import DEFAULT_DATA, QUICK_DATA
-    from ..data.store import ensure_dataset, load_split
+    from ..data.store import ensure_dataset
     from ..errors import ArgumentError
     from ..io import output_folder
+    from ..parallel import map_items
+    from ..runtime import default_threads
     from ..wm.benchmark import (
         ABLATIONS,
         aggregate,
@@ -87,8 +178,8 @@ def run_benchmark(args) -> dict:
     )
     from ..wm.checkpoint import CHECKPOINT_NAME
     from ..wm.config import preset
-    from ..wm.reference import REFERENCE_NAME, ReferenceConfig, save_reference, train_reference
-    from ..wm.train import default_loader, train_from_root
+    from ..wm.reference import REFERENCE_NAME
+    from ..wm.train import default_loader
 
     if not args.out:
         raise ArgumentError("pcntf bench wm needs --out DIR (its training folders and report go there)")
@@ -100,8 +191,9 @@ def run_benchmark(args) -> dict:
         raise ArgumentError(f"--ablations: unknown {bad}; choose from {', '.join(ABLATIONS)} or all")
     out = Path(args.out)
     root = args.data or (QUICK_DATA if args.quick else DEFAULT_DATA)
+    cores = default_threads()
     previous = torch.get_num_threads()
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or cores)  # the data, the evaluation and the probes run here
     times, folders = {}, {k: [] for k in ("elwm", "generic", "mlp", "oracle", *(f"elwm:{a}" for a in ablations))}
     start = time.monotonic()
     with contextlib.ExitStack() as restore:
@@ -110,7 +202,7 @@ def run_benchmark(args) -> dict:
         t0 = time.monotonic()
         ensure_dataset(root, args.quick)
         times["data_s"] = time.monotonic() - t0
-        ref_train = None
+        jobs = []
         for seed in range(args.seeds):
             runs = [("elwm", "elwm", {}, {}), ("generic", "generic", {}, {})]
             if seed < args.ablation_seeds:
@@ -118,7 +210,7 @@ def run_benchmark(args) -> dict:
             for row, kind, model_overrides, train_overrides in runs:
                 folder = out / f"{row.replace(':', '_')}_seed{seed}"
                 folders[row].append(str(folder))
-                overrides = {"seed": seed, "threads": args.threads, **train_overrides}
+                overrides = {"seed": seed, **train_overrides}
                 if args.steps:
                     overrides["steps"] = args.steps
                 if (folder / CHECKPOINT_NAME).is_file() and not args.force:
@@ -129,22 +221,30 @@ def run_benchmark(args) -> dict:
                                             f"settings ({'; '.join(stale)}); pass --force to retrain it, or give "
                                             "another --out")
                     continue
-                t0 = time.monotonic()
-                train_from_root(kind, root, folder, quick=args.quick, force=True, model_overrides=model_overrides,
-                                **overrides)
-                times[f"train_{folder.name}_s"] = time.monotonic() - t0
+                jobs.append(TrainJob(row, kind, seed, str(folder), model_overrides, overrides))
             for kind in ("mlp", "oracle"):
                 folder = out / f"{kind}_seed{seed}"
                 folders[kind].append(str(folder))
-                if (folder / REFERENCE_NAME).is_file() and not args.force:
-                    continue
-                if ref_train is None:
-                    ref_train = load_split(root, "train", history=8, horizon=32, stride=2)
-                steps = args.reference_steps or (300 if args.quick else 3000)
-                t0 = time.monotonic()
-                model, record = train_reference(ref_train, ReferenceConfig(kind=kind, seed=seed, steps=steps))
-                save_reference(folder, model, record)
-                times[f"train_{folder.name}_s"] = time.monotonic() - t0
+                if not (folder / REFERENCE_NAME).is_file() or args.force:
+                    jobs.append(TrainJob(kind, kind, seed, str(folder)))
+        jobs = schedule(jobs)
+        workers = min(args.workers or cores, max(1, len(jobs)))
+        threads = args.threads or max(1, cores // workers)
+        reference_steps = args.reference_steps or (300 if args.quick else 3000)
+        # in parallel, one bar over the models: the trainings' own bars would interleave
+        t0 = time.monotonic()
+        with tqdm(total=len(jobs), desc="bench wm: models", unit="model", disable=workers == 1 or not jobs,
+                  file=sys.stderr) as bar:
+            try:
+                seconds = map_items(train_job, jobs, str(root), bool(args.quick), reference_steps, threads,
+                                    workers == 1, workers=workers, chunks=len(jobs) or None, progress=bar.update,
+                                    what="model")
+            except BaseException:
+                clean_after_stop(jobs)
+                raise
+        times["train_s"] = time.monotonic() - t0
+        for job, s in zip(jobs, seconds):
+            times[f"train_{Path(job.folder).name}_s"] = s
         t0 = time.monotonic()
         results = evaluate_from_dirs(folders, root)
         times["eval_s"] = time.monotonic() - t0
@@ -158,4 +258,4 @@ def run_benchmark(args) -> dict:
     return {"benchmark": "wm", "data": str(root), "seeds": args.seeds, "quick": bool(args.quick),
             "results": results, "discrimination": discrimination(results), "identifiability": identifiability,
             "targets": benchmark_targets(results),
-            "times": times, "folders": folders}
+            "times": times, "train_workers": workers, "train_threads": threads, "folders": folders}

@@ -373,6 +373,24 @@ def field_cache_name(scene, cfg: NavConfig) -> str:
     return f"{scene_hash(scene.grid)[:16]}_{encoding}_{steps_tag}{conditions}.pt"
 
 
+def training_record(train) -> dict:
+    """What a cached field stores of its :class:`~..fields.train.FieldTrainConfig`: every field but ``threads``
+    (which does not change the result)."""
+    from dataclasses import asdict
+
+    return {k: v for k, v in asdict(train).items() if k != "threads"}
+
+
+def stale_training(recorded: dict | None, train) -> list[str]:
+    """The preset fields in which a cached field's ``recorded`` training (:func:`training_record`, None for a
+    cache from before it was stored) differs from ``train``, as ``name=old (this run: new)``. Only the fields both
+    know are compared: a field added to the preset later must default to the behaviour from before it existed."""
+    if recorded is None:
+        return []
+    now = training_record(train)
+    return [f"{k}={recorded[k]!r} (this run: {v!r})" for k, v in now.items() if k in recorded and recorded[k] != v]
+
+
 def field_conditions(scene, count: int) -> list:
     """The :class:`~..fields.model.EffSpeed` envelopes ``s*`` of ``count`` regimes drawn from :data:`REGIME_MIX`
     (seeded by :data:`FIELD_CONDITION_SEED`, never an episode's stream) for ``scene``'s robot: what a scene's neural
@@ -401,6 +419,10 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
     """The scene's neural time field (clearance speed, and ``cfg.field_conditions`` more regimes' envelopes in
     training: :func:`field_conditions`), trained once and cached in ``cache`` by scene hash.
 
+    A cached field is checked against what this run would train: its network configuration, its regimes and its
+    training preset (:class:`~..fields.train.FieldTrainConfig`, stored since 2026-12-24; an older cache, the shipped
+    one among them, carries none and is taken as it is), so a changed default never reuses a stale field.
+
     With ``cfg.map == "online"``: the untrained network of ``cfg.field_config()`` on the scene's
     :func:`blank_scene`, its landmarks spread over the whole box. Its head starts at zero, so ``T`` is the landmark
     bound ``U``; the planner re-solves the landmark times on each robot's map and fine-tunes the network there.
@@ -418,6 +440,7 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
         seed = FieldTrainConfig.quick().seed if cfg.quick else FieldTrainConfig().seed
         return initial_field(blank, config, speed, reachable_mask(blank, speed), landmark_seed=seed + 7).eval()
     path = cache / "fields" / field_cache_name(scene, cfg)
+    train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig().with_steps(cfg.field_train_steps)
     if path.exists():
         model, payload = load_field(path, grid=scene.grid)
         if model.config != config:
@@ -427,13 +450,18 @@ def scene_field(scene, cache: Path, cfg: NavConfig, log=print):
         if recorded is not None and recorded != [c.to_dict() for c in field_conditions(scene, cfg.field_conditions)]:
             raise CheckpointError(f"cached time field {str(path)!r} was trained under other regimes than "
                                   f"field_conditions={cfg.field_conditions} draws now; delete it to retrain")
+        meta = payload.get("meta", {})
+        stale = stale_training(meta.get("train", meta.get("train_config")), train)  # scene_field's, or train field's
+        if stale:
+            raise CheckpointError(f"cached time field {str(path)!r} was trained with another preset than this run's "
+                                  f"({'; '.join(stale)}); delete it to retrain")
         return model
-    train = FieldTrainConfig.quick() if cfg.quick else FieldTrainConfig().with_steps(cfg.field_train_steps)
     t0 = time.perf_counter()
     res = train_field(scene, config, train, conditions=field_conditions(scene, cfg.field_conditions))
     speed = GeoSpeed.for_robot(scene.robot)
     save_field(path, res.model, speed=speed, grid=scene.grid,
-               meta={"train_s": res.train_s, "steps": res.steps_run, "conditions": res.conditions})
+               meta={"train_s": res.train_s, "steps": res.steps_run, "conditions": res.conditions,
+                     "train": training_record(train)})
     log(f"trained the time field of {scene.path or 'the scene'} in "
         f"{time.perf_counter() - t0:.0f} s ({train.steps} steps) -> {path}")
     return res.model.eval()
