@@ -10,7 +10,7 @@ BENCHMARKS = {
     "scene": "map import and scene load at 500^2..4000^2 cells vs the quadratic reference rasteriser",
     "planner": "ELWM's planner-time latent rollout (32 candidates x 8 steps) vs the reference integrator",
     "field": "the time field's query with gradients (32 x 9 points): the planner's reverse pass vs autograd",
-    "wm": "world models: data, ELWM and generic x seeds, floor/oracle MLPs, every split (about 60-90 min)",
+    "wm": "world models: data, ELWM and generic x seeds, floor/oracle MLPs, every split (about 40-70 min on 2 cores)",
 }
 
 
