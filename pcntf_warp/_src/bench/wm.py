@@ -35,7 +35,7 @@ from pathlib import Path
 #: ``--out`` names the benchmark's folder (training folders and ``bench.json``), not a report file.
 OUT_FOLDER = "bench.json"
 
-#: Training order by expected cost, longest first (ELWM takes about 4x the generic model or a reference MLP), so
+#: Training order by expected cost, longest first (an ELWM takes about 3x the generic model or a reference MLP), so
 #: the workers finish together.
 COST_RANK = {"elwm": 0, "generic": 1, "mlp": 2, "oracle": 2}
 
@@ -145,7 +145,8 @@ def add_arguments(b) -> None:
                    help="train the models in N processes (default: one per core, at most one per model; each holds "
                    "its own copy of the training windows, about 0.7 GB)")
     b.add_argument("--threads", type=positive_int, default=None,
-                   help="torch threads per training process (default: cores / workers, at least 1)")
+                   help="torch threads per training process, and of the data, evaluation and probe stages (default: "
+                   "cores / workers for training, at least 1; every core for the rest)")
     b.add_argument("--ablations", default="", help="comma-separated ELWM ablations to train and evaluate as rows "
                    "elwm:<name> (from: paper_objective, no_command_history, sig_all, no_slow, phys_tie, "
                    "one_grad_iter, port_m, regime_id, regime_port_m, payload_affine; 'all' for every one); "
