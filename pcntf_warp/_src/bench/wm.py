@@ -26,7 +26,6 @@ in about a minute).
 from __future__ import annotations
 
 import contextlib
-import functools
 import os
 import time
 from dataclasses import dataclass, field, replace
@@ -65,6 +64,7 @@ def train_job(job: TrainJob, index: int, root: str, quick: bool, reference_steps
     (module level, picklable arguments)."""
     import torch
 
+    from ..data.store import load_split
     from ..wm.reference import ReferenceConfig, save_reference, train_reference
     from ..wm.train import train_from_root
 
@@ -77,7 +77,10 @@ def train_job(job: TrainJob, index: int, root: str, quick: bool, reference_steps
             train_from_root(job.kind, root, job.folder, quick=quick, force=True,
                             model_overrides=job.model_overrides, threads=threads, **{**job.train_overrides, **quiet})
         else:
-            model, record = train_reference(reference_windows(root), ReferenceConfig(kind=job.kind, seed=job.seed,
+            # loaded per model (1-2 s, under 1% of its training), never cached by path: a dataset regenerated
+            # in place must not be trained on stale windows
+            windows = load_split(root, "train", history=8, horizon=32, stride=2)
+            model, record = train_reference(windows, ReferenceConfig(kind=job.kind, seed=job.seed,
                                                                      steps=reference_steps), progress=progress)
             save_reference(Path(job.folder), model, record)
     finally:
@@ -107,26 +110,18 @@ def stale_settings(folder: Path, model_cfg, train_cfg) -> list[str]:
     return out
 
 
-@functools.lru_cache(maxsize=1)
-def reference_windows(root: str):
-    """The reference MLPs' training windows of the dataset at ``root`` (8 steps of history, 32 ahead, stride 2),
-    loaded once per process."""
-    from ..data.store import load_split
-
-    return load_split(root, "train", history=8, horizon=32, stride=2)
-
-
 def clean_after_stop(jobs: list[TrainJob]) -> None:
     """Remove what ``jobs`` stopped mid-way left behind: a worker ended by ``terminate()`` skips its own clean-up,
     so its training folder's temporary (and a reference MLP's half-written file) would stay in ``--out``."""
-    from ..io import recover_and_clean, remove_stale_temporaries
+    from ..io import recover_and_clean
     from ..wm.reference import REFERENCE_NAME
 
     for job in jobs:
         folder = Path(os.path.abspath(job.folder))
-        recover_and_clean(folder)
-        if job.kind in ("mlp", "oracle") and folder.is_dir():
-            remove_stale_temporaries(folder, REFERENCE_NAME)
+        if job.kind in ("elwm", "generic"):
+            recover_and_clean(folder)  # written as a whole folder (atomic_folder)
+        else:
+            recover_and_clean(folder / REFERENCE_NAME)  # one file in the folder (atomic_path)
             with contextlib.suppress(OSError):
                 folder.rmdir()  # only when nothing else is in it
 
