@@ -231,6 +231,61 @@ def test_rolling_coefficient_reads_the_map_and_the_robot_unless_told_to_read_the
                                                         dec.speed(*_envelope_inputs(50, 3)))
 
 
+def _cells(f: int, m: int, seed: int = 0):
+    """``f`` cells of a map with ``m`` material classes: one-hot materials, multi-hot nearby classes holding the
+    cell's own, clearances [m]."""
+    g = torch.Generator().manual_seed(seed)
+    mat = torch.eye(m)[torch.randint(m, (f,), generator=g)]
+    near = torch.maximum(mat, (torch.rand(f, m, generator=g) < 0.3).float())
+    return mat, near, torch.rand(f, generator=g) * 3 - 0.2  # a few cells inside the footprint band: room 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("head", ["envelope", "mlp"])
+def test_speed_at_cells_is_the_speed_of_every_context_and_cell(head, dtype):
+    """The planner's speed grid runs the envelope head's networks once per distinct (material, nearby) pair and
+    context: the same values as :meth:`speed` per (context, cell), to float rounding, and the same gradient."""
+    torch.manual_seed(0)
+    cfg = ENVELOPE_HEAD if head == "envelope" else PhysicsDecoderConfig(speed_head="mlp")
+    dec = PhysicsDecoders(12, 6, 3, 1.0, cfg, ENVELOPE if head == "envelope" else None).to(dtype).eval()
+    with torch.no_grad():  # values spread over their ranges (the mlp head's sigmoid saturates otherwise)
+        for net in (dec.ground_net, dec.actuation_net, dec.rolling_net) if head == "envelope" else (dec.speed_net,):
+            net[-1].weight.mul_(20.0 if head == "envelope" else 5.0)
+    # the mlp head reads the meta part as it comes: a context of the scale of a normalised one
+    if head == "envelope":
+        ctx = _envelope_inputs(3, 3)[0]
+    else:
+        ctx = torch.randn(3, 12, generator=torch.Generator().manual_seed(1))
+    ctx = ctx.to(dtype).requires_grad_(True)
+    mat, near, clear = (a.to(dtype) for a in _cells(500, 3))
+    grid = dec.speed_at_cells(ctx, mat, near, clear)
+    assert grid.shape == (3, 500)
+    per_cell = torch.stack([dec.speed(ctx[i : i + 1].expand(500, -1), mat, near, clear) for i in range(3)])
+    assert per_cell.std() > 0.02  # the check sees a spread of speeds
+    eps = torch.finfo(dtype).eps
+    torch.testing.assert_close(grid, per_cell, rtol=8 * eps, atol=8 * eps)
+    weights = torch.linspace(0.5, 1.5, 500, dtype=dtype)
+    (g_grid,) = torch.autograd.grad((grid * weights).sum(), ctx)
+    (g_cell,) = torch.autograd.grad((per_cell * weights).sum(), ctx)
+    torch.testing.assert_close(g_grid, g_cell, rtol=1e3 * eps, atol=1e3 * eps)
+
+
+def test_distinct_rows_rebuild_every_row():
+    from pcntf_warp._src.wm.physics import distinct_rows
+
+    mat, near, _ = _cells(1000, 4, seed=2)
+    rows = torch.cat([mat, near], -1)
+    distinct, inverse = distinct_rows(rows)
+    assert torch.equal(distinct[inverse], rows)
+    assert len(distinct) == len({tuple(r) for r in rows.tolist()}) < 1000
+    # rows that are not 0/1 take the row-wise path, with the same contract
+    other = torch.cat([rows, rows * 0.5], 0)
+    distinct, inverse = distinct_rows(other)
+    assert torch.equal(distinct[inverse], other) and len(distinct) == 2 * len({tuple(r) for r in rows.tolist()})
+    empty, inverse = distinct_rows(rows[:0])
+    assert empty.shape == (0, 8) and inverse.shape == (0,)
+
+
 def test_consequence_heads_start_alike_whichever_speed_head():
     torch.manual_seed(3)
     a = PhysicsDecoders(12, 6, 3, 1.0, ENVELOPE_HEAD, ENVELOPE)

@@ -167,11 +167,8 @@ def decoded_speed_grid(decoders, ctx: torch.Tensor, shape: tuple[int, int], inpu
     free, mat, near, clear = inputs
     mat_t, near_t, clear_t = (torch.as_tensor(a, dtype=ctx.dtype) for a in (mat, near, clear))
     flat = torch.as_tensor(free[:, 0] * shape[1] + free[:, 1])
-    out = []
-    for i in range(len(ctx)):
-        v = decoders.speed(ctx[i : i + 1].expand(len(free), -1), mat_t, near_t, clear_t)
-        out.append(torch.zeros(shape[0] * shape[1], dtype=v.dtype).index_put((flat,), v).view(shape))
-    return torch.stack(out)
+    v = decoders.speed_at_cells(ctx, mat_t, near_t, clear_t)
+    return v.new_zeros(len(ctx), shape[0] * shape[1]).index_copy(1, flat, v).view(len(ctx), *shape)
 
 
 class SimulatorPredictor:

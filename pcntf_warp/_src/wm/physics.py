@@ -179,6 +179,19 @@ def envelope_speed(mass, payload, wheel_radius, max_speed, max_accel, c_roll, fr
     return torch.maximum(speed, 0.05 * max_speed)
 
 
+def distinct_rows(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(distinct [U, k], inverse [F])`` of ``rows [F, k]``: ``distinct[inverse] == rows`` exactly. Rows of 0s and
+    1s (the speed decoder's one-hots and multi-hots) are packed into one integer each, a 1-D unique that takes about
+    1 ms for 40,000 rows against about 50 ms for the row-wise sort that any other rows take."""
+    k = rows.shape[-1]
+    if k <= 62 and bool(((rows == 0) | (rows == 1)).all()):
+        bits = torch.ones(k, dtype=torch.int64, device=rows.device) << torch.arange(k, device=rows.device)
+        _, inverse = torch.unique((rows.to(torch.int64) * bits).sum(-1), return_inverse=True)
+        distinct = rows.new_zeros(int(inverse.max()) + 1 if len(rows) else 0, k)
+        return distinct.index_copy(0, inverse, rows), inverse  # rows of one key are equal: any copy wins alike
+    return torch.unique(rows, dim=0, return_inverse=True)
+
+
 def _bounded(raw: torch.Tensor, limit: float) -> torch.Tensor:
     return limit * torch.sigmoid(raw)
 
@@ -263,11 +276,35 @@ class PhysicsDecoders(nn.Module):
             x = torch.cat([ctx, material, nearby, clearance.clamp(0.0, 2.0).unsqueeze(-1)], -1)
             return self.max_speed * torch.sigmoid(self.speed_net(x).squeeze(-1)), None
         est = self.physical_estimates(ctx, material, nearby)
-        meta = self._meta_part(ctx) * self.meta_std + self.meta_mean
-        col = lambda k: meta[:, k]  # noqa: E731
+        return self._envelope_speed(self._meta_part(ctx), est, clearance), est
+
+    def speed_at_cells(self, ctx: torch.Tensor, material: torch.Tensor, nearby: torch.Tensor,
+                       clearance: torch.Tensor) -> torch.Tensor:
+        """``s_eff [E, F]`` [m/s] of each of ``E`` contexts ``ctx [E, c]`` at the same ``F`` cells (``material``,
+        ``nearby`` ``[F, m]``, ``clearance [F]`` [m]): the planner's speed grid, :meth:`speed` of every (context,
+        cell) pair to float rounding. The envelope head's networks read a cell only through its material and
+        nearby classes, of which a map holds a handful of distinct pairs, so they run once per pair and context
+        instead of once per cell (a 40,000-cell grid: about 130 ms a context on one core otherwise); the mlp head
+        reads the clearance too and runs per cell."""
+        e, f = len(ctx), len(material)
+        if self.cfg.speed_head == "mlp":
+            return torch.stack([self.speed(ctx[i : i + 1].expand(f, -1), material, nearby, clearance)
+                                for i in range(e)])
+        pairs, inverse = distinct_rows(torch.cat([material, nearby], -1))
+        u, m = len(pairs), material.shape[-1]
+        est = self.physical_estimates(ctx.repeat_interleave(u, 0), pairs[:, :m].repeat(e, 1),
+                                      pairs[:, m:].repeat(e, 1))
+        est = {k: v.view(e, u)[:, inverse] for k, v in est.items()}
+        return self._envelope_speed(self._meta_part(ctx).unsqueeze(1), est, clearance.unsqueeze(0))
+
+    def _envelope_speed(self, meta: torch.Tensor, est: dict, clearance: torch.Tensor) -> torch.Tensor:
+        """:func:`envelope_speed` of the normalised meta vectors ``meta [..., meta_n]`` (broadcast against the
+        estimates and ``clearance`` [m])."""
+        meta = meta * self.meta_std + self.meta_mean
+        col = lambda k: meta[..., k]  # noqa: E731
         return envelope_speed(col(META_MASS), col(META_PAYLOAD), col(META_WHEEL_RADIUS), col(META_MAX_SPEED),
                               col(META_MAX_ACCEL), est["rolling"], est["friction"], est["delay"],
-                              est["time_constant"], clearance.clamp_min(0.0), self.envelope), est
+                              est["time_constant"], clearance.clamp_min(0.0), self.envelope)
 
     def reads_meta_of(self, model) -> bool:
         """Whether this decoder reads the meta vector of ``model``'s contexts right: always for the mlp head; for
