@@ -131,11 +131,11 @@ class Workers:
         if pool is not None:
             try:
                 if kill:
-                    _kill_pool(pool)
+                    _kill_pool(pool, [])
                 else:
                     pool.shutdown(wait=True)
             except BaseException:  # SIGTERM or Ctrl-C while waiting for the workers to finish
-                _kill_pool(pool)
+                _kill_pool(pool, [])
                 raise
             finally:
                 self._restore_sigterm()
@@ -358,31 +358,29 @@ def _run_local(pool, queue, fn, items, ranges, args, progress, what):
             except Empty:
                 return
 
-    # on an error the caller kills the pool (Workers.map_shards), which fails the pending chunks: they are not
-    # cancelled here (see _kill_pool)
     futures = [pool.submit(_local_chunk, fn, items[a:b], a, args, what) for a, b in ranges]
-    pending = set(futures)
-    while pending:
-        done, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+    try:
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+            drain()
+            for f in done:
+                exc = f.exception()
+                if exc is not None:
+                    raise exc
+        time.sleep(0.05)  # reports put just before a chunk returned may still be in the pipe
         drain()
-        for f in done:
-            exc = f.exception()
-            if exc is not None:
-                raise exc
-    time.sleep(0.05)  # reports put just before a chunk returned may still be in the pipe
-    drain()
-    return [f.result() for f in futures]
+        return [f.result() for f in futures]
+    except BaseException:
+        for f in futures:
+            f.cancel()
+        raise
 
 
-def _kill_pool(pool) -> None:
-    """Stop every worker of ``pool`` now (on an error in one chunk, Ctrl-C or SIGTERM in the parent).
-
-    Pending chunks are left to the pool: once it sees its workers die it fails them and closes its call queue's
-    read end, so that the feeder thread, blocked writing a chunk that no worker will read, fails instead of waiting.
-    They are not cancelled first: CPython 3.11's clean-up (``terminate_broken``) then stops at the first cancelled
-    future (``InvalidStateError``) before that close, and a chunk larger than the pipe's buffer hung the
-    interpreter's exit (``pcntf eval nav`` stopped by SIGTERM with more scene batches than workers stayed alive,
-    its workers gone)."""
+def _kill_pool(pool, futures) -> None:
+    """Stop every worker of ``pool`` now (on an error in one chunk, or Ctrl-C in the parent)."""
+    for f in futures:
+        f.cancel()
     processes = list((getattr(pool, "_processes", None) or {}).values())
     for p in processes:
         if p.is_alive():
@@ -401,7 +399,7 @@ def _kill_pool(pool) -> None:
             writer.close()
         except OSError:
             pass
-    pool.shutdown(wait=False)
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 # --- Ray ----------------------------------------------------------------------------------------------------------
