@@ -77,11 +77,11 @@ def train_job(job: TrainJob, index: int, root: str, quick: bool, reference_steps
             train_from_root(job.kind, root, job.folder, quick=quick, force=True,
                             model_overrides=job.model_overrides, threads=threads, **{**job.train_overrides, **quiet})
         else:
+            cfg = ReferenceConfig(kind=job.kind, seed=job.seed, steps=reference_steps)
             # loaded per model (1-2 s, under 1% of its training), never cached by path: a dataset regenerated
             # in place must not be trained on stale windows
-            windows = load_split(root, "train", history=8, horizon=32, stride=2)
-            model, record = train_reference(windows, ReferenceConfig(kind=job.kind, seed=job.seed,
-                                                                     steps=reference_steps), progress=progress)
+            windows = load_split(root, "train", history=cfg.history, horizon=cfg.horizon, stride=2)
+            model, record = train_reference(windows, cfg, progress=progress)
             save_reference(Path(job.folder), model, record)
     finally:
         torch.set_num_threads(previous)

@@ -186,9 +186,9 @@ def distinct_rows(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     k = rows.shape[-1]
     if k <= 62 and bool(((rows == 0) | (rows == 1)).all()):
         bits = torch.ones(k, dtype=torch.int64, device=rows.device) << torch.arange(k, device=rows.device)
-        _, inverse = torch.unique((rows.to(torch.int64) * bits).sum(-1), return_inverse=True)
-        distinct = rows.new_zeros(int(inverse.max()) + 1 if len(rows) else 0, k)
-        return distinct.index_copy(0, inverse, rows), inverse  # rows of one key are equal: any copy wins alike
+        keys, inverse = torch.unique((rows.to(torch.int64) * bits).sum(-1), return_inverse=True)
+        distinct = rows.new_zeros(len(keys), k).index_copy(0, inverse, rows)  # rows of one key are equal
+        return distinct, inverse
     return torch.unique(rows, dim=0, return_inverse=True)
 
 
