@@ -81,6 +81,7 @@ class FastTransition:
                                 "payload_affine=False")
         n, self.n, self.rank, self.m, self.eps = ph.n, ph.n, ph.rank, ph.control_dim, float(ph.eps)
         self.dt, self.substeps = float(cfg.dt), int(cfg.substeps)
+        self.h = self.dt / self.substeps  # [s], one AVF step
         self.nodes, self.rtol = int(cfg.quad_nodes), float(cfg.fp_rtol)
         # the reference's budget: its iterations without gradient and its final ones
         self.max_iters = max(2, int(cfg.fp_max_iters) + max(1, int(cfg.fp_grad_iters)))
@@ -91,9 +92,7 @@ class FastTransition:
         (wp1, bp1), (wp2, bp2), (wp3, bp3) = lin(ph.port_net)
         dtype, dev = wi1.dtype, wi1.device
         C = centered(torch.eye(2 * ph.points, dtype=dtype, device=dev), ph.points)  # rho(Q) = C Q (C symmetric)
-        # tanh(x) = 2 sigmoid(2 x) - 1, and a sigmoid costs an eighth of a tanh here: every hidden layer is evaluated
-        # as a = sigmoid(2 x), the 2 folded into the layer's weights, the affine 2 a - 1 into the next layer's
-        # (``_sigmoid_form``); the tanh derivative 1 - h^2 = 4 a (1 - a), the 4 folded into the backward weights
+        # every hidden layer in sigmoid form (module docstring, ``_sigmoid_form``)
         # -- energy network: inertia (block 0) and potential (block 1), batched as [2, K, hidden] ---------------
         w1 = torch.stack([wi1[:, :n] @ C, wu1[:, :n] @ C])  # [2, hidden, n] on Q (centring folded in)
         self.e_w1 = 2.0 * w1.mT  # [2, n, hidden]
@@ -137,7 +136,9 @@ class FastTransition:
         self.f_w3, self.f_b3 = w3f[idx], b3f[idx]
         self.eye_eps = self.eps * torch.eye(n, dtype=dtype, device=dev)
         self.s, self.w = gauss_legendre(self.nodes, dtype, dev)
-        self._signs = {}  # per step length h
+        # dZ = h [gbar_P, -(gbar_Q + ...)]: the step with the sign of each half
+        self.signs = torch.cat([torch.full((n,), self.h, dtype=dtype, device=dev),
+                                torch.full((n,), -self.h, dtype=dtype, device=dev)])
 
     # -- the networks ------------------------------------------------------------------------------------------
     def _energy_grad(self, zs, bias):
@@ -178,14 +179,11 @@ class FastTransition:
         return e_rows.repeat(self.nodes, 1).view(-1, 2, e_rows.shape[1] // 2).transpose(0, 1).contiguous()
 
     # -- rollout -----------------------------------------------------------------------------------------------
-    def _solve_step(self, z, z1, neg_u, e_bias, f_bias, h: float):
-        """One AVF step of ``h`` [s] from ``z [B, 2n]`` with ``-u [B, m, 1]`` held, from the first guess ``z1``:
+    def _solve_step(self, z, z1, neg_u, e_bias, f_bias):
+        """One AVF step of ``self.h`` [s] from ``z [B, 2n]`` with ``-u [B, m, 1]`` held, from the first guess ``z1``:
         ``(z1, iterations, [A | B_P] at the last midpoint, converged [B])``."""
-        n, r, b, nodes = self.n, self.rank, z.shape[0], self.nodes
+        n, r, b, nodes, h = self.n, self.rank, z.shape[0], self.nodes, self.h
         s, w = self.s.view(-1, 1, 1), self.w.view(1, -1)
-        signs = self._signs.get(h)
-        if signs is None:  # dZ = h [gbar_P, -(gbar_Q + ...)]: the step with the sign of each half
-            signs = self._signs[h] = torch.cat([z.new_full((n,), h), z.new_full((n,), -h)])
         s_inv = G = last = ratio_prev = None
         for it in range(1, self.max_iters + 1):
             back = z - z1
@@ -200,7 +198,7 @@ class FastTransition:
                 s_inv = torch.cholesky_inverse(torch.linalg.cholesky_ex(torch.baddbmm(G, A, A.mT, alpha=0.5 * h)).L)
             at_g = torch.bmm(ab[..., :r].mT, flux[:, :n].unsqueeze(-1))
             flux[:, n:] += torch.bmm(ab, torch.cat([at_g, neg_u], 1)).squeeze(-1)  # gbar_Q + R gbar_P - B u
-            res = torch.addcmul(back, signs, flux)  # h (J - R) gbar + h B u + z - z1
+            res = torch.addcmul(back, self.signs, flux)  # h (J - R) gbar + h B u + z - z1
             y = torch.bmm(s_inv, res[:, n:].unsqueeze(-1))
             step = torch.cat([torch.add(res[:, :n], y.squeeze(-1), alpha=0.5 * h), torch.bmm(G, y).squeeze(-1)], -1)
             z1 = z1 + step
@@ -230,7 +228,7 @@ class FastTransition:
         e_rows = F.linear(ctx, self.e_ctx_w, self.e_ctx_b)
         f_bias = F.linear(ctx, self.f_ctx_w, self.f_ctx_b)
         e_bias = self._node_bias(e_rows)
-        h = self.dt / self.substeps
+        h = self.h
         out = z0.new_full((b, u.shape[1], z0.shape[1]), float("nan"))
         rows = torch.arange(b, device=z0.device)  # the samples still in the batch
         z, dz, trend, ab = z0, None, None, None
@@ -244,10 +242,12 @@ class FastTransition:
             iters = 0
             for sub in range(self.substeps):
                 # latent trajectories are smooth: the last increment, its change without the last kick, this kick
-                guess = z if dz is None else z + dz if trend is None else z + dz + trend
+                guess = z if dz is None else z + dz
+                if trend is not None:
+                    guess = guess + trend
                 if kick is not None and sub == 0:
                     guess = guess + kick
-                z1, it, ab, done = self._solve_step(z, guess, neg_u, e_bias, f_bias, h)
+                z1, it, ab, done = self._solve_step(z, guess, neg_u, e_bias, f_bias)
                 iters += it
                 if not bool(done.all()):  # drop the samples that did not converge
                     rows, z, z1, ab, neg_u = rows[done], z[done], z1[done], ab[done], neg_u[done]
