@@ -40,6 +40,7 @@ from ._src.planning.planner import (
     Planner,
     PlannerConfig,
     candidate_costs,
+    drop_stopped,
     latency_summary,
     speed_change,
     terminal_turn_time,
@@ -61,6 +62,7 @@ from ._src.planning.projection import (
     arc_is_safe,
     cells_hit,
     project,
+    projection_flags,
     unsafe_mask,
 )
 from ._src.planning.timefield import GridTimeToGo, NeuralTimeToGo
@@ -71,7 +73,8 @@ __all__ = [
     "KinematicPredictor", "KnownMaps", "MethodSpec", "NavConfig", "NavEpisode", "NavModels", "NeuralTimeToGo",
     "OnlineMaps", "Planner", "PlannerConfig", "Prediction", "ProjectionConfig", "SimulatorPredictor",
     "WorldModelPredictor", "arc_is_safe", "blank_scene", "candidate_commands", "candidate_costs", "cells_hit",
-    "draw_regimes", "episode_scores", "evaluate_nav", "latency_summary", "load_world_models", "nav_workers",
-    "optimal_time", "plan_episodes", "project", "run_episodes", "scene_field", "speed_change", "suite_scenes",
-    "summarise", "terminal_turn_time", "to_world", "unicycle", "unsafe_mask", "wilson_interval", "wrap",
+    "draw_regimes", "drop_stopped", "episode_scores", "evaluate_nav", "latency_summary", "load_world_models",
+    "nav_workers", "optimal_time", "plan_episodes", "project", "projection_flags", "run_episodes", "scene_field",
+    "speed_change", "suite_scenes", "summarise", "terminal_turn_time", "to_world", "unicycle", "unsafe_mask",
+    "wilson_interval", "wrap",
 ]

@@ -16,6 +16,8 @@ from pcntf_warp.errors import ArgumentError
 from pcntf_warp.planning import (
     ADMITTED,
     EMERGENCY_STOP,
+    SLOWED,
+    TURN_ONLY,
     CommandLimits,
     GridTimeToGo,
     History,
@@ -25,9 +27,12 @@ from pcntf_warp.planning import (
     Prediction,
     ProjectionConfig,
     SimulatorPredictor,
+    arc_is_safe,
     candidate_commands,
+    drop_stopped,
     episode_scores,
     project,
+    projection_flags,
     speed_change,
     unicycle,
     unsafe_mask,
@@ -104,6 +109,121 @@ def test_projection_never_admits_into_obstacles_or_unknown_space(flat_scene):
     assert (flags[touching] == EMERGENCY_STOP).all() and (safe[touching] == 0).all()
 
 
+def test_projection_flags_are_the_projections_verdicts_on_every_candidate(flat_scene):
+    """The batched verdicts the planner ranks with (``projection_flags``, ``arc_is_safe`` on ``[E, N, 2]``) are, command
+    for command, the flags ``project`` gives each candidate's first command alone, on thousands of random states
+    near obstacles and unknown space, with one mask for all robots and with one mask per robot (online maps)."""
+    rng = np.random.default_rng(11)
+    grid, robot = _world_with_unknown(flat_scene), flat_scene.robot
+    limits, cfg = CommandLimits.for_robot(robot), ProjectionConfig()
+    unsafe = unsafe_mask(grid, robot.footprint_radius, cfg.margin)
+    e = 150
+    poses = _free_poses(grid, e, rng, robot.footprint_radius * 0.8)
+    prev = rng.uniform([limits.v_min, -limits.w_max], [limits.v_max, limits.w_max], size=(e, 2)).astype(np.float32)
+    first = candidate_commands(poses, rng.uniform(-np.pi, np.pi, e), prev, limits)[:, :, 0]  # [E, 32, 2]
+    verdict = np.stack([project(first[:, j], prev, poses, unsafe, grid, limits, cfg)[1]
+                        for j in range(first.shape[1])], 1)
+    assert set(np.unique(verdict)) == {ADMITTED, SLOWED, TURN_ONLY, EMERGENCY_STOP}  # every verdict occurs
+    np.testing.assert_array_equal(projection_flags(first, prev, poses, unsafe, grid, limits, cfg), verdict)
+    per_robot = np.broadcast_to(unsafe, (e,) + unsafe.shape)
+    np.testing.assert_array_equal(projection_flags(first, prev, poses, per_robot, grid, limits, cfg), verdict)
+    # one command per robot: the projection's own call, unchanged
+    np.testing.assert_array_equal(arc_is_safe(unsafe, grid, poses, first[:, 0].astype(np.float64), cfg, limits.dt),
+                                  np.stack([arc_is_safe(unsafe, grid, poses[i:i + 1], first[i:i + 1, 0].astype(
+                                      np.float64), cfg, limits.dt)[0] for i in range(e)]))
+
+
+@pytest.mark.parametrize("infeasible, flags, out", [
+    # a feasible candidate moves: the others, which the projection would stop, leave the ranking
+    ([[0, 0, 0, 0]], [[ADMITTED, TURN_ONLY, SLOWED, EMERGENCY_STOP]], [[0, 1, 0, 1]]),
+    # none moves: the ranking is the feasibility's, the projection then stops the pick
+    ([[0, 0, 1]], [[TURN_ONLY, TURN_ONLY, TURN_ONLY]], [[0, 0, 1]]),
+    # the only candidate that moves is infeasible: likewise
+    ([[1, 0, 0]], [[SLOWED, TURN_ONLY, TURN_ONLY]], [[1, 0, 0]]),
+    # per robot
+    ([[0, 0], [0, 1]], [[TURN_ONLY, ADMITTED], [TURN_ONLY, TURN_ONLY]], [[1, 0], [0, 1]]),
+])
+def test_drop_stopped_keeps_the_feasible_candidates_that_move_when_there_are_any(infeasible, flags, out):
+    got = drop_stopped(np.array(infeasible, bool), np.array(flags))
+    np.testing.assert_array_equal(got, np.array(out, bool))
+
+
+class SluggishPredictor(KinematicPredictor):
+    """A constructed world model of a robot on slippery ground: it covers a tenth of the commanded path."""
+
+    def predict(self, hist, commands):
+        pred = super().predict(hist, commands)
+        start = pred.poses[..., :1, :]
+        pred.poses = start + 0.1 * (pred.poses - start)
+        pred.speed = 0.1 * pred.speed
+        return pred
+
+
+class _StraightField:
+    """A time field blind to walls: ``T = |g - x|`` [s] at 1 m/s (so its descent runs straight at the goal)."""
+
+    kind = "grid"
+
+    def __init__(self, goals):
+        self.goals = np.asarray(goals, np.float64)
+
+    def query_subset(self, idx, points, grad=True, along_route=True):
+        d = self.goals[np.asarray(idx)][:, None] - points
+        dist = np.linalg.norm(d, axis=-1)
+        return dist, -d / np.maximum(dist, 1e-9)[..., None]
+
+
+def test_the_planner_picks_a_command_the_projection_lets_move(flat_scene):
+    """A robot at rest facing a wall, 12 mm from the cells the projection keeps its centre out of, its goal
+    straight beyond it, ranked by a predictor that sees it cover a tenth of the commanded path: the cheapest
+    candidate drives straight at the wall, feasible over the horizon as predicted, but its braking arc crosses the
+    margin even at a quarter of its speed. Without ``skip_stopped`` the projection then turns it into a stop that
+    turns nowhere, the same every cycle (a simulator oracle stood so for the rest of an episode, README "Ranking what
+    the projection lets move"); with it the robot executes a candidate that moves (here: turning away, slowed). And on
+    64 random robots moving near obstacles, their goals beyond the nearest one, every one with a feasible candidate
+    that moves executes one."""
+    grid, robot = flat_scene.grid, flat_scene.robot
+    unsafe = unsafe_mask(grid, robot.footprint_radius, ProjectionConfig().margin)
+    xs = np.arange(4.0, 4.99, 0.001)
+    x = xs[grid.cell_value(unsafe, np.stack([xs, np.full_like(xs, 1.2)], 1), outside=True)].min() - 0.012
+    hist = History(8)
+    hist.pose = np.array([[x, 1.2, 0.0]])  # facing the thin wall at x = 4.99 m
+    prev = np.zeros((1, 2), np.float32)
+    out = {}
+    for skip in (False, True):
+        planner = Planner("test", grid, robot, _StraightField([(5.5, 1.2)]), SluggishPredictor(),
+                          [np.full(grid.shape, robot.max_speed, np.float32)],
+                          condition=False, config=PlannerConfig(skip_stopped=skip))
+        out[skip] = planner.act(hist, prev)[0], planner.flags[-1][0]
+    assert out[False][1] == TURN_ONLY and np.abs(out[False][0]).max() < 1e-6  # a stop, whichever cycle
+    assert out[True][1] in (ADMITTED, SLOWED) and abs(out[True][0][1]) > 0.1  # it turns away, as it planned
+
+    rng = np.random.default_rng(3)
+    margin = ProjectionConfig().margin
+    cells = np.argwhere(grid.free & (grid.sdf > robot.footprint_radius + margin)
+                        & (grid.sdf < robot.footprint_radius + margin + 0.15))
+    c = cells[rng.integers(len(cells), size=64)]
+    h, o = grid.resolution, grid.origin
+    hist.pose = np.stack([o[0] + (c[:, 1] + rng.random(64)) * h, o[1] + (c[:, 0] + rng.random(64)) * h,
+                          rng.uniform(-np.pi, np.pi, 64)], 1)
+    prev = np.stack([rng.uniform(0.0, 0.6, 64), np.zeros(64)], 1).astype(np.float32)  # moving, slowly
+    eps = np.array([[1e-3, 0.0], [0.0, 1e-3]])
+    grad = np.stack([grid.sample("sdf", hist.pose[:, :2] + d) - grid.sample("sdf", hist.pose[:, :2] - d)
+                     for d in eps], 1)
+    goals = hist.pose[:, :2] - 2.0 * grad / np.linalg.norm(grad, axis=1, keepdims=True)  # beyond the nearest wall
+    speeds = [np.full(grid.shape, robot.max_speed, np.float32)] * 64
+    planner = Planner("test", grid, robot, _StraightField(goals), SluggishPredictor(), speeds, condition=False)
+    planner.act(hist, prev)
+    flags = projection_flags(planner.last_candidates[:, :, 0], prev, hist.pose, planner.maps.unsafe_exec(None), grid,
+                             planner.limits)
+    moving = (flags == ADMITTED) | (flags == SLOWED)
+    can = (np.isfinite(planner.last_costs) & moving).any(1)  # a feasible candidate moves
+    pick = planner.last_costs.argmin(1)
+    assert can.sum() > 32 and moving[np.arange(64), pick][can].all()
+    assert np.isin(planner.flags[-1][can], (ADMITTED, SLOWED)).all()
+    assert ((flags == TURN_ONLY).any(1) & can).sum() >= 5  # robots that had candidates to leave out
+
+
 class SlipPredictor(KinematicPredictor):
     """A constructed world model: commands above 0.6 m/s slip (the wheels spin, the robot covers 30% of the
     commanded path, the delay and slip heads say so); slower ones track perfectly."""
@@ -119,14 +239,15 @@ class SlipPredictor(KinematicPredictor):
         return pred
 
 
-def _planner(scene, predictor, goal=(5.5, 0.8), config=PlannerConfig()):
+def _planner(scene, predictor, goal=(5.5, 0.8), config=PlannerConfig(), goals=None):
     from pcntf_warp.eikonal import footprint_blocked
     from pcntf_warp.fields import GeoSpeed
 
     g = scene.grid
     s = GeoSpeed.for_robot(scene.robot).grid(g).astype(np.float32)
-    field = GridTimeToGo(g, footprint_blocked(g, scene.robot.footprint_radius), np.array([goal]), s)
-    return Planner("test", g, scene.robot, field, predictor, [s], condition=False, config=config)
+    goals = np.array([goal]) if goals is None else goals
+    field = GridTimeToGo(g, footprint_blocked(g, scene.robot.footprint_radius), goals, s)
+    return Planner("test", g, scene.robot, field, predictor, [s] * len(goals), condition=False, config=config)
 
 
 @pytest.mark.parametrize("heading, grad, turn", [
@@ -285,11 +406,16 @@ def test_speed_change_is_the_mean_relative_change_over_the_free_cells():
     (dict(heading=-1.0), "CostConfig.heading must be a finite weight >= 0, got -1.0"),
     (dict(smoothness=float("inf")), "CostConfig.smoothness must be a finite weight >= 0, got inf"),
     (dict(margin=float("nan")), "CostConfig.margin must be a finite weight >= 0, got nan"),
+    (dict(skip_stopped="yes"), "skip_stopped must be True or False, got 'yes'"),
 ])
 def test_planner_config_refuses_bad_condition_settings(bad, message):
     from pcntf_warp._src.planning.evaluate import NavConfig
     from pcntf_warp.planning import CostConfig
 
+    if "skip_stopped" in bad:  # a NavConfig's switch
+        with pytest.raises(ArgumentError, match=message):
+            NavConfig(**bad)
+        return
     with pytest.raises(ArgumentError, match=message):
         CostConfig(**bad) if message.startswith("CostConfig") else PlannerConfig(**bad)
     if "resolve_change" in bad:  # the benchmark's configuration passes it on, checked the same way

@@ -67,6 +67,10 @@ def register_eval(es) -> None:
                    "bidirectional route (NTFields' planning rule) instead of T(x, g), whose descent from the robot "
                    "stalls at the field's landmarks (default on; --no-route: T(x, g), as every figure before "
                    "2026-12-23)")
+    n.add_argument("--skip-stopped", action=argparse.BooleanOptionalAction, default=True,
+                   help="leave out of the ranking the candidates whose first command the projection would stop, while "
+                   "it lets any feasible one move (default on; --no-skip-stopped: the projection alone reduces the "
+                   "pick, as every figure before 2026-12-25)")
     n.add_argument("--latency-cycles", type=positive_int, default=40, help="cycles of the single-robot latency run")
     n.add_argument("--out", default="out/nav", help="output folder (default out/nav)")
     n.add_argument("--quick", action="store_true", help="a few episodes, small fields (seconds to minutes)")
@@ -119,7 +123,7 @@ def run(args) -> int:
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
                     field_steps=args.field_steps, field_landmarks=args.field_landmarks,
                     resolve_change=args.resolve_change, map=args.map, field_conditions=args.field_conditions,
-                    condition_steps=args.condition_steps, route=args.route,
+                    condition_steps=args.condition_steps, route=args.route, skip_stopped=args.skip_stopped,
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")

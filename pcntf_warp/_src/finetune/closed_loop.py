@@ -42,9 +42,9 @@ import torch
 
 from ..errors import ArgumentError
 from ..planning.candidates import CandidateConfig, CommandLimits, candidate_commands
-from ..planning.planner import CostConfig, candidate_costs, descent_headings, terminal_turn_time
+from ..planning.planner import CostConfig, candidate_costs, descent_headings, drop_stopped, terminal_turn_time
 from ..planning.predictors import Prediction, decoded_speed_grid, execution_consequences, to_world
-from ..planning.projection import ProjectionConfig, cells_hit, project_decisions, unsafe_mask
+from ..planning.projection import ProjectionConfig, cells_hit, project_decisions, projection_flags, unsafe_mask
 from ..sim.reference import _Ops, ground_sample
 
 
@@ -175,6 +175,9 @@ class SoftPlanConfig:
     # calibrated predictors, taught by the consistency group only (measured: dT MAE on val 0.059 s against 0.095),
     # but plans worse (nav time-SPL terrain -2.7% against +7.3%, heldout +32% against +42%): README
     rank_through_heads: bool = True
+    # the planner's PlannerConfig.skip_stopped: the soft selection leaves out the candidates whose first command the
+    # projection would stop, while it lets any feasible one move
+    skip_stopped: bool = True
     eikonal_points: int = 512
 
     def __post_init__(self):
@@ -282,8 +285,13 @@ class SoftPlanner:
                 self.field.time_and_grad(end, self.goals_t.repeat_interleave(n, 0), create_graph=True,
                                          goal_grad=False)[1]
             turn = terminal_turn_time(pred.poses[:, :, -1, 2], g_end.reshape(e, n, 2), self.limits.w_max)
-        return candidate_costs(pred, t_end, speed_at, self.as_t(s.candidates), prev,
-                               torch.as_tensor(bad | end_blocked), self.config.cost, turn)
+        bad |= end_blocked
+        if self.config.skip_stopped:
+            flags = projection_flags(np.asarray(s.candidates)[:, :, 0], prev.detach().double().numpy(), s.pose,
+                                     self.unsafe_exec, self.grid, self.limits, self.config.projection)
+            bad = drop_stopped(bad | ~np.isfinite(t_end.detach().numpy()), flags)
+        return candidate_costs(pred, t_end, speed_at, self.as_t(s.candidates), prev, torch.as_tensor(bad),
+                               self.config.cost, turn)
 
     def command(self, s: Sensed, latent, speed: torch.Tensor, prev: torch.Tensor, temperature: float):
         """The executed command ``[E, 2]`` after the soft selection and the masked projection, the soft weights'

@@ -104,6 +104,9 @@ class NavConfig:
     # PlannerConfig.route) instead of T(x, g), whose forward descent stalls at the landmarks (README, "Route
     # following in the closed loop"); False: T(x, g), every figure before 2026-12-23
     route: bool = True
+    # PlannerConfig.skip_stopped: leave out of the ranking the candidates the projection would stop (README, "Ranking
+    # what the projection lets move"); False: the projection alone reduces the pick, every figure before 2026-12-25
+    skip_stopped: bool = True
     quick: bool = False
 
     def __post_init__(self):
@@ -142,8 +145,9 @@ class NavConfig:
             if tuned_only:
                 raise ArgumentError(f"condition_steps=0 with {', '.join(tuned_only)}, whose neural field follows the "
                                     "decoded speed by fine-tuning alone (no landmark re-solve): give it >= 1 step")
-        if not isinstance(self.route, (bool, np.bool_)):
-            raise ArgumentError(f"route must be True or False, got {self.route!r}")
+        for name in ("route", "skip_stopped"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ArgumentError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.field_conditions and self.map == "online":
             raise ArgumentError(f"field_conditions={self.field_conditions} with map='online', whose neural fields "
                                 "start untrained on the scene's empty box: nothing is trained under them")
@@ -160,7 +164,8 @@ class NavConfig:
         from ..fields.route import RouteConfig
 
         steps = {} if self.condition_steps is None else {"condition_steps": int(self.condition_steps)}
-        return PlannerConfig(resolve_change=self.resolve_change, route=RouteConfig() if self.route else None, **steps)
+        return PlannerConfig(resolve_change=self.resolve_change, route=RouteConfig() if self.route else None,
+                             skip_stopped=bool(self.skip_stopped), **steps)
 
     def field_config(self):
         """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields (``quick``: the small network of

@@ -37,7 +37,7 @@ from ..fields.route import RouteConfig
 from .candidates import CandidateConfig, CommandLimits, candidate_commands, wrap
 from .maps import KnownMaps
 from .predictors import History, Prediction
-from .projection import ProjectionConfig, cells_hit, project
+from .projection import ADMITTED, SLOWED, ProjectionConfig, cells_hit, project, projection_flags
 
 #: The default ``PlannerConfig.resolve_change``: 5% of mean relative change of ``s_eff``. Against 0 (a solve at every
 #: update) it halved the solves and the p95 latency, at the same success over 96 paired episodes (README,
@@ -88,6 +88,11 @@ class PlannerConfig:
     # a neural field's route following (pcntf_warp._src.fields.route): rank by the time to go along the field's
     # bidirectional route instead of T(x, g), whose forward descent stalls at the landmarks; None: T(x, g)
     route: RouteConfig | None = None
+    # leave out of the ranking the candidates whose first command the projection would stop (its forward speed
+    # zeroed), while it lets any feasible one move (as it is or slowed): a stopped candidate is not what the robot
+    # executes. False: the projection alone reduces the pick; a robot then stood still, planning the same stopped
+    # command every cycle (README, "Ranking what the projection lets move")
+    skip_stopped: bool = True
     cem_iterations: int = 2
     cem_elites: int = 4
     seed: int = 0
@@ -164,6 +169,15 @@ def candidate_costs(pred: Prediction, t_end, speed_at, cands, prev, infeasible, 
     if turn is not None:
         c = c + cost.heading * turn
     return torch.where(infeasible | ~torch.isfinite(t_end), torch.full_like(c, float("inf")), c)
+
+
+def drop_stopped(infeasible: np.ndarray, flags: np.ndarray) -> np.ndarray:
+    """``[E, N]`` the candidates left out of the ranking: the ``infeasible`` ones and, for a robot with a feasible
+    candidate that the projection lets move (``flags`` of :func:`~.projection.projection_flags` ``ADMITTED`` or
+    ``SLOWED``), those it would stop."""
+    moving = (flags == ADMITTED) | (flags == SLOWED)
+    some = (~infeasible & moving).any(1, keepdims=True)
+    return infeasible | (~moving & some)
 
 
 def descent_headings(grad: np.ndarray, pose: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -290,6 +304,10 @@ class Planner:
         infeasible = cells_hit(self.maps.unsafe_plan(idx), self.grid, pred.poses[..., :2])[:, :, 1:].any(-1)
         if self.maps.online:  # the camera looks forward: behind the robot lies space it has not observed
             infeasible |= (cands[..., 0] < 0).any(-1)
+        if self.config.skip_stopped:
+            flags = projection_flags(cands[:, :, 0], prev, sub.pose, self.maps.unsafe_exec(idx), self.grid,
+                                     self.limits, self.config.projection)
+            infeasible = drop_stopped(infeasible | ~np.isfinite(t_end), flags)
         cost = candidate_costs(pred, t_end, speed_at, cands, prev, infeasible, self.config.cost, turn)
         times["cost"] += time.perf_counter() - t0
         return cost

@@ -4,9 +4,10 @@ A command is admitted when the unicycle arc it starts, continued until the robot
 (at ``braking_decel`` after ``reaction`` [s]), keeps the footprint (``footprint_radius + margin``) in observed free
 space: no obstacle and no unknown cell under it. Otherwise the forward speed is reduced (halved, then quartered)
 with the turn kept, and at last set to zero (turning on the spot moves no part of a disc footprint into a new
-place). A robot whose footprint already overlaps an obstacle or unknown space gets a full stop (the emergency
-stop). Velocity and acceleration limits are applied first; only the safety reductions may decelerate faster than
-``max_accel`` (a stop is always allowed).
+place). A robot whose footprint (``+ margin``) already overlaps an obstacle or unknown space gets a full stop (the
+emergency stop), at every cycle while it is there: a robot that slow actuation carried inside the margin stays there
+(README, "Ranking what the projection lets move"). Velocity and acceleration limits are applied first; only the
+safety reductions may decelerate faster than ``max_accel`` (a stop is always allowed).
 """
 
 from __future__ import annotations
@@ -65,23 +66,42 @@ def cells_hit(unsafe: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
 
 def arc_is_safe(unsafe: np.ndarray, grid, pose: np.ndarray, cmd: np.ndarray, config: ProjectionConfig,
                 dt: float) -> np.ndarray:
-    """``[E]`` whether holding ``cmd [E, 2]`` for one step, then braking, keeps the centre out of ``unsafe``."""
-    v = np.abs(cmd[:, 0])
+    """``[E]`` whether holding ``cmd [E, 2]`` for one step, then braking, keeps the centre out of ``unsafe``; with
+    ``cmd [E, N, 2]`` (``N`` commands per robot at ``pose [E, 3]``) ``[E, N]``."""
+    cmd, pose = np.asarray(cmd), np.asarray(pose)
+    if cmd.ndim == 3:
+        pose = pose[:, None]
+    v = np.abs(cmd[..., 0])
     horizon = dt + config.reaction + v / config.braking_decel  # [s] until stopped (held speed: conservative)
     dist = v * horizon + 1e-9
     n = int(np.ceil(float(dist.max()) / config.sample_spacing)) + 1
-    frac = np.linspace(0.0, 1.0, n)
-    t = horizon[:, None] * frac[None]  # [E, n]
-    w = cmd[:, 1:2]
-    psi = pose[:, 2:3] + w * t
+    t = horizon[..., None] * np.linspace(0.0, 1.0, n)  # [E, (N,) n]
+    w, heading = cmd[..., 1:2], pose[..., 2:3]
+    psi = heading + w * t
     # the exact arc of constant (v, w), in closed form (straight where w ~ 0)
     small = np.abs(w) < 1e-6
     ws = np.where(small, 1.0, w)
-    vs = cmd[:, 0:1]
-    dx = np.where(small, vs * t * np.cos(pose[:, 2:3]), vs / ws * (np.sin(psi) - np.sin(pose[:, 2:3])))
-    dy = np.where(small, vs * t * np.sin(pose[:, 2:3]), -vs / ws * (np.cos(psi) - np.cos(pose[:, 2:3])))
-    xy = np.stack([pose[:, 0:1] + dx, pose[:, 1:2] + dy], -1)
+    vs = cmd[..., 0:1]
+    dx = np.where(small, vs * t * np.cos(heading), vs / ws * (np.sin(psi) - np.sin(heading)))
+    dy = np.where(small, vs * t * np.sin(heading), -vs / ws * (np.cos(psi) - np.cos(heading)))
+    xy = np.stack([pose[..., 0:1] + dx, pose[..., 1:2] + dy], -1)
     return ~cells_hit(unsafe, grid, xy).any(-1)
+
+
+def projection_flags(cmd: np.ndarray, prev: np.ndarray, pose: np.ndarray, unsafe: np.ndarray, grid,
+                     limits: CommandLimits, config: ProjectionConfig = ProjectionConfig()) -> np.ndarray:
+    """``[E, N]`` the flag :func:`project` would give each of the commands ``cmd [E, N, 2]`` of robots at ``pose
+    [E, 3]`` after ``prev [E, 2]`` (``unsafe`` as there), in one batched pass. Every arc gets as many samples as the
+    longest needs, so a short one is sampled at least as densely as :func:`project` samples it alone (at most
+    ``sample_spacing`` apart either way)."""
+    limited = limits.clip_step(np.asarray(cmd, np.float64), np.asarray(prev, np.float64)[:, None])
+    flags = np.full(limited.shape[:2], TURN_ONLY)
+    for scale, flag in ((0.25, SLOWED), (0.5, SLOWED), (1.0, ADMITTED)):  # the projection tries them the other way
+        trial = limited.copy()
+        trial[..., 0] *= scale
+        flags[arc_is_safe(unsafe, grid, pose, trial, config, limits.dt)] = flag
+    flags[cells_hit(unsafe, grid, pose[:, :2])] = EMERGENCY_STOP
+    return flags
 
 
 def project(cmd: np.ndarray, prev: np.ndarray, pose: np.ndarray, unsafe: np.ndarray, grid, limits: CommandLimits,
