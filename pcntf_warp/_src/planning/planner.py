@@ -267,27 +267,30 @@ class Planner:
         _, grad = self.field.query_subset(idx, pose[:, None, :2])
         nominal = descent_headings(grad[:, 0], pose, self.field.goals[idx])
         times["field_query"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        unsafe = self.maps.unsafe_exec(idx)  # the projection's mask, for the ranking and the projection alike
+        t_mask = time.perf_counter() - t0  # counted in the projection stage
         if self.kind == "rank":
             t0 = time.perf_counter()
             cands = candidate_commands(pose, nominal, prev[idx], self.limits, self.config.candidates)
             times["candidates"] = time.perf_counter() - t0
-            best, stages = self._rank(sub, idx, cands, prev[idx], state, times)
+            best, stages = self._rank(sub, idx, cands, prev[idx], state, times, unsafe)
         else:
-            best, stages = self._cem(sub, idx, nominal, prev[idx], state, times)
+            best, stages = self._cem(sub, idx, nominal, prev[idx], state, times, unsafe)
         times["encode"] += t_enc
         t0 = time.perf_counter()
         if self.maps.online:
             best[:, 0] = np.maximum(best[:, 0], 0.0)
-        safe, flags = project(best, prev[idx], pose, self.maps.unsafe_exec(idx), self.grid, self.limits,
-                              self.config.projection)
-        times["projection"] = time.perf_counter() - t0
+        safe, flags = project(best, prev[idx], pose, unsafe, self.grid, self.limits, self.config.projection)
+        times["projection"] = time.perf_counter() - t0 + t_mask
         out[idx] = safe
         self.flags.append(flags)
         self.timings.append(times)
         self.cycles += 1
         return out
 
-    def _evaluate(self, sub, idx, cands, prev, state, times) -> np.ndarray:
+    def _evaluate(self, sub, idx, cands, prev, state, times, unsafe=None) -> np.ndarray:
+        """``[E, N]`` candidate costs; ``unsafe``: the projection's mask of robots ``idx`` (None: the maps')."""
         if state is not None:
             pred = self.predictor.predict(sub, cands, state=state)
         else:
@@ -305,15 +308,16 @@ class Planner:
         if self.maps.online:  # the camera looks forward: behind the robot lies space it has not observed
             infeasible |= (cands[..., 0] < 0).any(-1)
         if self.config.skip_stopped:
-            flags = projection_flags(cands[:, :, 0], prev, sub.pose, self.maps.unsafe_exec(idx), self.grid,
-                                     self.limits, self.config.projection)
+            unsafe = self.maps.unsafe_exec(idx) if unsafe is None else unsafe
+            flags = projection_flags(cands[:, :, 0], prev, sub.pose, unsafe, self.grid, self.limits,
+                                     self.config.projection)
             infeasible = drop_stopped(infeasible | ~np.isfinite(t_end), flags)
         cost = candidate_costs(pred, t_end, speed_at, cands, prev, infeasible, self.config.cost, turn)
         times["cost"] += time.perf_counter() - t0
         return cost
 
-    def _rank(self, sub, idx, cands, prev, state, times):
-        cost = self._evaluate(sub, idx, cands, prev, state, times)
+    def _rank(self, sub, idx, cands, prev, state, times, unsafe):
+        cost = self._evaluate(sub, idx, cands, prev, state, times, unsafe)
         pick = np.argmin(np.where(np.isfinite(cost), cost, np.inf), axis=1)
         none = ~np.isfinite(cost).any(1)
         best = cands[np.arange(len(idx)), pick, 0].copy()
@@ -321,7 +325,7 @@ class Planner:
         self.last_costs, self.last_candidates = cost, cands
         return best, times
 
-    def _cem(self, sub, idx, nominal, prev, state, times):
+    def _cem(self, sub, idx, nominal, prev, state, times, unsafe):
         """Cross-entropy search over command sequences with ``N`` model evaluations per cycle in total."""
         cfg = self.config
         n_total = cfg.candidates.count
@@ -346,7 +350,7 @@ class Planner:
                 last = seqs[:, :, k]
             seqs = seqs.astype(np.float32)
             times["candidates"] += time.perf_counter() - t0
-            cost = self._evaluate(sub, idx, seqs, prev, state, times)
+            cost = self._evaluate(sub, idx, seqs, prev, state, times, unsafe)
             order = np.argsort(np.where(np.isfinite(cost), cost, 1e9), axis=1)[:, : cfg.cem_elites]
             elite = np.take_along_axis(seqs, order[:, :, None, None], 1)
             mean, std = elite.mean(1), elite.std(1) + 1e-3

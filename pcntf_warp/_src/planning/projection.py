@@ -20,6 +20,9 @@ from ..errors import ArgumentError
 from ..scenes.grid import UNKNOWN
 from .candidates import CommandLimits
 
+#: The fractions of the forward speed the projection tries, in order, when a command's arc is not safe.
+SLOWDOWNS = (0.5, 0.25)
+
 #: Projection outcomes (the ``flags`` of :func:`project`).
 ADMITTED, SLOWED, TURN_ONLY, EMERGENCY_STOP = 0, 1, 2, 3
 
@@ -96,7 +99,8 @@ def projection_flags(cmd: np.ndarray, prev: np.ndarray, pose: np.ndarray, unsafe
     ``sample_spacing`` apart either way)."""
     limited = limits.clip_step(np.asarray(cmd, np.float64), np.asarray(prev, np.float64)[:, None])
     flags = np.full(limited.shape[:2], TURN_ONLY)
-    for scale, flag in ((0.25, SLOWED), (0.5, SLOWED), (1.0, ADMITTED)):  # the projection tries them the other way
+    # the largest safe fraction wins, as in project, which tries them from the largest down
+    for scale, flag in [*((f, SLOWED) for f in reversed(SLOWDOWNS)), (1.0, ADMITTED)]:
         trial = limited.copy()
         trial[..., 0] *= scale
         flags[arc_is_safe(unsafe, grid, pose, trial, config, limits.dt)] = flag
@@ -122,7 +126,7 @@ def project_decisions(cmd, prev, pose, unsafe, grid, limits: CommandLimits,
     flags = np.full(len(out), ADMITTED)
     factor = np.ones((len(out), 2))
     ok = arc_is_safe(unsafe, grid, pose, out, config, limits.dt)
-    for scale in (0.5, 0.25):
+    for scale in SLOWDOWNS:
         if ok.all():
             break
         trial = out.copy()
