@@ -134,14 +134,26 @@ import os, sys, time
 from pathlib import Path
 from pcntf_warp._src.parallel import map_shards
 
-def wait(chunk, start, report, folder):
+def wait(chunk, start, report, folder, payload):
     Path(folder, f"{os.getpid()}.pid").write_text("")
     time.sleep(120)
     return chunk
 
 if __name__ == "__main__":
-    Path(sys.argv[1], "parent").write_text(str(os.getpid()))
-    map_shards(wait, range(4), sys.argv[1], workers=2)
+    folder, size, chunks = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    if len(sys.argv) > 4:  # the signal raised inside concurrent.futures.wait, between two of its lock acquisitions
+        import concurrent.futures._base as base, signal
+
+        def enter(self):
+            for i, f in enumerate(self.futures):
+                f._condition.acquire()
+                if i == 0 and Path(folder, "go").exists():
+                    Path(folder, "go").unlink()
+                    signal.raise_signal(signal.SIGTERM)
+
+        base._AcquireFutures.__enter__ = enter
+    Path(folder, "parent").write_text(str(os.getpid()))
+    map_shards(wait, range(8), folder, bytes(size), workers=2, chunks=chunks)
 """
 
 
@@ -157,16 +169,27 @@ def _running(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGKILL, -signal.SIGKILL)])
-def test_a_stopped_parent_leaves_no_worker_running(tmp_path, sig, status):
-    """SIGTERM unwinds the parent, which terminates its workers; after SIGKILL (no chance to) they exit by
-    themselves, within ORPHAN_CHECK_S of noticing."""
+@pytest.mark.parametrize("sig, status, payload, chunks", [
+    (signal.SIGTERM, 143, 0, 2),
+    (signal.SIGKILL, -signal.SIGKILL, 0, 2),
+    # chunks waiting for a worker, each larger than a pipe's buffer (a navigation batch carries its models): the
+    # pool's feeder thread is blocked writing one when the parent stops, which once hung the parent's exit
+    (signal.SIGTERM, 143, 4_000_000, 8),
+    # the signal lands while concurrent.futures.wait holds one future's lock and not yet the others': raised there,
+    # it left that lock held, and the pool's manager thread blocked on it at exit (None: the parent raises it itself)
+    (None, 143, 4_000_000, 8),
+])
+def test_a_stopped_parent_leaves_no_worker_running(tmp_path, sig, status, payload, chunks):
+    """SIGTERM unwinds the parent, which terminates its workers and exits; after SIGKILL (no chance to) they exit
+    by themselves, within ORPHAN_CHECK_S of noticing."""
     import subprocess
     import sys
 
     script = tmp_path / "stoppable.py"
     script.write_text(_STOPPABLE)
-    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stderr=subprocess.PIPE)
+    inject = [] if sig is not None else ["inject"]
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path), str(payload), str(chunks), *inject],
+                            stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)
@@ -174,13 +197,41 @@ def test_a_stopped_parent_leaves_no_worker_running(tmp_path, sig, status):
     if len(workers) < 2:
         proc.kill()
         pytest.fail(f"the workers did not start: {proc.communicate(timeout=30)[1].decode()}")
-    proc.send_signal(sig)
-    proc.communicate(timeout=30)
+    if sig is None:
+        (tmp_path / "go").write_text("")
+    else:
+        proc.send_signal(sig)
+    try:
+        err = proc.communicate(timeout=60)[1].decode()
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the parent did not exit within 60 s of the signal")
     assert proc.returncode == status
+    assert "Traceback" not in err, err  # no thread of the pool died on the way out
     deadline = time.monotonic() + 10
     while any(_running(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(_running(pid) for pid in workers)
+
+
+def test_a_sigterm_inside_the_pools_bookkeeping_is_raised_where_it_ends():
+    """The handler only notes a SIGTERM that lands inside a _sigterm_deferred block (the pool's waits); the block's
+    end raises it, the outermost of nested ones; outside any block it raises at once."""
+    from pcntf_warp._src import parallel as par
+
+    reached = []
+    with pytest.raises(SystemExit) as info:
+        with par._sigterm_deferred():
+            with par._sigterm_deferred():
+                par._raise_terminated(signal.SIGTERM, None)  # what the handler does when the signal lands here
+                reached.append("inner")
+            reached.append("outer")
+    assert reached == ["inner", "outer"] and info.value.code == par.EXIT_TERMINATED
+    assert not par._DEFERRED and par._DEFERRING == 0
+    with pytest.raises(SystemExit):
+        par._raise_terminated(signal.SIGTERM, None)
+    with par._sigterm_deferred():  # nothing noted, nothing raised
+        pass
 
 
 def test_sigterm_is_caught_while_pools_live_and_a_callers_handler_kept():

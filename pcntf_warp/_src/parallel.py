@@ -11,7 +11,8 @@ process, on all items (the serial path); ``fn`` must give the same per-item resu
 - Local workers are ``spawn``-ed processes (:class:`concurrent.futures.ProcessPoolExecutor`); each shares the
   machine's cores with the others (``PCNTF_THREADS`` is set to cores / workers in each unless already set) and
   ignores Ctrl-C, which the parent handles by terminating them. While workers run, SIGTERM to the parent unwinds it
-  like Ctrl-C (it raises ``SystemExit(143)``: outputs are rolled back, the workers terminated), and a worker whose
+  like Ctrl-C (it raises ``SystemExit(143)``: outputs are rolled back, the workers terminated; one that lands inside
+  the pool's own waits is raised as the wait returns, within 0.1 s: :func:`_sigterm_deferred`), and a worker whose
   parent is gone (killed with SIGKILL, say) exits within :data:`ORPHAN_CHECK_S`. Warp compiles kernels into a
   cache shared by all processes: pass ``warm``, a callable run in the parent before any worker starts, that loads
   (and so compiles) every Warp module the workers will use, so that they only ever read finished cache entries.
@@ -25,6 +26,7 @@ A failing chunk raises its original exception type in the parent with the failin
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -131,11 +133,11 @@ class Workers:
         if pool is not None:
             try:
                 if kill:
-                    _kill_pool(pool, [])
+                    _kill_pool(pool)
                 else:
                     pool.shutdown(wait=True)
             except BaseException:  # SIGTERM or Ctrl-C while waiting for the workers to finish
-                _kill_pool(pool, [])
+                _kill_pool(pool)
                 raise
             finally:
                 self._restore_sigterm()
@@ -226,8 +228,40 @@ def _release_sigterm() -> None:
             signal.signal(signal.SIGTERM, _SIGTERM_BEFORE)
 
 
+# SIGTERM that arrived while the main thread was inside the pool's own bookkeeping (_sigterm_deferred)
+_DEFERRING = 0
+_DEFERRED = False
+
+
 def _raise_terminated(signum, frame):
+    global _DEFERRED
+
+    if _DEFERRING:
+        _DEFERRED = True  # raised where the main thread leaves the pool's code (_sigterm_deferred)
+        return
     raise SystemExit(EXIT_TERMINATED)
+
+
+@contextlib.contextmanager
+def _sigterm_deferred():
+    """Hold a SIGTERM that arrives inside back until the block ends, then raise it (``SystemExit(143)``).
+
+    Why: :func:`concurrent.futures.wait` acquires every future's lock one after another (``_AcquireFutures``), and
+    an exception raised between two acquisitions (a signal handler runs between any two bytecodes) leaves the
+    acquired ones locked for good. The pool's manager thread then blocks marking those futures failed when the
+    workers are killed, and the interpreter's exit, which joins that thread, hangs. Only the main thread defers
+    (signal handlers run there); a block lasts one ``wait`` of at most 0.1 s."""
+    global _DEFERRING, _DEFERRED
+
+    main = threading.current_thread() is threading.main_thread()
+    _DEFERRING += main
+    try:
+        yield
+    finally:
+        _DEFERRING -= main
+    if main and _DEFERRED and not _DEFERRING:
+        _DEFERRED = False
+        raise SystemExit(EXIT_TERMINATED)
 
 
 def map_items(fn, items, *args, **kwargs) -> list:
@@ -358,29 +392,34 @@ def _run_local(pool, queue, fn, items, ranges, args, progress, what):
             except Empty:
                 return
 
-    futures = [pool.submit(_local_chunk, fn, items[a:b], a, args, what) for a, b in ranges]
-    try:
-        pending = set(futures)
-        while pending:
+    # on an error the caller kills the pool (Workers.map_shards), which fails the pending chunks: they are not
+    # cancelled here (see _kill_pool)
+    with _sigterm_deferred():
+        futures = [pool.submit(_local_chunk, fn, items[a:b], a, args, what) for a, b in ranges]
+    pending = set(futures)
+    while pending:
+        with _sigterm_deferred():
             done, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
-            drain()
-            for f in done:
-                exc = f.exception()
-                if exc is not None:
-                    raise exc
-        time.sleep(0.05)  # reports put just before a chunk returned may still be in the pipe
+            errors = [f.exception() for f in done]
         drain()
+        for exc in errors:
+            if exc is not None:
+                raise exc
+    time.sleep(0.05)  # reports put just before a chunk returned may still be in the pipe
+    drain()
+    with _sigterm_deferred():
         return [f.result() for f in futures]
-    except BaseException:
-        for f in futures:
-            f.cancel()
-        raise
 
 
-def _kill_pool(pool, futures) -> None:
-    """Stop every worker of ``pool`` now (on an error in one chunk, or Ctrl-C in the parent)."""
-    for f in futures:
-        f.cancel()
+def _kill_pool(pool) -> None:
+    """Stop every worker of ``pool`` now (on an error in one chunk, Ctrl-C or SIGTERM in the parent).
+
+    Pending chunks are left to the pool: once it sees its workers die it fails them and closes its call queue's
+    read end, so that the feeder thread, blocked writing a chunk that no worker will read, fails instead of waiting.
+    They are not cancelled first: CPython 3.11's clean-up (``terminate_broken``) then stops at the first cancelled
+    future (``InvalidStateError``) before that close, and a chunk larger than the pipe's buffer hung the
+    interpreter's exit (``pcntf eval nav`` stopped by SIGTERM with more scene batches than workers stayed alive,
+    its workers gone)."""
     processes = list((getattr(pool, "_processes", None) or {}).values())
     for p in processes:
         if p.is_alive():
@@ -399,7 +438,7 @@ def _kill_pool(pool, futures) -> None:
             writer.close()
         except OSError:
             pass
-    pool.shutdown(wait=False, cancel_futures=True)
+    pool.shutdown(wait=False)
 
 
 # --- Ray ----------------------------------------------------------------------------------------------------------
