@@ -398,16 +398,16 @@ def _run_local(pool, queue, fn, items, ranges, args, progress, what):
         futures = [pool.submit(_local_chunk, fn, items[a:b], a, args, what) for a, b in ranges]
     pending = set(futures)
     while pending:
-        with _sigterm_deferred():
+        with _sigterm_deferred():  # the report queue's get takes a lock too
             done, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
             errors = [f.exception() for f in done]
-        drain()
+            drain()
         for exc in errors:
             if exc is not None:
                 raise exc
     time.sleep(0.05)  # reports put just before a chunk returned may still be in the pipe
-    drain()
     with _sigterm_deferred():
+        drain()
         return [f.result() for f in futures]
 
 
