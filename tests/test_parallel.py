@@ -232,6 +232,25 @@ def test_a_sigterm_inside_the_pools_bookkeeping_is_raised_where_it_ends():
         par._raise_terminated(signal.SIGTERM, None)
     with par._sigterm_deferred():  # nothing noted, nothing raised
         pass
+    # a block ended by another exception still raises the noted SIGTERM, chained to it, and leaves nothing noted
+    with pytest.raises(SystemExit) as info:
+        with par._sigterm_deferred():
+            par._raise_terminated(signal.SIGTERM, None)
+            raise RuntimeError("a failing submit")
+    assert isinstance(info.value.__context__, RuntimeError) and not par._DEFERRED and par._DEFERRING == 0
+    # off the main thread nothing is deferred (signal handlers run on the main thread only)
+    seen = []
+    worker = threading.Thread(target=lambda: seen.append(_deferring_inside()))
+    worker.start()
+    worker.join()
+    assert seen == [0]
+
+
+def _deferring_inside() -> int:
+    from pcntf_warp._src import parallel as par
+
+    with par._sigterm_deferred():
+        return par._DEFERRING
 
 
 def test_sigterm_is_caught_while_pools_live_and_a_callers_handler_kept():

@@ -115,8 +115,9 @@ class Workers:
             # start the workers now: they import while the caller prepares the work
             try:
                 pool = self._local(self.workers)
-                for _ in range(self.workers):
-                    pool.submit(_preload, self.preload)
+                with _sigterm_deferred():  # submit starts the worker processes
+                    for _ in range(self.workers):
+                        pool.submit(_preload, self.preload)
             except BaseException:  # __exit__ does not run when __enter__ fails
                 self.close(kill=True)
                 raise
@@ -250,18 +251,21 @@ def _sigterm_deferred():
     an exception raised between two acquisitions (a signal handler runs between any two bytecodes) leaves the
     acquired ones locked for good. The pool's manager thread then blocks marking those futures failed when the
     workers are killed, and the interpreter's exit, which joins that thread, hangs. Only the main thread defers
-    (signal handlers run there); a block lasts one ``wait`` of at most 0.1 s."""
+    (signal handlers run there); a block lasts one ``wait`` of at most 0.1 s. A held SIGTERM is raised even when
+    the block ends by another exception (chained to it), so that it is never lost nor left for a later pool."""
     global _DEFERRING, _DEFERRED
 
-    main = threading.current_thread() is threading.main_thread()
-    _DEFERRING += main
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _DEFERRING += 1
     try:
         yield
     finally:
-        _DEFERRING -= main
-    if main and _DEFERRED and not _DEFERRING:
-        _DEFERRED = False
-        raise SystemExit(EXIT_TERMINATED)
+        _DEFERRING -= 1
+        if _DEFERRED and not _DEFERRING:
+            _DEFERRED = False
+            raise SystemExit(EXIT_TERMINATED)
 
 
 def map_items(fn, items, *args, **kwargs) -> list:
@@ -419,7 +423,12 @@ def _kill_pool(pool) -> None:
     They are not cancelled first: CPython 3.11's clean-up (``terminate_broken``) then stops at the first cancelled
     future (``InvalidStateError``) before that close, and a chunk larger than the pipe's buffer hung the
     interpreter's exit (``pcntf eval nav`` stopped by SIGTERM with more scene batches than workers stayed alive,
-    its workers gone)."""
+    its workers gone). A second SIGTERM meanwhile waits until the workers are stopped (:func:`_sigterm_deferred`)."""
+    with _sigterm_deferred():
+        _stop_workers(pool)
+
+
+def _stop_workers(pool) -> None:
     processes = list((getattr(pool, "_processes", None) or {}).values())
     for p in processes:
         if p.is_alive():
