@@ -235,7 +235,7 @@ def test_the_planner_does_not_reverse_on_an_online_map(flat_scene):
                     condition=False, maps=maps, speed_model=geo)
         assert p.act(hist, np.zeros((1, 2), np.float32))[0, 0] >= 0.0
         cost = p._evaluate(_SubHistory(hist, np.arange(1)), np.arange(1), seqs, np.zeros((1, 2)), None,
-                           dict.fromkeys(STAGES, 0.0))
+                           dict.fromkeys(STAGES, 0.0), p.maps.unsafe_exec(np.arange(1)))
         feasible[kind] = np.isfinite(cost[0])
     assert feasible["known"].all()
     np.testing.assert_array_equal(feasible["online"], [True, True, False, False])

@@ -289,8 +289,9 @@ class Planner:
         self.cycles += 1
         return out
 
-    def _evaluate(self, sub, idx, cands, prev, state, times, unsafe=None) -> np.ndarray:
-        """``[E, N]`` candidate costs; ``unsafe``: the projection's mask of robots ``idx`` (None: the maps')."""
+    def _evaluate(self, sub, idx, cands, prev, state, times, unsafe) -> np.ndarray:
+        """``[E, N]`` candidate costs; ``unsafe``: the projection's mask of robots ``idx`` (``maps.unsafe_exec``, read
+        once per cycle by :meth:`act`)."""
         if state is not None:
             pred = self.predictor.predict(sub, cands, state=state)
         else:
@@ -308,7 +309,6 @@ class Planner:
         if self.maps.online:  # the camera looks forward: behind the robot lies space it has not observed
             infeasible |= (cands[..., 0] < 0).any(-1)
         if self.config.skip_stopped:
-            unsafe = self.maps.unsafe_exec(idx) if unsafe is None else unsafe
             flags = projection_flags(cands[:, :, 0], prev, sub.pose, unsafe, self.grid, self.limits,
                                      self.config.projection)
             infeasible = drop_stopped(infeasible | ~np.isfinite(t_end), flags)
