@@ -46,11 +46,16 @@ def trained(scene, speed):
 
 
 def _model(scene, seed=0, encoding="fourier"):
-    """An untrained field (a landmark field gets its scene's landmark times, so it starts from the bound)."""
+    """An untrained field (a landmark field gets its scene's landmark times, so it starts from the bound);
+    ``encoding="landmarks-bicubic"``: a landmark field that reads them bicubically."""
+    from dataclasses import replace
+
     from pcntf_warp._src.fields.train import landmark_times
 
+    encoding, _, interp = encoding.partition("-")
     config = (FieldConfig.quick(encoding) if seed == 0 else
               FieldConfig(seed=seed, width=32, embed_dim=16, fourier_features=8, landmarks=8, encoding=encoding))
+    config = replace(config, landmark_interp=interp or config.landmark_interp)
     m = TimeField(config, *scene_box(scene.grid), landmark_grid=scene.grid.shape)
     if m.uses_landmarks:
         speed = GeoSpeed.for_robot(scene.robot)
@@ -66,7 +71,7 @@ def _points(scene, n, seed):
                            dtype=torch.float32)
 
 
-@pytest.mark.parametrize("encoding", ["landmarks", "fourier"])
+@pytest.mark.parametrize("encoding", ["landmarks", "landmarks-bicubic", "fourier"])
 def test_symmetric_and_zero_at_goal(scene, encoding):
     m = _model(scene, encoding=encoding)
     a, b = _points(scene, 256, 1), _points(scene, 256, 2)
@@ -90,7 +95,7 @@ def test_symmetric_and_zero_at_goal(scene, encoding):
     assert torch.equal(ga, gb)
 
 
-@pytest.mark.parametrize("encoding", ["landmarks", "fourier"])
+@pytest.mark.parametrize("encoding", ["landmarks", "landmarks-bicubic", "fourier"])
 def test_gradient_matches_finite_differences(scene, encoding):
     m = _model(scene, seed=3, encoding=encoding).double()
     a, b = _points(scene, 16, 3).double(), _points(scene, 16, 4).double()
@@ -106,7 +111,7 @@ def test_gradient_matches_finite_differences(scene, encoding):
             assert torch.allclose(gb[:, k], fd_b, rtol=1e-5, atol=1e-7)
 
 
-@pytest.mark.parametrize("encoding", ["landmarks", "fourier"])
+@pytest.mark.parametrize("encoding", ["landmarks", "landmarks-bicubic", "fourier"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_planner_query_matches_autograd(scene, encoding, dtype):
     """time_and_grad(goal_grad=False) writes the reverse pass out by hand: T bit for bit, grad_xs T to rounding, on
@@ -129,9 +134,22 @@ def test_planner_query_matches_autograd(scene, encoding, dtype):
         t, g, none = m.time_and_grad(xs, xg, goal_grad=False)
         assert none is None and not t.requires_grad and not g.requires_grad
         assert torch.equal(t, t_ref.detach())
-        # per point, against the gradient's norm: float32 rounds the components of terms that largely cancel
-        err = torch.linalg.vector_norm(g - g_ref, dim=1) / (torch.linalg.vector_norm(g_ref, dim=1) + 1e-3)
-        assert float(err.max()) < (1e-4 if dtype == torch.float32 else 1e-11), float(err.max())
+        # per point, against the gradient's norm
+        def err(a, b):
+            return float((torch.linalg.vector_norm(a - b, dim=1) / (torch.linalg.vector_norm(b, dim=1) + 1e-3)).max())
+
+        if dtype == torch.float64:
+            assert err(g, g_ref) < 1e-11, err(g, g_ref)
+        else:  # float32 rounds the components of terms that largely cancel (16 per landmark in a bicubic read);
+            # away from the goal (where float32 cannot place a point 10 um off it) both paths are that close to the
+            # float64 gradient of the same field
+            assert err(g, g_ref) < 2e-4, err(g, g_ref)
+            far = torch.ones(len(xs), dtype=torch.bool)
+            far[8:12] = False
+            x64 = xs[far].double().requires_grad_(True)
+            xg64 = xg.double() if len(xg) == 1 else xg[far].double()
+            (g64,) = torch.autograd.grad(copy.deepcopy(m).double()(x64, xg64).sum(), x64)
+            assert err(g[far].double(), g64) < 2e-4 and err(g_ref[far].double(), g64) < 2e-4
     assert torch.equal(m.time_and_grad(xs, xs[7:8], goal_grad=False)[1][7], torch.zeros(2, dtype=dtype))
     # a goal of shape [2] and a single start give the rows of the batched query
     t1, g1, _ = m.time_and_grad(xs[3:4], xs[7], goal_grad=False)
@@ -186,40 +204,103 @@ def test_logsumexp_drops_only_what_the_sum_cannot_hold():
         assert torch.allclose(g, g_ref, rtol=0, atol=100 * torch.finfo(dtype).eps)
 
 
-def test_landmark_lookup_follows_new_landmark_times(scene):
-    """The row table of the landmark lookup is a cache: new times (set_landmarks, load_state_dict, a copy re-solved
-    as the planner's conditioning does, a new dtype) replace it."""
-    import copy
+def _catmull_rom_1d(t):
+    """Catmull-Rom weights of the nodes -1, 0, 1, 2 at fractions ``t [N]`` (the textbook matrix form): ``[N, 4]``."""
+    basis = 0.5 * torch.tensor([[0.0, 2.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0], [2.0, -5.0, 4.0, -1.0],
+                                [-1.0, 3.0, -3.0, 1.0]], dtype=t.dtype)
+    return torch.stack([torch.ones_like(t), t, t * t, t * t * t], -1) @ basis
 
-    m = _model(scene, encoding="landmarks")
-    x = _points(scene, 50, 9)
 
-    def direct(model, x):  # bilinear between cell centres, from the [K, ny, nx] buffer itself
-        g = model.landmark_times
-        u = (x - model.landmark_origin) / model.landmark_resolution - 0.5
-        ix = u[:, 0].floor().clamp(0, g.shape[2] - 2).long()
-        iy = u[:, 1].floor().clamp(0, g.shape[1] - 2).long()
-        wx = (u[:, 0] - ix).clamp(0, 1)[:, None]
-        wy = (u[:, 1] - iy).clamp(0, 1)[:, None]
-        v = lambda j, i: g[:, j, i].T  # noqa: E731
+def _direct_lookup(model, x):
+    """The landmark features from the ``[K, ny, nx]`` buffer itself, written independently of the model's row table:
+    bilinear or Catmull-Rom between cell centres, indices clamped to the grid."""
+    g = model.landmark_times
+    ny, nx = g.shape[1:]
+    u = (x - model.landmark_origin) / model.landmark_resolution - 0.5
+    ix = u[:, 0].floor().clamp(0, nx - 2).long()
+    iy = u[:, 1].floor().clamp(0, ny - 2).long()
+    tx = (u[:, 0] - ix).clamp(0, 1)
+    ty = (u[:, 1] - iy).clamp(0, 1)
+    v = lambda j, i: g[:, j.clamp(0, ny - 1), i.clamp(0, nx - 1)].T  # noqa: E731
+    if model.config.landmark_interp == "bilinear":
+        wx, wy = tx[:, None], ty[:, None]
         return ((1 - wx) * (1 - wy) * v(iy, ix) + wx * (1 - wy) * v(iy, ix + 1) + (1 - wx) * wy * v(iy + 1, ix)
                 + wx * wy * v(iy + 1, ix + 1))
+    wx, wy = _catmull_rom_1d(tx), _catmull_rom_1d(ty)
+    return sum(wy[:, a, None] * wx[:, b, None] * v(iy + a - 1, ix + b - 1) for a in range(4) for b in range(4))
 
-    assert torch.equal(m.landmark_features(x), direct(m, x))
+
+@pytest.mark.parametrize("interp", ["bicubic", "bilinear"])
+def test_landmark_lookup_follows_new_landmark_times(scene, interp):
+    """The row table of the landmark lookup is a cache: new times (set_landmarks, load_state_dict, a copy re-solved
+    as the planner's conditioning does, a new dtype) replace it. Bilinear reads are the arithmetic from before the
+    bicubic option, bit for bit; both agree with a lookup written from the buffer itself, inside the grid, in its
+    border cells and beyond its edges."""
+    import copy
+
+    m = _model(scene, encoding=f"landmarks-{interp}")
+    lo, size = np.asarray(scene.grid.origin), np.asarray(scene.grid.size)
+    edges = lo + np.array([[-0.1, 0.5], [0.5, 1.1], [1e-3, 1e-3], [0.999, 0.5]]) * size
+    x = torch.cat([_points(scene, 50, 9), torch.as_tensor(edges, dtype=torch.float32)])
+
+    def same(a, b):
+        return torch.equal(a, b) if interp == "bilinear" else torch.allclose(a, b, rtol=1e-6, atol=1e-6)
+
+    assert same(m.landmark_features(x), _direct_lookup(m, x))
     times = 2.0 * m.landmark_times.numpy() * float(m.landmark_scale) + 0.25
     m.set_landmarks(times, scene.grid.origin, scene.grid.resolution, scale=float(m.landmark_scale))
-    assert torch.equal(m.landmark_features(x), direct(m, x))
+    assert same(m.landmark_features(x), _direct_lookup(m, x))
     state = {k: v.clone() for k, v in m.state_dict().items()}
     state["landmark_times"] = torch.flip(state["landmark_times"], (1,))
     m.load_state_dict(state)
-    assert torch.equal(m.landmark_features(x), direct(m, x))
+    assert same(m.landmark_features(x), _direct_lookup(m, x))
     base = m.landmark_features(x)
     tuned = copy.deepcopy(m)
     tuned.set_landmarks(0.5 * times, scene.grid.origin, scene.grid.resolution, scale=float(m.landmark_scale))
-    assert torch.equal(tuned.landmark_features(x), direct(tuned, x))
+    assert same(tuned.landmark_features(x), _direct_lookup(tuned, x))
     assert not torch.equal(tuned.landmark_features(x), base) and torch.equal(m.landmark_features(x), base)
     m.double()
-    assert torch.equal(m.landmark_features(x.double()), direct(m, x.double()))
+    assert same(m.landmark_features(x.double()), _direct_lookup(m, x.double()))
+
+
+def test_bicubic_landmark_times_reproduce_a_quadratic_and_its_gradient(scene):
+    """Catmull-Rom reads a quadratic sampled at the cell centres back exactly inside the grid, its value and its
+    gradient, by autograd and by the planner's hand-written reverse pass alike; bilinear weights miss the gradient
+    (by up to half a cell's change of it)."""
+    h, (ox, oy) = scene.grid.resolution, scene.grid.origin
+    ny, nx = scene.grid.shape
+    cx, cy = np.meshgrid(ox + (np.arange(nx) + 0.5) * h, oy + (np.arange(ny) + 0.5) * h)
+    c = np.array([0.3, -0.2, 0.5, 1.0, -0.7])
+
+    def quad(x, y, s):
+        return s * (c[0] * x * x + c[1] * x * y + c[2] * y * y + c[3] * x + c[4] * y) + 40.0
+
+    def quad_grad(x, y, s):
+        return np.stack([s * (2 * c[0] * x + c[1] * y + c[3]), s * (c[1] * x + 2 * c[2] * y + c[4])], -1)
+
+    lo, size = np.asarray(scene.grid.origin), np.asarray(scene.grid.size)
+    pts = lo + 2 * h + np.random.default_rng(4).uniform(0, 1, (64, 2)) * (size - 4 * h)  # whole stencils inside
+    x = torch.as_tensor(pts)
+    for interp in ("bicubic", "bilinear"):
+        m = _model(scene, encoding=f"landmarks-{interp}").double()
+        scales = 1.0 + 0.1 * np.arange(m.config.landmarks)
+        m.set_landmarks(np.stack([quad(cx, cy, s) for s in scales]), scene.grid.origin, h, scale=1.0)
+        with torch.no_grad():  # the times in float64 (set_landmarks stores float32's)
+            m.landmark_times.copy_(torch.as_tensor(np.stack([quad(cx, cy, s) for s in scales])))
+        f, saved = m._landmark_lookup(x)
+        for k in (0, m.config.landmarks - 1):
+            g_f = torch.zeros(len(x), m.config.landmarks, dtype=torch.float64)
+            g_f[:, k] = 1.0
+            g = m._landmark_lookup_vjp(g_f, saved).numpy()
+            xr = x.clone().requires_grad_(True)
+            (g_auto,) = torch.autograd.grad(m.landmark_features(xr)[:, k].sum(), xr)
+            assert np.allclose(g_auto.numpy(), g, rtol=0, atol=1e-10)
+            err = np.abs(g - quad_grad(pts[:, 0], pts[:, 1], scales[k])).max()
+            if interp == "bicubic":
+                assert np.allclose(f[:, k].numpy(), quad(pts[:, 0], pts[:, 1], scales[k]), rtol=0, atol=1e-9)
+                assert err < 1e-8, err
+            else:
+                assert err > 1e-3, err
 
 
 def test_training_lowers_the_residual(scene, speed):
@@ -607,20 +688,24 @@ def test_landmarks_are_filled_together_as_each_alone(monkeypatch):
         assert np.array_equal(out[k], fill_unreached(T)), k
 
 
-def test_training_conditions_teach_the_head_re_solved_landmark_times(scene, speed, trained):
+@pytest.mark.parametrize("interp, ratio", [("bicubic", 0.85), ("bilinear", 0.75)])
+def test_training_conditions_teach_the_head_re_solved_landmark_times(scene, speed, trained, interp, ratio):
     """A landmark field trained under a second speed (here the clearance speed at a quarter of the top speed: every
     arrival time quadruples) fits ``T`` under that speed once its landmarks are re-solved there better than the field
-    trained under the clearance speed alone, which misreads the longer times (measured: median relative error 0.099
-    against 0.155; under the clearance speed the shared budget costs it: 0.099 against 0.065); it is returned with
-    the training speed's landmark times, and its steps alternate between the speeds."""
+    trained under the clearance speed alone, which misreads the longer times (measured, median relative error:
+    bicubic 0.128 against 0.165; bilinear 0.099 against 0.155, and under the clearance speed the shared budget costs
+    it: 0.099 against 0.065); it is returned with the training speed's landmark times, and its steps alternate
+    between the speeds."""
     from dataclasses import replace
 
     from pcntf_warp._src.fields.train import resolve_landmark_times
 
     torch.set_num_threads(1)
+    config = replace(FieldConfig.quick("landmarks"), landmark_interp=interp)
+    if config != trained.model.config:
+        trained = train_field(scene, config, FieldTrainConfig(**TINY_TRAIN), speed=speed)
     slow = replace(speed, max_speed=0.25 * speed.max_speed)
-    both = train_field(scene, FieldConfig.quick("landmarks"), FieldTrainConfig(**TINY_TRAIN), speed=speed,
-                       conditions=[slow])
+    both = train_field(scene, config, FieldTrainConfig(**TINY_TRAIN), speed=speed, conditions=[slow])
     assert both.conditions == [slow.to_dict()]
     assert all(r["condition"] == r["step"] % 2 for r in both.history)
     torch.testing.assert_close(both.model.landmark_times, trained.model.landmark_times, rtol=0, atol=0)
@@ -634,7 +719,7 @@ def test_training_conditions_teach_the_head_re_solved_landmark_times(scene, spee
 
     one = under_slow(copy.deepcopy(trained.model))
     two = under_slow(copy.deepcopy(both.model))
-    assert two < 0.75 * one, (one, two)
+    assert two < ratio * one, (one, two)
 
 
 @pytest.mark.parametrize("make, message", [
@@ -655,3 +740,23 @@ def test_more_training_conditions_than_goals_are_refused(scene, speed):
                     conditions=[speed] * 3)
     with pytest.raises(ArgumentError, match="training condition 0 must be a speed model"):
         train_field(scene, FieldConfig.quick("landmarks"), FieldTrainConfig.quick(), speed=speed, conditions=[1.0])
+
+
+def test_l1_data_loss_fits_the_median_relative_error(scene, speed, trained):
+    """``data_loss="l1"`` regresses ``|log T - log T_grid|``: it fits the typical pair rather than the landmark
+    bound's loose tail, so the median relative error of ``T`` ends lower than under the squared loss (the default),
+    same seeds and steps; a bad name is refused."""
+    torch.set_num_threads(1)
+    assert FieldTrainConfig().data_loss == "mse"
+    mse = trained
+    l1 = train_field(scene, FieldConfig.quick("landmarks"), FieldTrainConfig(**TINY_TRAIN, data_loss="l1"),
+                     speed=speed)
+    mask = reachable_mask(scene.grid, speed)
+    goals = eval_goals(scene.grid, mask, 3, seed=5)
+
+    def median(model):
+        return residual_stats(model, scene.grid, speed, goals, points=1500, seed=5, mask=mask)["time_rel_error_median"]
+
+    assert median(l1.model) < median(mse.model)
+    with pytest.raises(ArgumentError, match="data_loss must be one of"):
+        FieldTrainConfig(data_loss="huber")

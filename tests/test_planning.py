@@ -548,14 +548,20 @@ def test_a_field_conditioned_without_gradient_steps_is_refused(flat_scene):
 
 
 def test_field_cache_names_carry_the_landmark_count(flat_scene):
-    """A cached field is found only by the configuration it was trained with; 32 landmarks keep the names of the
-    caches (and the shipped field) from before the count could change."""
+    """A cached field is found only by the configuration it was trained with; 32 bilinear landmarks (the defaults)
+    keep the names of the caches from before the count and the interpolation could change."""
     from pcntf_warp._src.planning.evaluate import NavConfig, field_cache_name
 
     names = {k: field_cache_name(flat_scene, NavConfig(field_steps=300, field_landmarks=k)) for k in (32, 64)}
     assert names[32].endswith("_landmarks_s300.pt") and names[64].endswith("_landmarks64_s300.pt")
+    cubic = field_cache_name(flat_scene, NavConfig(field_interp="bicubic"))
+    assert cubic.endswith("_landmarks-bicubic_s300.pt") and cubic[:16] == names[32][:16]
     assert NavConfig(field_landmarks=64).field_config().landmarks == 64
+    assert NavConfig(field_interp="bicubic").field_config().landmark_interp == "bicubic"
+    assert NavConfig().field_config().landmark_interp == "bilinear"
     assert field_cache_name(flat_scene, NavConfig(quick=True)).endswith("_landmarks_quick.pt")
+    with pytest.raises(ArgumentError, match="field_interp must be one of bicubic, bilinear, got 'cubic'"):
+        NavConfig(field_interp="cubic")
     with pytest.raises(ArgumentError, match="field_landmarks"):
         NavConfig(field_landmarks=0)
     with pytest.raises(ArgumentError, match="field_steps=50 with quick"):
@@ -614,7 +620,13 @@ def test_a_cached_field_of_another_training_preset_is_refused_and_an_unrecorded_
     from pcntf_warp._src.fields.checkpoint import load_field, save_field
     from pcntf_warp._src.fields.model import GeoSpeed
     from pcntf_warp._src.fields.train import FieldTrainConfig
-    from pcntf_warp._src.planning.evaluate import NavConfig, field_cache_name, scene_field, training_record
+    from pcntf_warp._src.planning.evaluate import (
+        NavConfig,
+        field_cache_name,
+        scene_field,
+        stale_training,
+        training_record,
+    )
     from pcntf_warp.errors import CheckpointError
 
     cfg = NavConfig(quick=True)
@@ -637,6 +649,11 @@ def test_a_cached_field_of_another_training_preset_is_refused_and_an_unrecorded_
     reused = scene_field(flat_scene, tmp_path, cfg, log=logged.append)
     assert logged == []  # taken as it is, not retrained
     assert all(torch.equal(a, b) for a, b in zip(reused.state_dict().values(), model.state_dict().values()))
+    # a record from before data_loss existed was trained with the squared loss: kept under it, refused under l1
+    before = {k: v for k, v in training_record(FieldTrainConfig.quick()).items() if k != "data_loss"}
+    assert stale_training(before, FieldTrainConfig.quick()) == []
+    assert stale_training(before, replace(FieldTrainConfig.quick(), data_loss="l1")) == [
+        "data_loss='mse' (this run: 'l1')"]
 
 
 def test_a_cached_field_of_another_configuration_is_refused(tmp_path, flat_scene):

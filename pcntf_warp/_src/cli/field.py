@@ -45,6 +45,9 @@ def register_train(ts) -> None:
                    "which cannot use landmarks), grid (learned feature grids)")
     p.add_argument("--landmarks", type=positive_int, default=None,
                    help="--encoding landmarks: the number of landmarks (default 32; 8 with --quick)")
+    p.add_argument("--landmark-interp", choices=("bicubic", "bilinear"), default=None,
+                   help="--encoding landmarks: how the landmark times are read between cell centres (default "
+                   "bilinear; bicubic: Catmull-Rom, measured in the README, not the default)")
     p.add_argument("--tour-spots", type=positive_int, default=12,
                    help="--map online: places the robot observes from (8 headings each; default 12)")
     p.add_argument("--cycle-steps", type=positive_int, default=None,
@@ -53,6 +56,10 @@ def register_train(ts) -> None:
     p.add_argument("--steps", type=positive_int, default=None,
                    help="override the number of optimisation steps (split between the phases as in the preset)")
     p.add_argument("--seed", type=seed, default=None, help="override the training seed, an integer in [0, 2**32)")
+    p.add_argument("--data-loss", choices=("mse", "l1"), default=None,
+                   help="the supervised term on log T: mse (default, squared) or l1 (absolute: fits the typical "
+                   "pair's relative error rather than the landmark bound's loose tail; measured in the README, not "
+                   "the default)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: 1 on CPU)")
     p.add_argument("--device", type=device, default="cpu", help="torch device, 'cpu' or 'cuda:N' (default: cpu)")
     add_force(p)
@@ -113,13 +120,19 @@ def run_train(args) -> int:
     if args.landmarks is not None and encoding != "landmarks":
         raise ArgumentError(f"--landmarks needs the landmarks encoding, got --encoding {encoding}")
     config = FieldConfig.quick(encoding) if args.quick else FieldConfig(encoding=encoding)
+    if args.landmark_interp is not None and encoding != "landmarks":
+        raise ArgumentError(f"--landmark-interp needs the landmarks encoding, got --encoding {encoding}")
     if args.landmarks is not None:
         config = FieldConfig(**{**asdict(config), "landmarks": args.landmarks})
+    if args.landmark_interp is not None:
+        config = FieldConfig(**{**asdict(config), "landmark_interp": args.landmark_interp})
     train = FieldTrainConfig.quick() if args.quick else FieldTrainConfig()
     if args.steps is not None:
         train = train.with_steps(args.steps)
     if args.seed is not None:
         train = FieldTrainConfig(**{**asdict(train), "seed": args.seed})
+    if args.data_loss is not None:
+        train = FieldTrainConfig(**{**asdict(train), "data_loss": args.data_loss})
     if args.speed == "eff":
         from ..fields.model import EffSpeed
 

@@ -50,6 +50,9 @@ def register_eval(es) -> None:
     n.add_argument("--field-landmarks", type=positive_int, default=32,
                    help="landmarks of a scene's neural field when it is trained (default 32; the planner re-solves "
                    "them when the physics condition moves, see --resolve-change)")
+    n.add_argument("--field-interp", choices=("bilinear", "bicubic"), default="bilinear",
+                   help="how a scene's neural field reads its landmark times between cell centres when it is trained "
+                   "(default bilinear; bicubic: measured in the README, not the default; cached apart)")
     n.add_argument("--field-conditions", type=nonnegative_int, default=0,
                    help="regimes a scene's neural field is trained under besides the clearance speed, their "
                    "physics-speed envelopes re-solving its landmarks in training, so that re-solving them under the "
@@ -122,7 +125,8 @@ def run(args) -> int:
     cfg = NavConfig(episodes=episodes, seed=args.seed, methods=methods, scenes=1 if args.quick else args.scenes,
                     payload=args.payload, friction_scale=args.friction_scale, quick=args.quick,
                     field_steps=args.field_steps, field_landmarks=args.field_landmarks,
-                    resolve_change=args.resolve_change, map=args.map, field_conditions=args.field_conditions,
+                    field_interp=args.field_interp, resolve_change=args.resolve_change, map=args.map,
+                    field_conditions=args.field_conditions,
                     condition_steps=args.condition_steps, route=args.route, skip_stopped=args.skip_stopped,
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)

@@ -5,13 +5,16 @@
   ``fourier_scale`` cycles per unit, seeded) and embedded by a Softplus MLP into ``e(p)``.
 - ``encoding="landmarks"`` (the default) adds what the grid solver knows: the arrival times ``L_k(p)`` from
   ``landmarks`` seeded, farthest-point-spread free points (solved once per scene under the training speed, stored
-  in the field, read with bilinear weights) join the embedding's input, and ``tau`` is the landmark (ALT) bound
-  corrected by the head: ``tau = max_speed * sigmoid(logit(rho) + y)`` with ``rho = |xg - xs| / (max_speed *
-  U)``, ``U = softmin_k (L_k(xs) + L_k(xg))`` (the triangle-inequality upper bound on ``T``) and the head's last
-  layer initialised to zero, so that training starts from the bound. The head also reads the lower bound
-  ``softmax_k |L_k(xs) - L_k(xg)|``. Bilinear weights keep ``|grad L_k| = 1 / S`` inside every cell (smoothstep
-  weights, C1 across cells, make the gradient vanish at every cell border: measured on terrain_0, residual 0.30
-  against 0.11 bilinear).
+  in the field, read with bilinear or Catmull-Rom bicubic weights) join the embedding's input, and ``tau`` is the
+  landmark (ALT) bound corrected by the head: ``tau = max_speed * sigmoid(logit(rho) + y)`` with ``rho = |xg - xs|
+  / (max_speed * U)``, ``U = softmin_k (L_k(xs) + L_k(xg))`` (the triangle-inequality upper bound on ``T``) and the
+  head's last layer initialised to zero, so that training starts from the bound. The head also reads the lower
+  bound ``softmax_k |L_k(xs) - L_k(xg)|``. ``landmark_interp="bicubic"``: its gradient is second-order accurate and
+  C1 across cells, so ``|grad L_k|`` follows the continuous speed inside a cell (the grid solver's own field scores
+  a residual of 0.030 / 0.021 / 0.015 on rooms_0 / terrain_0 / heldout_0 read bicubically, 0.049 / 0.037 / 0.027
+  bilinearly, README); ``"bilinear"`` (the default) keeps ``|grad L_k|`` constant along each axis within a cell.
+  Smoothstep weights (C1 but flat at the nodes) make the gradient vanish at every cell border (measured on
+  terrain_0: residual 0.30 against 0.11 bilinear).
 - ``encoding="grid"`` replaces the Fourier features by learned multi-resolution feature grids (``grid_levels``
   levels from ``grid_base`` to ``grid_finest`` cells across the box, ``grid_features`` channels each),
   interpolated with smoothstep weights so that ``e(p)`` and hence ``grad T`` are continuous.
@@ -37,6 +40,7 @@ from torch import nn
 from ..errors import ArgumentError
 
 ENCODINGS = ("landmarks", "fourier", "grid")
+LANDMARK_INTERPOLATIONS = ("bicubic", "bilinear")
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,8 @@ class FieldConfig:
         head_layers: hidden layers of the head on ``[max, min]``.
         embed_dim: size of ``e(p)``.
         seed: seed of the Fourier matrix and the initial weights.
+        landmark_interp: how the landmark times are read between cell centres: ``"bicubic"`` (Catmull-Rom, C1, its
+            gradient second-order accurate) or ``"bilinear"`` (its gradient constant along each axis within a cell).
     """
 
     fourier_features: int = 64
@@ -63,6 +69,8 @@ class FieldConfig:
     encoding: str = "landmarks"  # or "fourier" (no landmarks), "grid" (learned multi-resolution feature grids)
     landmarks: int = 32  # landmark arrival-time fields of the "landmarks" encoding (README: 32 against 64)
     landmark_sharpness: float = 1000.0  # of the soft min / max over landmarks [1 / normalised time]
+    landmark_interp: str = "bilinear"  # or "bicubic" (measured, not the default: README, "What training does to the
+    # landmark bound")
     grid_levels: int = 4
     grid_base: int = 16
     grid_finest: int = 128
@@ -71,6 +79,9 @@ class FieldConfig:
     def __post_init__(self):
         if self.encoding not in ENCODINGS:
             raise ArgumentError(f"FieldConfig.encoding must be one of {ENCODINGS}, got {self.encoding!r}")
+        if self.landmark_interp not in LANDMARK_INTERPOLATIONS:
+            raise ArgumentError(f"FieldConfig.landmark_interp must be one of {LANDMARK_INTERPOLATIONS}, got "
+                                f"{self.landmark_interp!r}")
         if not (isinstance(self.landmark_sharpness, (int, float)) and math.isfinite(self.landmark_sharpness)
                 and self.landmark_sharpness > 0):
             raise ArgumentError(f"FieldConfig.landmark_sharpness must be a finite number > 0, got "
@@ -101,7 +112,8 @@ class FieldConfig:
         if not isinstance(d, dict) or set(d) - names:
             got = sorted(d) if isinstance(d, dict) else d
             raise ArgumentError(f"FieldConfig takes the keys {sorted(names)}, got {got!r}")
-        return cls(**d)
+        # a configuration saved before the option existed read its landmark times bilinearly (the default)
+        return cls(**{"landmark_interp": "bilinear", **d})
 
 
 @dataclass(frozen=True)
@@ -276,6 +288,28 @@ def _blend_corners(corners, w: torch.Tensor) -> torch.Tensor:
     v00, v01, v10, v11 = corners
     wx, wy = w[:, :1], w[:, 1:]
     return (1 - wx) * (1 - wy) * v00 + wx * (1 - wy) * v01 + (1 - wx) * wy * v10 + wx * wy * v11
+
+
+def _catmull_rom(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Catmull-Rom weights ``[N, 4]`` of the nodes ``-1, 0, 1, 2`` at fractions ``t [N, 1]`` in ``[0, 1]``, and their
+    derivatives in ``t``: an interpolant through the nodes, C1 across them, exact for quadratics."""
+    t2 = t * t
+    t3 = t2 * t
+    w = torch.cat([0.5 * (-t3 + 2.0 * t2 - t), 0.5 * (3.0 * t3 - 5.0 * t2) + 1.0,
+                   0.5 * (-3.0 * t3 + 4.0 * t2 + t), 0.5 * (t3 - t2)], dim=1)
+    dw = torch.cat([0.5 * (-3.0 * t2 + 4.0 * t - 1.0), 0.5 * (9.0 * t2 - 10.0 * t),
+                    0.5 * (-9.0 * t2 + 8.0 * t + 1.0), 0.5 * (3.0 * t2 - 2.0 * t)], dim=1)
+    return w, dw
+
+
+def _stencil_rows(table: torch.Tensor, nx: int, ny: int, i0: torch.Tensor) -> torch.Tensor:
+    """The rows ``[N, 4, 4, C]`` (y, x) of a ``[ny * nx, C]`` node table at the 4 x 4 nodes ``i0 - 1 .. i0 + 2`` around
+    the lower corners ``i0 [N, 2]`` (x, y), indices clamped to the grid (its border nodes repeat), in one gather."""
+    offsets = torch.arange(-1, 3, device=i0.device)
+    ix = (i0[:, :1].long() + offsets).clamp(0, nx - 1)
+    iy = (i0[:, 1:].long() + offsets).clamp(0, ny - 1)
+    rows = table[(iy[:, :, None] * nx + ix[:, None, :]).reshape(-1)]
+    return rows.reshape(len(i0), 4, 4, table.shape[1])
 
 
 def _mlp_and_input_vjp(mlp: nn.Sequential, x: torch.Tensor):
@@ -466,18 +500,43 @@ class TimeField(nn.Module):
         return np.stack([o[0] + (ix + 0.5) * h, o[1] + (iy + 0.5) * h], axis=1)
 
     def landmark_features(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalised landmark times ``[N, K]`` at world points ``x [N, 2]`` [m] (bilinear between cell centres,
-        clamped to the grid)."""
-        corners, u, i0 = self._landmark_corners(x)
-        return _blend_corners(corners, (u - i0).clamp(0.0, 1.0))
+        """Normalised landmark times ``[N, K]`` at world points ``x [N, 2]`` [m], interpolated between cell centres
+        as ``config.landmark_interp`` says, clamped to the grid."""
+        return self._landmark_lookup(x)[0]
 
-    def _landmark_corners(self, x: torch.Tensor):
-        """``(corners, u, i0)``: the four corner rows of the landmark times around ``x`` (:func:`_corners`), the
-        points in cell-centre units and their lower corner."""
+    def _landmark_lookup(self, x: torch.Tensor):
+        """``(L(x) [N, K], saved)``: the landmark features at world points ``x`` and what :meth:`_landmark_lookup_vjp`
+        needs."""
         ny, nx = self.landmark_times.shape[1:]
-        u = (x - self.landmark_origin) / self.landmark_resolution - 0.5
+        u = (x - self.landmark_origin) / self.landmark_resolution - 0.5  # in cell-centre units
         i0 = torch.stack([u[:, 0].detach().floor().clamp(0, nx - 2), u[:, 1].detach().floor().clamp(0, ny - 2)], 1)
-        return _corners(self._landmark_table(), nx, i0), u, i0
+        frac = (u - i0).clamp(0.0, 1.0)
+        if self.config.landmark_interp == "bilinear":
+            corners = _corners(self._landmark_table(), nx, i0)
+            return _blend_corners(corners, frac), ("bilinear", u, i0, frac, corners)
+        rows = _stencil_rows(self._landmark_table(), nx, ny, i0)
+        (wx, dwx), (wy, dwy) = _catmull_rom(frac[:, :1]), _catmull_rom(frac[:, 1:])
+        along_x = (rows * wx[:, None, :, None]).sum(2)  # [N, 4 (y), K]
+        f = (along_x * wy[:, :, None]).sum(1)
+        return f, ("bicubic", u, i0, frac, (rows, along_x, wy, dwx, dwy))
+
+    def _landmark_lookup_vjp(self, g_f: torch.Tensor, saved) -> torch.Tensor:
+        """``[n, 2]`` [1/m x cotangent]: the cotangent of the first ``n = len(g_f)`` points of
+        :meth:`_landmark_lookup` from that of its features ``g_f [n, K]``."""
+        kind, u, i0, frac, parts = saved
+        n = len(g_f)
+        if kind == "bilinear":
+            v00, v01, v10, v11 = (v[:n] for v in parts)
+            wx, wy = frac[:n, :1], frac[:n, 1:]
+            d_fx = (1 - wy) * (v01 - v00) + wy * (v11 - v10)
+            d_fy = (1 - wx) * (v10 - v00) + wx * (v11 - v01)
+        else:
+            rows, along_x, wy, dwx, dwy = parts
+            d_fx = ((rows[:n] * dwx[:n, None, :, None]).sum(2) * wy[:n, :, None]).sum(1)
+            d_fy = (along_x[:n] * dwy[:n, :, None]).sum(1)
+        raw = u[:n] - i0[:n]
+        inside = ((raw >= 0.0) & (raw <= 1.0)).to(g_f.dtype) / self.landmark_resolution  # the clamp's gradient mask
+        return torch.stack([(g_f * d_fx).sum(-1), (g_f * d_fy).sum(-1)], -1) * inside
 
     def _landmark_table(self) -> torch.Tensor:
         """The landmark times as a ``[ny * nx, K]`` table, so that a point's corners are four contiguous rows (the
@@ -515,17 +574,14 @@ class TimeField(nn.Module):
     def _inputs(self, x: torch.Tensor):
         """``(parts, L(x), saved)``: the embedding's inputs ``[p, sin a, cos a(, L(x))]`` at world points ``x`` [m],
         the landmark features ``L(x)`` (None without landmarks) and what :meth:`_inputs_vjp` needs: ``(sin a, cos a,
-        lookup)``, ``lookup`` the corners, cell coordinates, lower corners and weights of the landmark lookup (or
-        None)."""
+        lookup)``, ``lookup`` what :meth:`_landmark_lookup_vjp` needs (or None)."""
         p = self.normalise(x)
         a = (2.0 * math.pi) * (p @ self.freqs)
         sin_a, cos_a = torch.sin(a), torch.cos(a)
         if not self.uses_landmarks:
             return [p, sin_a, cos_a], None, (sin_a, cos_a, None)
-        corners, u, i0 = self._landmark_corners(x)
-        w = (u - i0).clamp(0.0, 1.0)
-        f = _blend_corners(corners, w)
-        return [p, sin_a, cos_a, f], f, (sin_a, cos_a, (corners, u, i0, w))
+        f, lookup = self._landmark_lookup(x)
+        return [p, sin_a, cos_a, f], f, (sin_a, cos_a, lookup)
 
     def tau(self, xs: torch.Tensor, xg: torch.Tensor) -> torch.Tensor:
         """The bounded factor ``tau`` in ``(0, max_speed)`` [m/s]. Landmark fields: the landmark bound's
@@ -629,15 +685,7 @@ class TimeField(nn.Module):
         g_x = g_p / self.half_extent
         if lookup is None:
             return g_x
-        corners, u, i0, w = lookup
-        g_f = g_in[:, 2 + 2 * nf:] + g_f_extra
-        v00, v01, v10, v11 = (v[:n] for v in corners)
-        wx, wy = w[:n, :1], w[:n, 1:]
-        d_wx = (1 - wy) * (v01 - v00) + wy * (v11 - v10)
-        d_wy = (1 - wx) * (v10 - v00) + wx * (v11 - v01)
-        frac = u[:n] - i0[:n]
-        inside = ((frac >= 0.0) & (frac <= 1.0)).to(g_in.dtype) / self.landmark_resolution  # clamp's gradient mask
-        return g_x + torch.stack([(g_f * d_wx).sum(-1), (g_f * d_wy).sum(-1)], -1) * inside
+        return g_x + self._landmark_lookup_vjp(g_in[:, 2 + 2 * nf:] + g_f_extra, lookup)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

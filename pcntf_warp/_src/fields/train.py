@@ -4,8 +4,8 @@ Eikonal PINN loss (no expert paths).
 1. **Grid initialisation** (the paper: "the Eikonal solver formalises the time fields initialisation"): arrival
    times of ``solve_eikonal(grid, goal, geometric_speed(grid, r), order 2)`` for ``goals`` seeded goals drawn
    uniformly over the reachable free space, sampled (bilinear ``T`` and its gradient) at ``points_per_goal``
-   uniform free points each. The field regresses ``log T`` (relative error) and, with ``grad_weight``, the
-   gradient of the grid field too (Sobolev term).
+   uniform free points each. The field regresses ``log T`` (relative error; squared, or absolute with
+   ``data_loss="l1"``) and, with ``grad_weight``, the gradient of the grid field too (Sobolev term).
 2. **PINN refinement**: random pairs ``(xs, xg)`` of free points with the *continuous* clearance speed ``S`` at
    both (bilinear signed distance), and the NTFields loss ``Shat/S + S/Shat - 2`` with ``Shat = 1/|grad T|`` at
    both endpoints; the supervised term stays in with weight ``data_weight``. ``T(g, g) = 0`` holds by the
@@ -30,6 +30,8 @@ import torch
 from ..errors import ArgumentError
 from .model import FieldConfig, GeoSpeed, TimeField, scene_box
 
+DATA_LOSSES = ("mse", "l1")
+
 
 @dataclass(frozen=True)
 class FieldTrainConfig:
@@ -50,6 +52,10 @@ class FieldTrainConfig:
     exclude_cells: float = 2.0
     seed: int = 0
     threads: int | None = None
+    # the supervised term on log T: "mse" (squared, the default) or "l1" (absolute: fits the typical pair's relative
+    # error, not the landmark bound's loose tail; measured, not the default: README, "What training does to the
+    # landmark bound")
+    data_loss: str = "mse"
 
     def __post_init__(self):
         for name in ("goals", "points_per_goal", "pool", "batch", "pinn_batch"):
@@ -72,6 +78,8 @@ class FieldTrainConfig:
                 raise ArgumentError(f"FieldTrainConfig.{name} must be >= 0, got {v!r}")
         if not 0 <= int(self.seed) < 2**32:
             raise ArgumentError(f"FieldTrainConfig.seed must be in [0, 2**32), got {self.seed!r}")
+        if self.data_loss not in DATA_LOSSES:
+            raise ArgumentError(f"FieldTrainConfig.data_loss must be one of {DATA_LOSSES}, got {self.data_loss!r}")
 
     @classmethod
     def quick(cls, **kw) -> FieldTrainConfig:
@@ -356,7 +364,8 @@ def train_field(scene, config: FieldConfig | None = None, train: FieldTrainConfi
             tp, gs, _ = model.time_and_grad(xs_t[idx], xg_t[idx], create_graph=True)
         else:
             tp, gs = model(xs_t[idx], xg_t[idx]), None
-        data = (torch.log(tp.clamp_min(1e-9)) - logt_t[idx]).pow(2).mean()
+        log_error = torch.log(tp.clamp_min(1e-9)) - logt_t[idx]
+        data = log_error.abs().mean() if train.data_loss == "l1" else log_error.pow(2).mean()
         loss = data if not pinn else train.data_weight * data
         rec["data"] = float(data.detach())
         if train.grad_weight > 0:

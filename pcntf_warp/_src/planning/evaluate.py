@@ -89,6 +89,9 @@ class NavConfig:
     # suite, and the planner re-solves every landmark when the decoded condition moves: README, "Landmarks: 32 or
     # 64")
     field_landmarks: int = 32
+    # FieldConfig.landmark_interp of a scene's neural field: "bilinear" (the default, every figure) or "bicubic"
+    # (README, "What training does to the landmark bound")
+    field_interp: str = "bilinear"
     # PlannerConfig.resolve_change: the decoded s_eff's mean relative change since a field's last grid solve (its
     # grid, or its landmark times) that solves it again; 0: at every update
     resolve_change: float = RESOLVE_CHANGE
@@ -126,6 +129,11 @@ class NavConfig:
         if (not isinstance(self.field_landmarks, (int, np.integer)) or isinstance(self.field_landmarks, bool)
                 or self.field_landmarks < 1):
             raise ArgumentError(f"field_landmarks must be an integer >= 1, got {self.field_landmarks!r}")
+        from ..fields.model import LANDMARK_INTERPOLATIONS
+
+        if self.field_interp not in LANDMARK_INTERPOLATIONS:
+            raise ArgumentError(f"field_interp must be one of {', '.join(LANDMARK_INTERPOLATIONS)}, got "
+                                f"{self.field_interp!r}")
         if self.field_steps is not None:
             if self.quick:
                 raise ArgumentError(f"field_steps={self.field_steps} with quick, which trains the quick preset's "
@@ -172,7 +180,8 @@ class NavConfig:
         :meth:`~..fields.model.FieldConfig.quick`, whose landmark count ``field_landmarks`` does not change)."""
         from ..fields.model import FieldConfig
 
-        return FieldConfig.quick() if self.quick else FieldConfig(landmarks=self.field_landmarks)
+        config = FieldConfig.quick() if self.quick else FieldConfig(landmarks=self.field_landmarks)
+        return replace(config, landmark_interp=self.field_interp)
 
 
 @dataclass
@@ -366,7 +375,8 @@ UNNAMED_LANDMARKS = 32
 def field_cache_name(scene, cfg: NavConfig) -> str:
     """The file name of a scene's cached neural field under ``cache/fields``: scene hash, encoding, steps, and
     ``_c{N}`` for ``N`` training conditions; the number of landmarks follows the encoding unless it is
-    :data:`UNNAMED_LANDMARKS`."""
+    :data:`UNNAMED_LANDMARKS`, and ``-bicubic`` follows it for bicubic landmark reads (bilinear fields keep the
+    names they had before the option)."""
     from ..fields.model import scene_hash
 
     config = cfg.field_config()
@@ -374,6 +384,8 @@ def field_cache_name(scene, cfg: NavConfig) -> str:
     encoding = config.encoding
     if encoding == "landmarks" and config.landmarks != UNNAMED_LANDMARKS and not cfg.quick:
         encoding += str(config.landmarks)
+    if encoding.startswith("landmarks") and config.landmark_interp == "bicubic":
+        encoding += "-bicubic"
     conditions = f"_c{cfg.field_conditions}" if cfg.field_conditions else ""
     return f"{scene_hash(scene.grid)[:16]}_{encoding}_{steps_tag}{conditions}.pt"
 
@@ -388,12 +400,18 @@ def training_record(train) -> dict:
 
 def stale_training(recorded: dict | None, train) -> list[str]:
     """The preset fields in which a cached field's ``recorded`` training (:func:`training_record`, None for a
-    cache from before it was stored) differs from ``train``, as ``name=old (this run: new)``. Only the fields both
-    know are compared: a field added to the preset later must default to the behaviour from before it existed."""
+    cache from before it was stored) differs from ``train``, as ``name=old (this run: new)``. A field added to the
+    preset after the record was written counts as what training did before it existed (:data:`PRESET_BEFORE`);
+    other fields only one side knows are not compared."""
     if recorded is None:
         return []
     now = training_record(train)
+    recorded = {**{k: v for k, v in PRESET_BEFORE.items() if k in now}, **recorded}
     return [f"{k}={recorded[k]!r} (this run: {v!r})" for k, v in now.items() if k in recorded and recorded[k] != v]
+
+
+#: What a field trained before a preset field existed did, for :func:`stale_training`.
+PRESET_BEFORE = {"data_loss": "mse"}
 
 
 def field_conditions(scene, count: int) -> list:
