@@ -58,6 +58,7 @@ CASES = [
     Case("zero-friction", (*BASE, "--friction-scale", "0"), ("--friction-scale",)),
     Case("unknown-map", (*BASE, "--map", "sketch"), ("--map", "sketch")),
     Case("zero-field-landmarks", (*BASE, "--field-landmarks", "0"), ("--field-landmarks",)),
+    Case("unknown-field-interp", (*BASE, "--field-interp", "cubic"), ("--field-interp", "cubic")),
     Case("negative-resolve-change", (*BASE, "--resolve-change", "-0.1"), ("--resolve-change",)),
     Case("nan-resolve-change", (*BASE, "--resolve-change", "nan"), ("--resolve-change",)),
     Case("negative-field-conditions", (*BASE, "--field-conditions", "-1"), ("--field-conditions",)),
