@@ -60,6 +60,8 @@ CASES = [
     Case("zero-field-landmarks", (*BASE, "--field-landmarks", "0"), ("--field-landmarks",)),
     Case("unknown-field-interp", (*BASE, "--field-interp", "cubic"), ("--field-interp", "cubic")),
     Case("negative-resolve-change", (*BASE, "--resolve-change", "-0.1"), ("--resolve-change",)),
+    Case("negative-heading-weight", (*BASE, "--heading-weight", "-1"), ("--heading-weight",)),
+    Case("nan-heading-weight", (*BASE, "--heading-weight", "nan"), ("--heading-weight",)),
     Case("nan-resolve-change", (*BASE, "--resolve-change", "nan"), ("--resolve-change",)),
     Case("negative-field-conditions", (*BASE, "--field-conditions", "-1"), ("--field-conditions",)),
     Case("field-conditions-online", (*BASE, "--field-conditions", "3", "--map", "online"),

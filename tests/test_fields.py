@@ -263,6 +263,22 @@ def test_landmark_lookup_follows_new_landmark_times(scene, interp):
     assert same(m.landmark_features(x.double()), _direct_lookup(m, x.double()))
 
 
+def test_set_landmarks_stores_the_times_in_the_fields_dtype(scene):
+    """A float64 field keeps float64 landmark times (they were rounded to float32 on the way in); a float32 field
+    stores the float32 rounding of the same normalised times."""
+    m = _model(scene, encoding="landmarks")
+    rng = np.random.default_rng(3)
+    times = rng.uniform(0.0, 20.0, tuple(m.landmark_times.shape)) + 1e-7 * rng.random(tuple(m.landmark_times.shape))
+    m.set_landmarks(times, scene.grid.origin, scene.grid.resolution, scale=7.0)
+    assert torch.equal(m.landmark_times, torch.as_tensor(times / 7.0, dtype=torch.float32))
+    m.double()
+    m.set_landmarks(times, scene.grid.origin, scene.grid.resolution, scale=7.0)
+    assert m.landmark_times.dtype == torch.float64
+    np.testing.assert_array_equal(m.landmark_times.numpy(), times / 7.0)
+    assert m.landmark_origin.dtype == torch.float64
+    np.testing.assert_array_equal(m.landmark_origin.numpy(), np.asarray(scene.grid.origin, np.float64))
+
+
 def test_bicubic_landmark_times_reproduce_a_quadratic_and_its_gradient(scene):
     """Catmull-Rom reads a quadratic sampled at the cell centres back exactly inside the grid, its value and its
     gradient, by autograd and by the planner's hand-written reverse pass alike; bilinear weights miss the gradient

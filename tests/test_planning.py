@@ -581,6 +581,29 @@ def test_field_cache_names_carry_the_landmark_count(flat_scene):
     assert NavConfig().planner_config().condition_steps == 8
 
 
+def test_the_oracle_ranks_with_the_terminal_heading_and_the_others_by_position(flat_scene):
+    """Each method's own weight of the terminal turn (``MethodSpec.heading``): 1 for the oracle, whose predicted
+    heading is the one the robot will have, 0 for the rest; ``NavConfig.heading`` sets one weight for all, and
+    the planner an episode batch runs with is the one its method's configuration says."""
+    from pcntf_warp._src.planning.evaluate import NavConfig, NavModels, plan_episodes, run_episodes
+    from pcntf_warp._src.planning.methods import METHODS
+
+    assert {n: NavConfig().planner_config(METHODS[n]).cost.heading for n in ("oracle", "pcntf", "antf", "mpc")} == {
+        "oracle": 1.0, "pcntf": 0.0, "antf": 0.0, "mpc": 0.0}
+    assert NavConfig().planner_config().cost.heading == 0.0
+    assert NavConfig(heading=0.5).planner_config(METHODS["oracle"]).cost.heading == 0.5
+    assert NavConfig(heading=0.0).planner_config(METHODS["oracle"]).cost.heading == 0.0
+    assert NavConfig(heading=2).planner_config(METHODS["antf-grid"]).cost.heading == 2.0
+    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ArgumentError, match="heading must be a finite weight"):
+            NavConfig(heading=bad)
+    cfg = NavConfig(episodes=1, methods=("oracle", "antf-grid"), scenes=1, quick=True)
+    eps = plan_episodes([flat_scene], 1, cfg)
+    for name, weight in (("oracle", 1.0), ("antf-grid", 0.0)):
+        res = run_episodes(METHODS[name], flat_scene, eps, NavModels(), cfg, seed=0, max_cycles=2)
+        assert res["planner"].config.cost.heading == weight
+
+
 def test_field_conditions_are_seeded_regime_envelopes_apart_from_the_episodes(flat_scene):
     """The regimes a scene's field trains under come from their own seed: the same every time, for any episode seed,
     each the simulator's envelope of its regime for the scene's robot."""

@@ -39,6 +39,10 @@ class NavDemoConfig:
     methods: tuple[str, ...] = ("antf", "pcntf", "antf-grid", "pcntf-grid", "oracle")
     max_steps: int | None = None  # cap on control steps per episode (default: the benchmark's 2 t* + 10 s)
     field_steps: int | None = 300  # neural-field training steps (the shipped field of the default scene has 300)
+    # torch threads of the run. 1: on an idle 2-core machine 2 threads are 1.5x faster (52 against 79 s for the whole
+    # demo), but beside two busy processes they ran PC-NTF's episodes in 1,039 s against 23 s alone (oversubscribed
+    # OpenMP waits), where 1 thread ran about 10x faster than 2 (README, "The two commands")
+    threads: int = 1
 
 
 def run_nav_demo(out_dir, config: NavDemoConfig = NavDemoConfig(), scene_path=None, elwm=None, physics=None,
@@ -75,7 +79,7 @@ def run_nav_demo(out_dir, config: NavDemoConfig = NavDemoConfig(), scene_path=No
         scene_path = out / "scene.usda"
         write_scene(generate(config.suite, config.seed, episodes=max(config.episodes, 3)), scene_path)
         scene = load_scene(scene_path)
-    torch.set_num_threads(2)
+    torch.set_num_threads(config.threads)
     regime = Regime(payload_mass=config.payload, friction_scale=config.friction_scale)
     queries = [(e.start, e.goal) for e in scene.episodes][: config.episodes]
     if not queries:

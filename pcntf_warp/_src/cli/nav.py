@@ -65,6 +65,10 @@ def register_eval(es) -> None:
                    "(every 10 cycles) only when the decoded s_eff moved by this mean relative change since the last "
                    f"(default {RESOLVE_CHANGE}; 0: at every update; a neural field is fine-tuned at every update "
                    "either way, which solves the grid once for the robot's goal)")
+    n.add_argument("--heading-weight", type=nonnegative_float, default=None,
+                   help="weight [s per s] of the turn from a candidate's predicted terminal heading to the field's "
+                   "direction there, for every method (default: each method's own, 1 for the oracle, whose "
+                   "predicted heading is the true one, 0 for the rest)")
     n.add_argument("--route", action=argparse.BooleanOptionalAction, default=True,
                    help="methods on a neural field rank their candidates by the time to go along the field's "
                    "bidirectional route (NTFields' planning rule) instead of T(x, g), whose descent from the robot "
@@ -128,6 +132,7 @@ def run(args) -> int:
                     field_interp=args.field_interp, resolve_change=args.resolve_change, map=args.map,
                     field_conditions=args.field_conditions,
                     condition_steps=args.condition_steps, route=args.route, skip_stopped=args.skip_stopped,
+                    heading=args.heading_weight,
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")

@@ -473,9 +473,10 @@ class TimeField(nn.Module):
             scale = max(float(np.percentile(times, 95)), 1e-6)
         elif not (math.isfinite(scale) and scale > 0):
             raise ArgumentError(f"landmark time scale must be a finite number > 0 [s], got {scale!r}")
-        with torch.no_grad():
-            self.landmark_times.copy_(torch.as_tensor(times / scale, dtype=torch.float32))
-            self.landmark_origin.copy_(torch.as_tensor(np.asarray(origin, np.float64).reshape(2), dtype=torch.float32))
+        with torch.no_grad():  # in the buffers' own dtype: a float64 field keeps float64 landmark times
+            self.landmark_times.copy_(torch.as_tensor(times / scale, dtype=self.landmark_times.dtype))
+            self.landmark_origin.copy_(torch.as_tensor(np.asarray(origin, np.float64).reshape(2),
+                                                       dtype=self.landmark_origin.dtype))
             self.landmark_resolution.fill_(float(resolution))
             self.landmark_scale.fill_(scale)
 

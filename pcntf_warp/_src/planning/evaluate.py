@@ -54,7 +54,7 @@ import numpy as np
 
 from ..errors import ArgumentError
 from .methods import DEFAULT_METHODS, METHODS
-from .planner import RESOLVE_CHANGE, Planner, PlannerConfig, latency_summary
+from .planner import RESOLVE_CHANGE, CostConfig, Planner, PlannerConfig, latency_summary
 
 NAV_SCENE_SEED = 1000
 #: Training steps of a benchmark scene's neural field: what every navigation figure and the demo use (the field
@@ -110,6 +110,9 @@ class NavConfig:
     # PlannerConfig.skip_stopped: leave out of the ranking the candidates the projection would stop (README, "Ranking
     # what the projection lets move"); False: the projection alone reduces the pick, every figure before 2026-12-25
     skip_stopped: bool = True
+    # CostConfig.heading of every method's ranking (the terminal turn); None: each method's own (MethodSpec.heading:
+    # 1 for the oracle, 0 for the rest)
+    heading: float | None = None
     quick: bool = False
 
     def __post_init__(self):
@@ -153,6 +156,10 @@ class NavConfig:
             if tuned_only:
                 raise ArgumentError(f"condition_steps=0 with {', '.join(tuned_only)}, whose neural field follows the "
                                     "decoded speed by fine-tuning alone (no landmark re-solve): give it >= 1 step")
+        if self.heading is not None and (isinstance(self.heading, bool) or not isinstance(self.heading, (int, float))
+                                         or not (math.isfinite(self.heading) and self.heading >= 0)):
+            raise ArgumentError(f"heading must be a finite weight >= 0 (or None: each method's own), got "
+                                f"{self.heading!r}")
         for name in ("route", "skip_stopped"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ArgumentError(f"{name} must be True or False, got {getattr(self, name)!r}")
@@ -167,13 +174,16 @@ class NavConfig:
         ``quick`` (the quick preset's)."""
         return None if self.quick else int(self.field_steps or NAV_FIELD_STEPS)
 
-    def planner_config(self) -> PlannerConfig:
-        """The :class:`~.planner.PlannerConfig` every method plans with."""
+    def planner_config(self, spec=None) -> PlannerConfig:
+        """The :class:`~.planner.PlannerConfig` method ``spec`` (a :class:`~.methods.MethodSpec`) plans with; without
+        one, that of a method of the default cost."""
         from ..fields.route import RouteConfig
 
         steps = {} if self.condition_steps is None else {"condition_steps": int(self.condition_steps)}
+        heading = self.heading if self.heading is not None else (spec.heading if spec is not None else None)
+        cost = {} if heading is None else {"cost": CostConfig(heading=float(heading))}
         return PlannerConfig(resolve_change=self.resolve_change, route=RouteConfig() if self.route else None,
-                             skip_stopped=bool(self.skip_stopped), **steps)
+                             skip_stopped=bool(self.skip_stopped), **steps, **cost)
 
     def field_config(self):
         """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields (``quick``: the small network of
@@ -564,7 +574,7 @@ def run_episodes(spec, scene, eps, models: NavModels, cfg: NavConfig, seed: int,
     env_cfg = EnvConfig(goal_radius=cfg.goal_radius, history=history, render=online or spec.world_model is not None)
     env = NavVectorEnv([scene], env_cfg)
     obs = env.reset([e.start for e in eps], params, 0, [e.goal for e in eps], seed=seed, max_steps=limits)
-    planner = build_planner(spec, scene, eps, models, params, history, plan_cfg or cfg.planner_config(),
+    planner = build_planner(spec, scene, eps, models, params, history, plan_cfg or cfg.planner_config(spec),
                             map_kind=cfg.map, camera=env_cfg.camera_config())
     hist = History(hist_len)
     hist.push(obs, env)

@@ -16,6 +16,9 @@ method                    predictor                       field          field s
 ``pcntf-noresolve``       ELWM + physics decoders         neural (**)    ``s_eff`` (decoded)  rank
 ========================  ==============================  =============  ===================  ========
 
+The ``oracle`` ranks with the terminal heading in its cost (``heading=1``, ``CostConfig.heading``); every other method
+ranks by the terminal position alone (``NavConfig.heading`` sets one weight for all).
+
 ``pcntf-ft`` is PC-NTF with the models of ``pcntf train finetune`` (default folder ``runs/finetune``); its field is
 the scene's fine-tuned one when fine-tuning covered the scene, else the scene's standard field (benchmark scenes
 are never fine-tuning scenes). The methods on ``s_eff`` and a neural field re-solve the landmark field's landmarks
@@ -37,6 +40,10 @@ class MethodSpec:
     search: str = "rank"  # "rank" | "cem"
     shuffle_M: bool = False
     resolve_landmarks: bool = True  # a neural field on s_eff: re-solve its landmarks under each new s_eff
+    # CostConfig.heading of the method's ranking (the turn from the predicted terminal heading to the field's
+    # direction there): 1 for the oracle, whose predicted heading is the one the robot will have; 0 for the learned
+    # and kinematic predictors, which it cost success (README, "The terminal heading for the oracle")
+    heading: float = 0.0
 
     @property
     def resolves_landmarks(self) -> bool:
@@ -52,7 +59,7 @@ METHODS = {m.name: m for m in (
     MethodSpec("antf", "kinematic", "neural", "geo"),
     MethodSpec("mpc", "generic", "neural", "geo", search="cem"),
     MethodSpec("pcntf", "elwm", "neural", "eff"),
-    MethodSpec("oracle", "simulator", "grid", "true"),
+    MethodSpec("oracle", "simulator", "grid", "true", heading=1.0),
     MethodSpec("pcntf-grid", "elwm", "grid", "eff"),
     MethodSpec("antf-grid", "kinematic", "grid", "geo"),
     MethodSpec("pcntf-nocond", "elwm", "neural", "geo"),
