@@ -776,3 +776,23 @@ def test_l1_data_loss_fits_the_median_relative_error(scene, speed, trained):
     assert median(l1.model) < median(mse.model)
     with pytest.raises(ArgumentError, match="data_loss must be one of"):
         FieldTrainConfig(data_loss="huber")
+
+
+def test_the_command_lines_offer_the_librarys_field_options():
+    """``pcntf train field`` declares its choices without importing torch (its --help stays quick), so they are
+    literals there: they must be the library's own lists, as ``pcntf eval nav --field-interp`` reads them."""
+    import argparse
+
+    from pcntf_warp._src.cli import build_parser
+    from pcntf_warp._src.fields.model import LANDMARK_INTERPOLATIONS
+    from pcntf_warp._src.fields.train import DATA_LOSSES
+
+    def sub(parser, *names):
+        for name in names:
+            action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+            parser = action.choices[name]
+        return {a.dest: a.choices for a in parser._actions}
+
+    train, nav = sub(build_parser(), "train", "field"), sub(build_parser(), "eval", "nav")
+    assert sorted(train["landmark_interp"]) == sorted(LANDMARK_INTERPOLATIONS) == sorted(nav["field_interp"])
+    assert sorted(train["data_loss"]) == sorted(DATA_LOSSES)

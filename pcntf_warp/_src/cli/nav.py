@@ -8,6 +8,7 @@ from .args import add_force, add_workers, nonnegative_float, nonnegative_int, po
 
 
 def register_eval(es) -> None:
+    from ..fields.model import LANDMARK_INTERPOLATIONS
     from ..planning.evaluate import NAV_FIELD_STEPS, SUITES
     from ..planning.methods import DEFAULT_METHODS, METHODS
     from ..planning.planner import RESOLVE_CHANGE
@@ -50,7 +51,7 @@ def register_eval(es) -> None:
     n.add_argument("--field-landmarks", type=positive_int, default=32,
                    help="landmarks of a scene's neural field when it is trained (default 32; the planner re-solves "
                    "them when the physics condition moves, see --resolve-change)")
-    n.add_argument("--field-interp", choices=("bilinear", "bicubic"), default="bilinear",
+    n.add_argument("--field-interp", choices=LANDMARK_INTERPOLATIONS, default="bilinear",
                    help="how a scene's neural field reads its landmark times between cell centres when it is trained "
                    "(default bilinear; bicubic: measured in the README, not the default; cached apart)")
     n.add_argument("--field-conditions", type=nonnegative_int, default=0,

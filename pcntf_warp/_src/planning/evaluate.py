@@ -180,10 +180,10 @@ class NavConfig:
         from ..fields.route import RouteConfig
 
         steps = {} if self.condition_steps is None else {"condition_steps": int(self.condition_steps)}
-        heading = self.heading if self.heading is not None else (spec.heading if spec is not None else None)
-        cost = {} if heading is None else {"cost": CostConfig(heading=float(heading))}
+        heading = self.heading if self.heading is not None else (spec.heading if spec is not None else
+                                                                  CostConfig().heading)
         return PlannerConfig(resolve_change=self.resolve_change, route=RouteConfig() if self.route else None,
-                             skip_stopped=bool(self.skip_stopped), **steps, **cost)
+                             skip_stopped=bool(self.skip_stopped), cost=CostConfig(heading=float(heading)), **steps)
 
     def field_config(self):
         """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields (``quick``: the small network of
