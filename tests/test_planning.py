@@ -31,6 +31,7 @@ from pcntf_warp.planning import (
     candidate_commands,
     drop_stopped,
     episode_scores,
+    ground_margin_speed,
     project,
     projection_flags,
     speed_change,
@@ -391,6 +392,106 @@ def test_fields_are_solved_again_only_when_the_decoded_speed_moved(flat_scene, t
     np.testing.assert_array_equal(field.speeds[0], planner.speed_grids[0])
     if kind == "neural":
         assert field.solves == [[True]] + [[b > a] for a, b in zip(solves, solves[1:])]
+
+
+def _random_grid(rng, shape=(14, 17), resolution=0.05):
+    from pcntf_warp._src.scenes.grid import FREE, OBSTACLE, SceneGrid
+
+    occ = np.where(rng.random(shape) < 0.15, OBSTACLE, FREE).astype(np.int8)
+    z = np.zeros(shape, np.float32)
+    return SceneGrid((0.3, -0.2), resolution, occ, rng.random(shape).astype(np.float32), z, z,
+                     np.zeros(shape, np.int32))
+
+
+def _slowest_nearby_by_hand(speed, grid, margin):
+    """The definition of ground_margin_speed, cell by cell."""
+    out = speed.copy()
+    ny, nx = speed.shape
+    for iy, ix in np.argwhere(grid.free):
+        for jy, jx in np.argwhere(grid.free):
+            near = np.hypot(jy - iy, jx - ix) * grid.resolution <= margin + 1e-9
+            if near and grid.sdf[jy, jx] >= grid.sdf[iy, ix]:
+                out[iy, ix] = min(out[iy, ix], speed[jy, jx])
+    return out
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.04, 0.05, 0.12, 0.2])
+def test_ground_margin_speed_is_the_slowest_speed_nearby_no_nearer_to_obstacles(margin, rng):
+    """Every free cell takes the slowest speed of the free cells within ``margin`` (centre to centre) whose signed
+    distance is at least its own; obstacle cells keep theirs; 0 (and any margin under a cell) changes nothing."""
+    grid = _random_grid(rng)
+    speed = np.where(grid.free, rng.uniform(0.05, 1.0, grid.shape), 0.0).astype(np.float32)
+    out = ground_margin_speed(speed, grid, margin)
+    np.testing.assert_array_equal(out, _slowest_nearby_by_hand(speed, grid, margin))
+    np.testing.assert_array_equal(out[~grid.free], speed[~grid.free])
+    if margin < grid.resolution:
+        np.testing.assert_array_equal(out, speed)
+    assert out.dtype == np.float32 and np.all(out <= speed)
+    # torch, batched and differentiable: the same values, and each cell's minimum passes its gradient on whole
+    s = torch.tensor(np.stack([speed, 2 * speed]), dtype=torch.float64, requires_grad=True)
+    out_t = ground_margin_speed(s, grid, margin)
+    np.testing.assert_allclose(out_t.detach().numpy(), np.stack([out, 2 * out]), rtol=1e-6)
+    out_t.sum().backward()
+    assert torch.all(s.grad >= 0) and float(s.grad.sum()) == pytest.approx(s.numel())
+
+
+def test_ground_margin_leaves_a_clearance_speed_and_slows_the_edge_of_slower_ground(flat_scene):
+    """The clearance speed ``s_geo`` rises with the distance to obstacles, so no cell no nearer to them is slower:
+    the margin leaves it as it is (walls keep their own margin, the braking limit). A slow strip (a loaded robot on
+    gravel) spreads over the free cells within the margin of it, and no further."""
+    from pcntf_warp.fields import GeoSpeed
+
+    g = flat_scene.grid
+    s_geo = GeoSpeed.for_robot(flat_scene.robot).grid(g).astype(np.float32)
+    np.testing.assert_array_equal(ground_margin_speed(s_geo, g, 0.25), s_geo)
+
+    xs, ys = g.cell_centers()
+    strip = (xs > 3.0) & (xs < 3.5)  # columns of slow ground
+    speed = np.where(g.free, np.where(strip[None, :], 0.05, 1.0), 0.0).astype(np.float32)
+    out = ground_margin_speed(speed, g, 0.15)
+    gap = np.min(np.abs(xs[:, None] - xs[strip][None, :]), 1)  # [nx] distance to the nearest strip column [m]
+    # a row whose nearest obstacle across the strip is the straight outer wall: its cells there share one signed
+    # distance, so none is ruled out as a source (nearer the pillar, the cells nearer it would be)
+    row = np.argmin(np.abs(ys - 1.0))
+    cols = g.free[row] & (g.sdf[row] > 0.5)
+    assert ((gap[cols] > 0) & (gap[cols] <= 0.15)).sum() >= 4 and (gap[cols] > 0.15).sum() >= 4
+    np.testing.assert_array_equal(out[row, cols], np.where(gap[cols] <= 0.15 + 1e-6, 0.05, 1.0).astype(np.float32))
+
+
+def test_the_physics_speeds_are_planned_with_the_ground_margin(flat_scene):
+    """The decoded ``s_eff`` (a scripted decoder) and the oracle's true envelope pass through
+    ``ground_margin_speed`` with ``PlannerConfig.ground_margin``; ``NavConfig`` and ``pcntf eval nav
+    --ground-margin`` pass it on, checked like the planner's other distances."""
+    from pcntf_warp._src.planning.evaluate import NavConfig, NavModels, plan_episodes, run_episodes
+    from pcntf_warp._src.planning.methods import METHODS
+    from pcntf_warp.eikonal import footprint_blocked
+    from pcntf_warp.fields import GeoSpeed
+
+    g = flat_scene.grid
+    base = np.where(g.free, 1.0, 0.0).astype(np.float32)
+    xs, _ = g.cell_centers()
+    base[:, (xs > 3.0) & (xs < 3.5)] *= 0.1
+    s = GeoSpeed.for_robot(flat_scene.robot).grid(g).astype(np.float32)
+    field = GridTimeToGo(g, footprint_blocked(g, flat_scene.robot.footprint_radius), np.array([[5.5, 0.8]]), s)
+    planner = Planner("test", g, flat_scene.robot, field, _ScriptedSpeed(base, [1.0]), [s.copy()], condition=True,
+                      config=PlannerConfig(ground_margin=0.15))
+    hist = History(8)
+    hist.pose = np.array([[1.0, 0.8, 0.0]])
+    planner.act(hist, np.zeros((1, 2), np.float32))
+    np.testing.assert_array_equal(planner.speed_grids[0], ground_margin_speed(np.maximum(base, 1e-3) * g.free, g, 0.15))
+    assert not np.array_equal(planner.speed_grids[0], np.maximum(base, 1e-3) * g.free)
+
+    cfg = NavConfig(episodes=1, methods=("oracle",), scenes=1, quick=True, ground_margin=0.15)
+    assert cfg.planner_config().ground_margin == 0.15
+    eps = plan_episodes([flat_scene], 1, cfg)
+    res = run_episodes(METHODS["oracle"], flat_scene, eps, NavModels(), cfg, seed=0, max_cycles=1)
+    true = eps[0].regime.speed_grid(g, flat_scene.robot)
+    np.testing.assert_array_equal(res["planner"].speed_grids[0], ground_margin_speed(true, g, 0.15))
+    for bad in (-0.1, float("nan"), float("inf"), True, "0.1"):
+        with pytest.raises(ArgumentError, match="ground_margin must be a finite distance >= 0"):
+            NavConfig(ground_margin=bad)
+    with pytest.raises(ArgumentError, match=r"PlannerConfig.ground_margin must be a finite distance >= 0 \[m\], got"):
+        PlannerConfig(ground_margin=-1.0)
 
 
 def test_speed_change_is_the_mean_relative_change_over_the_free_cells():

@@ -79,3 +79,29 @@ def test_min_filter_matches_brute_force(radius):
     want = np.array([[a[max(0, i - radius):i + radius + 1, max(0, j - radius):j + radius + 1].min()
                       for j in range(16)] for i in range(11)])
     np.testing.assert_array_equal(min_filter(a, radius), want)
+
+
+
+def test_braking_friction_is_the_least_of_the_ground_within_reach(flat_scene):
+    """A stop slides onto ground only: what lies off the ground (here a ring of unknown, frictionless cells around the
+    room, as a scene's grid has beyond its border) changes neither the braking friction of a free cell nor ``s_eff``
+    (it put 4-12% of the free cells of 9 of the 12 benchmark scenes at the floor speed); each free cell brakes with the
+    least friction of the free cells within the reach, which takes in the gravel and the wet tile."""
+    from dataclasses import replace
+
+    from pcntf_warp._src.scenes.grid import UNKNOWN
+    from pcntf_warp._src.sim.speed import braking_friction
+
+    grid, robot = flat_scene.grid, flat_scene.robot.with_(payload_mass=40.0)
+    ring = np.zeros(grid.shape, bool)
+    ring[:2], ring[-2:], ring[:, :2], ring[:, -2:] = True, True, True, True
+    assert not np.any(ring & (grid.occupancy == FREE))  # the room's outer walls lie inside the ring
+    ringed = replace(grid, occupancy=np.where(ring, UNKNOWN, grid.occupancy).astype(grid.occupancy.dtype),
+                     friction=np.where(ring, 0.0, grid.friction).astype(grid.friction.dtype))
+    free = grid.occupancy == FREE
+    mu, mu_ringed = braking_friction(grid, robot, 0.8), braking_friction(ringed, robot, 0.8)
+    np.testing.assert_array_equal(mu_ringed[free], mu[free])
+    np.testing.assert_array_equal(effective_speed_grid(ringed, robot)[free], effective_speed_grid(grid, robot)[free])
+    assert mu[free].min() == pytest.approx(0.8 * grid.friction[free].min())  # the wet tile's, near it
+    assert np.all(mu[free] <= 0.8 * grid.friction[free] + 1e-7)
+    np.testing.assert_array_equal(mu_ringed[~free], np.maximum(ringed.friction[~free], 0.0) * 0.8)

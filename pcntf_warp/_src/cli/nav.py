@@ -11,7 +11,7 @@ def register_eval(es) -> None:
     from ..fields.model import LANDMARK_INTERPOLATIONS
     from ..planning.evaluate import NAV_FIELD_STEPS, SUITES
     from ..planning.methods import DEFAULT_METHODS, METHODS
-    from ..planning.planner import RESOLVE_CHANGE
+    from ..planning.planner import GROUND_MARGIN, RESOLVE_CHANGE
 
     n = es.add_parser("nav", help="closed-loop navigation benchmark (PC-NTF against ANTF, MPC, the oracle)",
                       description="Drive the same episodes (paired, seeded) with every method in the Warp simulator "
@@ -70,6 +70,10 @@ def register_eval(es) -> None:
                    help="weight [s per s] of the turn from a candidate's predicted terminal heading to the field's "
                    "direction there, for every method (default: each method's own, 1 for the oracle, whose "
                    "predicted heading is the true one, 0 for the rest)")
+    n.add_argument("--ground-margin", type=nonnegative_float, default=GROUND_MARGIN,
+                   help="[m] plan the physics speeds (decoded s_eff, the oracle's true s*) as the slowest ground "
+                   "within this distance of each cell, so that routes keep the robot's centre that far from slower "
+                   f"ground (default {GROUND_MARGIN}; 0: the speed as decoded)")
     n.add_argument("--route", action=argparse.BooleanOptionalAction, default=True,
                    help="methods on a neural field rank their candidates by the time to go along the field's "
                    "bidirectional route (NTFields' planning rule) instead of T(x, g), whose descent from the robot "
@@ -133,7 +137,7 @@ def run(args) -> int:
                     field_interp=args.field_interp, resolve_change=args.resolve_change, map=args.map,
                     field_conditions=args.field_conditions,
                     condition_steps=args.condition_steps, route=args.route, skip_stopped=args.skip_stopped,
-                    heading=args.heading_weight,
+                    heading=args.heading_weight, ground_margin=args.ground_margin,
                     latency_cycles=min(args.latency_cycles, 10) if args.quick else args.latency_cycles)
     out = Path(args.out)
     claim_output(out / "nav.json", args.force, "results file")

@@ -42,7 +42,15 @@ import torch
 
 from ..errors import ArgumentError
 from ..planning.candidates import CandidateConfig, CommandLimits, candidate_commands
-from ..planning.planner import CostConfig, candidate_costs, descent_headings, drop_stopped, terminal_turn_time
+from ..planning.planner import (
+    GROUND_MARGIN,
+    CostConfig,
+    candidate_costs,
+    descent_headings,
+    drop_stopped,
+    ground_margin_speed,
+    terminal_turn_time,
+)
 from ..planning.predictors import Prediction, decoded_speed_grid, execution_consequences, to_world
 from ..planning.projection import ProjectionConfig, cells_hit, project_decisions, projection_flags, unsafe_mask
 from ..sim.reference import _Ops, ground_sample
@@ -178,10 +186,12 @@ class SoftPlanConfig:
     # the planner's PlannerConfig.skip_stopped: the soft selection leaves out the candidates whose first command the
     # projection would stop, while it lets any feasible one move
     skip_stopped: bool = True
+    # the planner's PlannerConfig.ground_margin [m]: the decoded s_eff is planned on as the slowest ground within it
+    ground_margin: float = GROUND_MARGIN
     eikonal_points: int = 512
 
     def __post_init__(self):
-        for name in ("collision_margin", "w_collision", "w_consistency", "w_eikonal", "w_heads"):
+        for name in ("collision_margin", "w_collision", "w_consistency", "w_eikonal", "w_heads", "ground_margin"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ArgumentError(f"SoftPlanConfig.{name} must be finite and >= 0, got {v!r}")
@@ -247,10 +257,10 @@ class SoftPlanner:
         return self.model.encode(self.as_t(s.rgbd), self.as_t(s.proprio), self.meta)
 
     def speed_grid(self, latent) -> torch.Tensor:
-        """``[E, ny, nx]`` decoded ``s_eff`` [m/s] (differentiable; at least 1 mm/s on free cells, 0 elsewhere, as
-        the planner's physics condition)."""
+        """``[E, ny, nx]`` decoded ``s_eff`` [m/s] (differentiable; at least 1 mm/s on free cells, 0 elsewhere, with
+        the ground margin, as the planner's physics condition)."""
         speed = decoded_speed_grid(self.decoders, latent.ctx, self.grid.shape, self._speed_in)
-        return speed.clamp_min(1e-3) * self._free
+        return ground_margin_speed(speed.clamp_min(1e-3) * self._free, self.grid, self.config.ground_margin)
 
     def predict(self, s: Sensed, latent) -> Prediction:
         """ELWM's prediction of every candidate (torch, differentiable), poses in the world frame."""

@@ -54,7 +54,15 @@ import numpy as np
 
 from ..errors import ArgumentError
 from .methods import DEFAULT_METHODS, METHODS
-from .planner import RESOLVE_CHANGE, CostConfig, Planner, PlannerConfig, latency_summary
+from .planner import (
+    GROUND_MARGIN,
+    RESOLVE_CHANGE,
+    CostConfig,
+    Planner,
+    PlannerConfig,
+    ground_margin_speed,
+    latency_summary,
+)
 
 NAV_SCENE_SEED = 1000
 #: Training steps of a benchmark scene's neural field: what every navigation figure and the demo use (the field
@@ -113,6 +121,9 @@ class NavConfig:
     # CostConfig.heading of every method's ranking (the terminal turn); None: each method's own (MethodSpec.heading:
     # 1 for the oracle, 0 for the rest)
     heading: float | None = None
+    # PlannerConfig.ground_margin [m]: the physics speeds (decoded s_eff, the oracle's s*) are planned on as the
+    # slowest ground within this distance (README, "A margin from slower ground")
+    ground_margin: float = GROUND_MARGIN
     quick: bool = False
 
     def __post_init__(self):
@@ -160,6 +171,9 @@ class NavConfig:
                                          or not (math.isfinite(self.heading) and self.heading >= 0)):
             raise ArgumentError(f"heading must be a finite weight >= 0 (or None: each method's own), got "
                                 f"{self.heading!r}")
+        if (isinstance(self.ground_margin, bool) or not isinstance(self.ground_margin, (int, float))
+                or not (math.isfinite(self.ground_margin) and self.ground_margin >= 0)):
+            raise ArgumentError(f"ground_margin must be a finite distance >= 0 [m], got {self.ground_margin!r}")
         for name in ("route", "skip_stopped"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ArgumentError(f"{name} must be True or False, got {getattr(self, name)!r}")
@@ -183,7 +197,8 @@ class NavConfig:
         heading = self.heading if self.heading is not None else (spec.heading if spec is not None else
                                                                   CostConfig().heading)
         return PlannerConfig(resolve_change=self.resolve_change, route=RouteConfig() if self.route else None,
-                             skip_stopped=bool(self.skip_stopped), cost=CostConfig(heading=float(heading)), **steps)
+                             skip_stopped=bool(self.skip_stopped), cost=CostConfig(heading=float(heading)),
+                             ground_margin=float(self.ground_margin), **steps)
 
     def field_config(self):
         """The :class:`~..fields.model.FieldConfig` of the scenes' neural fields (``quick``: the small network of
@@ -526,7 +541,7 @@ def build_planner(spec, scene, eps, models: NavModels, params: np.ndarray, histo
     def speed_model(i, grid):
         """The fixed speed of the method on ``grid``: ``s_geo``, or the true envelope ``s*`` of episode ``i``."""
         if spec.speed == "true":
-            return eps[i].regime.speed_grid(grid, robot)
+            return ground_margin_speed(eps[i].regime.speed_grid(grid, robot), grid, plan_cfg.ground_margin)
         return geo.grid(grid).astype(np.float32)
 
     s_geo = geo.grid(g).astype(np.float32)

@@ -44,6 +44,12 @@ from .projection import ADMITTED, SLOWED, ProjectionConfig, cells_hit, project, 
 #: "Re-solving only when s_eff moved").
 RESOLVE_CHANGE = 0.05
 
+#: The default ``PlannerConfig.ground_margin`` [m]: 3 cells of the benchmark scenes' 5 cm grids. On PC-NTF's terrain
+#: suite (``--seed 1``) it took success from 0.85 to 0.95, winning 11 episodes (10 of them payloads of 48-80 kg, the
+#: two traced had stood on a high-rolling patch's edge) and losing 1; 0.10 m won fewer on the scene batch tried first
+#: (README, "A margin from slower ground").
+GROUND_MARGIN = 0.15
+
 #: Latency stages of a cycle, in order.
 STAGES = ("map", "field_update", "route", "field_query", "candidates", "encode", "rollout", "decode", "cost",
           "projection")
@@ -93,6 +99,10 @@ class PlannerConfig:
     # executes. False: the projection alone reduces the pick; a robot then stood still, planning the same stopped
     # command every cycle (README, "Ranking what the projection lets move")
     skip_stopped: bool = True
+    # [m] a physics speed (the decoded s_eff, the oracle's true s*) is solved on as the slowest speed of the free
+    # cells within this distance (ground_margin_speed): a route keeps the robot's centre that far from slower
+    # ground. 0: the speed as decoded, every figure before 2026-12-25's seventeenth session
+    ground_margin: float = GROUND_MARGIN
     cem_iterations: int = 2
     cem_elites: int = 4
     seed: int = 0
@@ -105,6 +115,9 @@ class PlannerConfig:
         if not (np.isfinite(self.resolve_change) and self.resolve_change >= 0):
             raise ArgumentError(f"PlannerConfig.resolve_change must be a finite relative change >= 0, got "
                                 f"{self.resolve_change}")
+        if not (np.isfinite(self.ground_margin) and self.ground_margin >= 0):
+            raise ArgumentError(f"PlannerConfig.ground_margin must be a finite distance >= 0 [m], got "
+                                f"{self.ground_margin}")
 
 
 def speed_change(new: np.ndarray, old: np.ndarray) -> float:
@@ -112,6 +125,46 @@ def speed_change(new: np.ndarray, old: np.ndarray) -> float:
     cells of a field's speed): how far a newly decoded condition has moved from the one a field describes."""
     cells = old > 0
     return float(np.mean(np.abs(new[cells] - old[cells]) / old[cells])) if cells.any() else 0.0
+
+
+def ground_margin_speed(speed, grid, margin: float):
+    """``speed [..., ny, nx]`` [m/s] with every free cell of ``grid`` at the slowest speed of the free cells within
+    ``margin`` [m] of it (centre to centre) that lie no nearer to an obstacle (signed distance at least the cell's
+    own); other cells keep theirs. NumPy (float32 out) or torch (differentiable: each cell's minimum passes its
+    gradient to the cell it came from).
+
+    Why: the simulator samples the ground under the robot's centre, and a route that is quickest on the speed as
+    decoded runs along the edge of slower ground, where a few centimetres of tracking error put the centre on it.
+    On ground a loaded robot cannot move on (the load torque above the motors'), that was the end of the episode:
+    heavy payloads stood on a high-rolling patch until the time limit (README, "A margin from slower ground").
+    Cells nearer an obstacle are left out because their slowness is the braking limit, which already keeps the
+    centre from walls: a plain minimum filter slows every doorway."""
+    xp = torch if isinstance(speed, torch.Tensor) else np
+    if xp is np:
+        speed = np.asarray(speed, np.float32)
+    reach = margin / grid.resolution * (1 + 1e-6)  # [cells]; the tolerance keeps a margin of whole cells whole
+    cells = int(np.floor(reach))
+    if cells <= 0:
+        return speed
+    free, sdf = np.asarray(grid.free, bool), np.asarray(grid.sdf, np.float64)
+    ny, nx = grid.shape
+    out = speed if xp is torch else speed.copy()
+    for dy in range(-cells, cells + 1):
+        for dx in range(-cells, cells + 1):
+            if (dx, dy) == (0, 0) or dx * dx + dy * dy > reach * reach:
+                continue
+            # target cells [ty, tx] and their sources [ty + dy, tx + dx], both inside the grid
+            ty, sy = slice(max(0, -dy), min(ny, ny - dy)), slice(max(0, dy), min(ny, ny + dy))
+            tx, sx = slice(max(0, -dx), min(nx, nx - dx)), slice(max(0, dx), min(nx, nx + dx))
+            ok = free[sy, sx] & free[ty, tx] & (sdf[sy, sx] >= sdf[ty, tx] - 1e-9)
+            if xp is np:  # in place (the sources are read from the unchanged input)
+                np.minimum(out[..., ty, tx], np.where(ok, speed[..., sy, sx], np.inf), out=out[..., ty, tx])
+                continue
+            # torch out of place, so that autograd sees plain minima
+            shifted = torch.full_like(speed, np.inf)
+            shifted[..., ty, tx] = torch.where(torch.as_tensor(ok, device=speed.device), speed[..., sy, sx], np.inf)
+            out = torch.minimum(out, shifted)
+    return out
 
 
 def terminal_turn_time(heading, grad, yaw_rate: float):
@@ -373,13 +426,16 @@ class Planner:
             if self._inputs is None:
                 self._inputs = speed_inputs(self.grid, fr)
             grids = self.predictor.speed_grid(state, self.grid, fr, self._inputs)
-            return [np.maximum(grids[j], 1e-3) * self.grid.free for j in range(len(idx))]
+            return [self._with_margin(np.maximum(grids[j], 1e-3) * self.grid.free, self.grid) for j in range(len(idx))]
         out = []
         for j, i in enumerate(idx):
             grid = self.maps.planning_grid(i)
             s = self.predictor.speed_grid(state, grid, fr, speed_inputs(grid, fr), rows=[j])[0]
-            out.append(np.maximum(s, 1e-3) * grid.free)
+            out.append(self._with_margin(np.maximum(s, 1e-3) * grid.free, grid))
         return out
+
+    def _with_margin(self, speed: np.ndarray, grid) -> np.ndarray:
+        return ground_margin_speed(speed, grid, self.config.ground_margin)
 
     def _update_condition(self, state, idx) -> None:
         """The field of each robot under its current speed (:meth:`_speeds`) and map: the grid solves redone for

@@ -54,12 +54,17 @@ def effective_speed_grid(grid, robot: RobotSpec, floor: float | None = None, fri
 def braking_friction(grid, robot: RobotSpec, friction_scale: float = 1.0,
                      config: SimConfig = SimConfig()) -> np.ndarray:
     """``[ny, nx]`` the friction coefficient a stop from each cell brakes with: a stop may slide onto other ground, so
-    the lowest friction within the longest stopping distance (at ``max_speed`` on the scene's least friction)."""
+    the lowest friction of the free cells within the longest stopping distance (at ``max_speed`` on the scene's least
+    friction). Only free cells count: a stop slides onto ground, never into an obstacle or off the map (before
+    2026-12-25 the unknown cells beyond a scene's border, friction 0, put every cell within that distance of them at
+    the floor speed: 4-12% of the free cells of 9 of the 12 benchmark scenes; README, "Braking friction from the ground
+    alone"). Obstacle and unknown cells keep their own friction."""
     mu = np.maximum(grid.friction, 0.0) * friction_scale
-    a_low = max(float(robot.braking_decel(float(mu[grid.occupancy == FREE].min(initial=np.inf)))), 1e-6) \
-        if np.any(grid.occupancy == FREE) else 1.0
+    free = grid.occupancy == FREE
+    a_low = max(float(robot.braking_decel(float(mu[free].min(initial=np.inf)))), 1e-6) if np.any(free) else 1.0
     reach = robot.max_speed * braking_reaction_time(robot, a_low / GRAVITY, config) + robot.max_speed**2 / (2 * a_low)
-    return min_filter(mu, int(np.ceil(reach / grid.resolution)))
+    ground = min_filter(np.where(free, mu, np.inf), int(np.ceil(reach / grid.resolution)))
+    return np.where(free, ground, mu)
 
 
 def braking_reaction_time(robot: RobotSpec, friction, config: SimConfig = SimConfig()):
