@@ -45,9 +45,9 @@ from .projection import ADMITTED, SLOWED, ProjectionConfig, cells_hit, project, 
 RESOLVE_CHANGE = 0.05
 
 #: The default ``PlannerConfig.ground_margin`` [m]: 3 cells of the benchmark scenes' 5 cm grids. On PC-NTF's terrain
-#: suite (``--seed 1``) it took success from 0.85 to 0.95, winning 11 episodes (10 of them payloads of 48-80 kg, the
-#: two traced had stood on a high-rolling patch's edge) and losing 1; 0.10 m won fewer on the scene batch tried first
-#: (README, "A margin from slower ground").
+#: suite it took success from 0.95 / 0.85 / 0.88 to 0.98 / 0.95 / 0.94 on three regime draws (``--seed 0 / 1 / 2``),
+#: winning 23 episodes (20 of them payloads of 48-80 kg; the two traced had stood on a high-rolling patch's edge) and
+#: losing 4; 0.10 m won fewer on the scene batch tried first (README, "A margin from slower ground").
 GROUND_MARGIN = 0.15
 
 #: Latency stages of a cycle, in order.
