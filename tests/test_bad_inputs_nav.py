@@ -62,6 +62,8 @@ CASES = [
     Case("negative-resolve-change", (*BASE, "--resolve-change", "-0.1"), ("--resolve-change",)),
     Case("negative-heading-weight", (*BASE, "--heading-weight", "-1"), ("--heading-weight",)),
     Case("nan-heading-weight", (*BASE, "--heading-weight", "nan"), ("--heading-weight",)),
+    Case("negative-ground-margin", (*BASE, "--ground-margin", "-0.1"), ("--ground-margin",)),
+    Case("nan-ground-margin", (*BASE, "--ground-margin", "nan"), ("--ground-margin",)),
     Case("nan-resolve-change", (*BASE, "--resolve-change", "nan"), ("--resolve-change",)),
     Case("negative-field-conditions", (*BASE, "--field-conditions", "-1"), ("--field-conditions",)),
     Case("field-conditions-online", (*BASE, "--field-conditions", "3", "--map", "online"),

@@ -426,7 +426,9 @@ class Planner:
             if self._inputs is None:
                 self._inputs = speed_inputs(self.grid, fr)
             grids = self.predictor.speed_grid(state, self.grid, fr, self._inputs)
-            return [self._with_margin(np.maximum(grids[j], 1e-3) * self.grid.free, self.grid) for j in range(len(idx))]
+            # the robots share the scene's grid: one margin pass over the batch [E, ny, nx]
+            grids = self._with_margin(np.maximum(grids, 1e-3) * self.grid.free, self.grid)
+            return [grids[j] for j in range(len(idx))]
         out = []
         for j, i in enumerate(idx):
             grid = self.maps.planning_grid(i)
