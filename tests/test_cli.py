@@ -137,9 +137,16 @@ def test_nav_demo_runs_pcntf_on_the_shipped_checkpoints(tmp_path, capsys):
     """`pcntf demo` (navigation, the main job) on the shipped ELWM, decoders and field: every method drives the
     same three episodes; the outputs exist and the USD animation opens with the scene under it. Capped at 15 control
     steps to stay quick; the full run is `make demo`."""
+    import torch
     from pxr import Usd
 
-    summary = run_json(capsys, "demo", "--out", str(tmp_path), "--max-steps", "15")
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        summary = run_json(capsys, "demo", "--out", str(tmp_path), "--max-steps", "15")
+        assert torch.get_num_threads() == 2  # the demo runs on one thread, and gives the caller's count back
+    finally:
+        torch.set_num_threads(before)
     assert summary["episodes"] == 3
     assert set(summary["methods"]) == {"antf", "pcntf", "antf-grid", "pcntf-grid", "oracle"}
     assert summary["field_seconds"] < 30  # the shipped field was found, not retrained

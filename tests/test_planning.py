@@ -494,6 +494,31 @@ def test_the_physics_speeds_are_planned_with_the_ground_margin(flat_scene):
         PlannerConfig(ground_margin=-1.0)
 
 
+def test_truespeed_method_is_pcntf_grid_on_the_oracles_speed(flat_scene):
+    """``pcntf-truespeed``, the decoder's ceiling: ELWM's rollouts and consequence heads as ``pcntf-grid`` has them,
+    on the grid field of the oracle's speed (the true ``s*`` with the ground margin), which it never re-decodes."""
+    from pathlib import Path
+
+    from pcntf_warp._src.planning.evaluate import NavConfig, load_world_models, plan_episodes, run_episodes
+    from pcntf_warp._src.planning.methods import METHODS
+    from pcntf_warp._src.planning.predictors import WorldModelPredictor
+    from pcntf_warp._src.planning.timefield import GridTimeToGo
+
+    root = Path(__file__).resolve().parents[1] / "checkpoints"
+    models = load_world_models({"elwm"}, root / "elwm.pt", None, root)
+    cfg = NavConfig(episodes=2, methods=("pcntf-truespeed", "oracle"), scenes=1, quick=True)
+    eps = plan_episodes([flat_scene], 2, cfg)
+    runs = {n: run_episodes(METHODS[n], flat_scene, eps, models, cfg, seed=0, max_cycles=2)["planner"]
+            for n in ("pcntf-truespeed", "oracle", "pcntf-grid")}
+    truth = runs["oracle"].speed_grids
+    for i in range(2):
+        np.testing.assert_array_equal(runs["pcntf-truespeed"].speed_grids[i], truth[i])
+        assert not np.array_equal(runs["pcntf-grid"].speed_grids[i], truth[i])  # decoded, not the truth
+    planner = runs["pcntf-truespeed"]
+    assert isinstance(planner.predictor, WorldModelPredictor) and isinstance(planner.field, GridTimeToGo)
+    assert not planner.condition and planner.config.cost.heading == 0.0
+
+
 def test_speed_change_is_the_mean_relative_change_over_the_free_cells():
     old = np.array([[0.0, 1.0], [2.0, 4.0]])
     assert speed_change(np.array([[9.0, 1.1], [2.0, 3.0]]), old) == pytest.approx((0.1 + 0.0 + 0.25) / 3)

@@ -336,6 +336,29 @@ def test_run_sharded_waits_for_every_shard_before_raising(failing_shard):
     assert len(finished) == 1
 
 
+def test_torch_threads_restores_the_callers_count_also_on_an_error():
+    """torch's thread count is process-wide: a library call that sets its own gives the caller's back."""
+    import torch
+
+    from pcntf_warp._src.runtime import torch_threads
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch_threads(1):
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with pytest.raises(ValueError, match="inside"), torch_threads(1):
+            raise ValueError("inside")
+        assert torch.get_num_threads() == 2
+        for bad in (0, -1, 1.5, True, "2", None):
+            with pytest.raises(ArgumentError, match="torch threads must be an integer >= 1"), torch_threads(bad):
+                pass
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("history, delay", [(1, 0.0), (1, 0.2), (3, 0.2)])
 def test_adjoint_writes_nothing_beyond_the_command_history(flat_scene, history, delay):
     """The kernel once loaded ``prev_commands[b, H + ci]`` even for ``ci >= 0`` (a command from this rollout's own

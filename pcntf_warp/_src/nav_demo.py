@@ -47,9 +47,15 @@ class NavDemoConfig:
 
 def run_nav_demo(out_dir, config: NavDemoConfig = NavDemoConfig(), scene_path=None, elwm=None, physics=None,
                  log=print) -> dict:
-    """Run the demo into ``out_dir`` (see the module docstring); returns the summary."""
-    import torch
+    """Run the demo into ``out_dir`` (see the module docstring) with ``config.threads`` torch threads (the caller's
+    count restored afterwards); returns the summary."""
+    from .runtime import torch_threads
 
+    with torch_threads(config.threads):
+        return _run_nav_demo(out_dir, config, scene_path, elwm, physics, log)
+
+
+def _run_nav_demo(out_dir, config: NavDemoConfig, scene_path, elwm, physics, log) -> dict:
     from .env.vector import Regime
     from .io import write_json
     from .planning.evaluate import (
@@ -79,7 +85,6 @@ def run_nav_demo(out_dir, config: NavDemoConfig = NavDemoConfig(), scene_path=No
         scene_path = out / "scene.usda"
         write_scene(generate(config.suite, config.seed, episodes=max(config.episodes, 3)), scene_path)
         scene = load_scene(scene_path)
-    torch.set_num_threads(config.threads)
     regime = Regime(payload_mass=config.payload, friction_scale=config.friction_scale)
     queries = [(e.start, e.goal) for e in scene.episodes][: config.episodes]
     if not queries:

@@ -7,6 +7,8 @@ launch already uses the whole device and no sharding happens.
 
 from __future__ import annotations
 
+import contextlib
+import numbers
 import os
 from concurrent.futures import ThreadPoolExecutor, wait
 from functools import lru_cache
@@ -109,6 +111,22 @@ def default_threads() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux
         return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int):
+    """Run the block with ``threads`` torch intra-op threads and restore the process's count afterwards, also on
+    an error: a library call must not leave its thread count to the caller (torch's setting is process-wide)."""
+    import torch
+
+    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral) or threads < 1:
+        raise ArgumentError(f"torch threads must be an integer >= 1, got {threads!r}")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def shard_ranges(n: int, shards: int) -> list[tuple[int, int]]:

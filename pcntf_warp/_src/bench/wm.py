@@ -62,16 +62,13 @@ def train_job(job: TrainJob, index: int, root: str, quick: bool, reference_steps
     """Train ``job`` on the dataset at ``root`` with ``threads`` torch threads (``progress``: the training's own
     bar, else none); returns its time [s]. A worker function of :func:`~pcntf_warp._src.parallel.map_items`
     (module level, picklable arguments)."""
-    import torch
-
     from ..data.store import load_split
+    from ..runtime import torch_threads
     from ..wm.reference import ReferenceConfig, save_reference, train_reference
     from ..wm.train import train_from_root
 
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
     t0 = time.monotonic()
-    try:
+    with torch_threads(threads):
         if job.kind in ("elwm", "generic"):
             quiet = {} if progress else {"progress": False}
             train_from_root(job.kind, root, job.folder, quick=quick, force=True,
@@ -83,8 +80,6 @@ def train_job(job: TrainJob, index: int, root: str, quick: bool, reference_steps
             windows = load_split(root, "train", history=cfg.history, horizon=cfg.horizon, stride=2)
             model, record = train_reference(windows, cfg, progress=progress)
             save_reference(Path(job.folder), model, record)
-    finally:
-        torch.set_num_threads(previous)
     return time.monotonic() - t0
 
 
@@ -154,7 +149,6 @@ def add_arguments(b) -> None:
 def run_benchmark(args) -> dict:
     import sys
 
-    import torch
     from tqdm import tqdm
 
     from ..data.paths import DEFAULT_DATA, QUICK_DATA
@@ -162,7 +156,7 @@ def run_benchmark(args) -> dict:
     from ..errors import ArgumentError
     from ..io import output_folder
     from ..parallel import map_items
-    from ..runtime import default_threads
+    from ..runtime import default_threads, torch_threads
     from ..wm.benchmark import (
         ABLATIONS,
         aggregate,
@@ -188,12 +182,10 @@ def run_benchmark(args) -> dict:
     out = Path(args.out)
     root = args.data or (QUICK_DATA if args.quick else DEFAULT_DATA)
     cores = default_threads()
-    previous = torch.get_num_threads()
-    torch.set_num_threads(args.threads or cores)  # the data, the evaluation and the probes run here
     times, folders = {}, {k: [] for k in ("elwm", "generic", "mlp", "oracle", *(f"elwm:{a}" for a in ablations))}
     start = time.monotonic()
     with contextlib.ExitStack() as restore:
-        restore.callback(torch.set_num_threads, previous)
+        restore.enter_context(torch_threads(args.threads or cores))  # the data, the evaluation and the probes run here
         restore.enter_context(output_folder(out))  # a run stopped before its first model leaves no empty --out
         t0 = time.monotonic()
         ensure_dataset(root, args.quick)

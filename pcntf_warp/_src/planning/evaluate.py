@@ -697,12 +697,10 @@ def _run_nav_jobs(jobs, start, report, scenes, eps, models: NavModels, cfg: NavC
     """Run ``jobs``, ``(method, scene index)`` pairs, each the episodes of that scene in one :func:`run_episodes`
     batch (seeded by the scene) with ``threads`` torch threads (restored afterwards): per job its episode indices,
     metric rows and, for scene 0, the trajectories."""
-    import torch
+    from ..runtime import torch_threads
 
-    saved = torch.get_num_threads()
-    torch.set_num_threads(int(threads))
-    try:
-        out = []
+    out = []
+    with torch_threads(int(threads)):
         for name, si in jobs:
             idx = [i for i, e in enumerate(eps) if e.scene == si]
             sub = [eps[i] for i in idx]
@@ -710,9 +708,7 @@ def _run_nav_jobs(jobs, start, report, scenes, eps, models: NavModels, cfg: NavC
             out.append(dict(episodes=idx, rows=episode_rows(res, sub, seeds=idx),
                             trajectory=res["trajectory"] if si == 0 else None))
             report(len(sub))
-        return out
-    finally:
-        torch.set_num_threads(saved)
+    return out
 
 
 def evaluate_nav(scene_paths, scenes, cfg: NavConfig, models: NavModels, out: Path | None = None, progress=None,

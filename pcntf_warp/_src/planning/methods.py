@@ -14,6 +14,7 @@ method                    predictor                       field          field s
 ``pcntf-generic``         generic WM + its decoders       neural         ``s_eff`` (decoded)  rank
 ``pcntf-ft``              fine-tuned ELWM + decoders      neural (ft)    ``s_eff`` (decoded)  rank
 ``pcntf-noresolve``       ELWM + physics decoders         neural (**)    ``s_eff`` (decoded)  rank
+``pcntf-truespeed``       ELWM + physics decoders         grid solver    ``s*`` (true)        rank
 ========================  ==============================  =============  ===================  ========
 
 The ``oracle`` ranks with the terminal heading in its cost (``heading=1``, ``CostConfig.heading``); every other method
@@ -24,6 +25,10 @@ the scene's fine-tuned one when fine-tuning covered the scene, else the scene's 
 are never fine-tuning scenes). The methods on ``s_eff`` and a neural field re-solve the landmark field's landmarks
 under every new ``s_eff`` before its fine-tuning (``NeuralTimeToGo(resolve_landmarks=True)``); (**)
 ``pcntf-noresolve`` only fine-tunes (the landmarks stay those of ``s_geo``), an ablation beyond the paper.
+
+``pcntf-truespeed`` (beyond the paper, a diagnostic ceiling) is ``pcntf-grid`` with the decoded ``s_eff`` replaced by
+the episode's true ``s*``: the same ELWM rollouts and consequence heads, so ``pcntf-grid`` against it measures what the
+speed decoder costs, and it against the ``oracle`` what ELWM's rollouts (and the oracle's heading term) cost.
 """
 
 from __future__ import annotations
@@ -67,6 +72,7 @@ METHODS = {m.name: m for m in (
     MethodSpec("pcntf-generic", "generic", "neural", "eff"),
     MethodSpec("pcntf-ft", "elwm-ft", "neural", "eff"),
     MethodSpec("pcntf-noresolve", "elwm", "neural", "eff", resolve_landmarks=False),
+    MethodSpec("pcntf-truespeed", "elwm", "grid", "true"),
 )}
 
 #: What ``pcntf eval nav`` runs without ``--methods``.
