@@ -121,8 +121,8 @@ class NavConfig:
     # CostConfig.heading of every method's ranking (the terminal turn); None: each method's own (MethodSpec.heading:
     # 1 for the oracle, 0 for the rest)
     heading: float | None = None
-    # PlannerConfig.ground_margin [m]: the physics speeds (decoded s_eff, the oracle's s*) are planned on as the
-    # slowest ground within this distance (README, "A margin from slower ground")
+    # PlannerConfig.ground_margin [m]: the physics speeds (decoded s_eff; the true s* of oracle, pcntf-truespeed) are
+    # planned on as the slowest ground within this distance (README, "A margin from slower ground")
     ground_margin: float = GROUND_MARGIN
     quick: bool = False
 

@@ -26,9 +26,10 @@ are never fine-tuning scenes). The methods on ``s_eff`` and a neural field re-so
 under every new ``s_eff`` before its fine-tuning (``NeuralTimeToGo(resolve_landmarks=True)``); (**)
 ``pcntf-noresolve`` only fine-tunes (the landmarks stay those of ``s_geo``), an ablation beyond the paper.
 
-``pcntf-truespeed`` (beyond the paper, a diagnostic ceiling) is ``pcntf-grid`` with the decoded ``s_eff`` replaced by
-the episode's true ``s*``: the same ELWM rollouts and consequence heads, so ``pcntf-grid`` against it measures what the
-speed decoder costs, and it against the ``oracle`` what ELWM's rollouts (and the oracle's heading term) cost.
+``pcntf-truespeed`` (beyond the paper, a diagnostic: the ceiling of ``pcntf-grid``'s speed decoder) is
+``pcntf-grid`` with the decoded ``s_eff`` replaced by the episode's true ``s*``: the same ELWM rollouts and
+consequence heads, so ``pcntf-grid`` against it measures what the speed decoder costs, and it against the ``oracle``
+what ELWM's rollouts (and the oracle's heading term) cost.
 """
 
 from __future__ import annotations

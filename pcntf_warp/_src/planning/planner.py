@@ -99,9 +99,9 @@ class PlannerConfig:
     # executes. False: the projection alone reduces the pick; a robot then stood still, planning the same stopped
     # command every cycle (README, "Ranking what the projection lets move")
     skip_stopped: bool = True
-    # [m] a physics speed (the decoded s_eff, the oracle's true s*) is solved on as the slowest speed of the free
-    # cells within this distance (ground_margin_speed): a route keeps the robot's centre that far from slower
-    # ground. 0: the speed as decoded, every figure before 2026-12-25's seventeenth session
+    # [m] a physics speed (the decoded s_eff; the true s* of oracle, pcntf-truespeed) is solved on as the slowest
+    # speed of the free cells within this distance (ground_margin_speed): a route keeps the robot's centre that far
+    # from slower ground. 0: the speed as decoded, every figure before 2026-12-25's seventeenth session
     ground_margin: float = GROUND_MARGIN
     cem_iterations: int = 2
     cem_elites: int = 4
@@ -247,9 +247,10 @@ class Planner:
 
     ``field``: a :class:`~.timefield.GridTimeToGo` or :class:`~.timefield.NeuralTimeToGo` for the robots' goals;
     ``speed_grids``: the field speed of each robot, the given start of ``"eff"`` (``condition``: decoded from the
-    world model at every update) or a fixed speed (``s_geo``, the oracle's true envelope); ``predictor``: from
-    :mod:`.predictors`. ``maps``: the robots' maps (:mod:`.maps`; default the scene's grid, ``grid``); on an online
-    map a method with a fixed speed gets it on the robot's current map from ``speed_model(i, grid)``.
+    world model at every update) or a fixed speed (``s_geo``, or the true envelope of the oracle and
+    ``pcntf-truespeed``); ``predictor``: from :mod:`.predictors`. ``maps``: the robots' maps (:mod:`.maps`; default
+    the scene's grid, ``grid``); on an online map a method with a fixed speed gets it on the robot's current map from
+    ``speed_model(i, grid)``.
     """
 
     def __init__(self, name: str, grid, robot, field, predictor, speed_grids, condition: bool,
